@@ -1,0 +1,7 @@
+"""``python -m hybrid`` runs the ``hybrid-intent`` command line."""
+
+import sys
+
+from .cli import main
+
+sys.exit(main())
