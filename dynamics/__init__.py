@@ -27,7 +27,7 @@ from .controllers import (
     keep_control,
     prepare_control,
 )
-from .discretisation import DT, drift, euler_step, input_effect, rk4_step, simulate, step
+from .discretisation import DT, EULER, RK4, drift, euler_step, input_effect, rk4_step, simulate, step
 from .lane_change import QUINTIC_PEAK_ACCEL, quintic_profile
 from .linearisation import (
     lateral_error_model,

@@ -38,19 +38,19 @@ class _VehicleParamsFields(NamedTuple):
     """Height of the total centre of gravity above ground, for longitudinal load transfer [m]."""
     roll_arm: float = 0.61373004
     """Height h of the sprung-mass centre of gravity above the roll axis [m]."""
-    roll_stiffness: float = 51339.28
+    roll_stiffness: float = 51339.50398142257
     """Total roll stiffness K_phi [N m/rad]."""
-    roll_damping: float = 3251.65
+    roll_damping: float = 3251.775591055507
     """Total roll damping C_phi [N m s/rad]."""
-    cornering_stiffness_front: float = 129690.0
+    cornering_stiffness_front: float = 129696.6933080237
     """Front axle cornering stiffness C_alpha_f at static load [N/rad]."""
-    cornering_stiffness_rear: float = 105410.0
+    cornering_stiffness_rear: float = 105400.26587968635
     """Rear axle cornering stiffness C_alpha_r at static load [N/rad]."""
     friction: float = 1.0489
     """Tyre-road friction coefficient mu (peak lateral force = mu F_z) [-]."""
     pacejka_shape: float = 1.3507
     """Magic-formula shape factor C [-] (B follows from C_alpha = B C D)."""
-    pacejka_curvature: float = -0.00747
+    pacejka_curvature: float = -0.0074722
     """Magic-formula curvature factor E [-]."""
     length: float = 4.508
     """Bounding-box length [m]."""

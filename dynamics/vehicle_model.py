@@ -129,7 +129,7 @@ def vehicle_derivative(
         force_f + force_r, lf * force_f - lr * force_r, roll_moment, m, ms * h, iz, ixz, ix
     )
 
-    tan_delta = jnp.tan(delta) if tyre != LINEAR else delta
+    tan_delta = jnp.tan(delta)
     yaw_rate_kin = vx * tan_delta / params.wheelbase
     yaw_acc_kin = (yaw_rate_kin - r) / KINEMATIC_RELAXATION_TIME + accel * tan_delta / params.wheelbase
     vy_acc_kin = (lr * yaw_rate_kin - vy) / KINEMATIC_RELAXATION_TIME + lr * accel * tan_delta / (
