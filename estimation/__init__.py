@@ -1,0 +1,39 @@
+"""Generic inference over arrays: sensors, Kalman filtering of tracks, and discrete-mode posteriors.
+
+Functional core: parameters and results are `typing.NamedTuple` pytrees, functions are pure and
+written for one sequence (batch with `jax.vmap`), loops over time are `jax.lax.scan`, randomness
+takes an explicit `jax.random` key. Public functions check concrete inputs at the boundary and raise
+`ValueError`/`TypeError` naming the argument; under `jit`/`vmap`/`grad` the value checks are skipped.
+"""
+
+from estimation.kalman import (
+    KalmanFilterResult,
+    KalmanSmootherResult,
+    LinearGaussianSSM,
+    kalman_filter,
+    rts_smoother,
+)
+from estimation.motion_models import MotionModel, constant_acceleration, constant_velocity
+from estimation.sensors import (
+    Measurements,
+    SensorModel,
+    measure,
+    position_sensor,
+    position_velocity_sensor,
+)
+
+__all__ = [
+    "KalmanFilterResult",
+    "KalmanSmootherResult",
+    "LinearGaussianSSM",
+    "Measurements",
+    "MotionModel",
+    "SensorModel",
+    "constant_acceleration",
+    "constant_velocity",
+    "kalman_filter",
+    "measure",
+    "position_sensor",
+    "position_velocity_sensor",
+    "rts_smoother",
+]
