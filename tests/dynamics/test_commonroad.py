@@ -19,8 +19,15 @@ def commonroad_solution():
     def rhs(t, x):
         return vehicle_dynamics_st(x, [AMPLITUDE * FREQUENCY * np.cos(FREQUENCY * t), 0.0], p)
 
-    sol = solve_ivp(rhs, (0, DURATION), [0, 0, 0, SPEED, 0, 0, 0], method="DOP853", rtol=1e-10,
-                    atol=1e-10, dense_output=True)
+    sol = solve_ivp(
+        rhs,
+        (0, DURATION),
+        [0, 0, 0, SPEED, 0, 0, 0],
+        method="DOP853",
+        rtol=1e-10,
+        atol=1e-10,
+        dense_output=True,
+    )
     return p, rhs, sol
 
 

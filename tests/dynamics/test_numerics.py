@@ -49,8 +49,9 @@ def test_float32_agrees_with_float64():
     out = np.asarray(simulate(x0, controls.astype(np.float32), VehicleParams()))
     assert out.dtype == np.float32
     np.testing.assert_allclose(out[:, PY], ref[:, PY], atol=2e-3)
-    np.testing.assert_allclose(out[:, [VY, YAW_RATE, ROLL, ROLL_RATE]], ref[:, [VY, YAW_RATE, ROLL, ROLL_RATE]],
-                               atol=2e-4)
+    np.testing.assert_allclose(
+        out[:, [VY, YAW_RATE, ROLL, ROLL_RATE]], ref[:, [VY, YAW_RATE, ROLL, ROLL_RATE]], atol=2e-4
+    )
 
 
 def test_jit_matches_eager_and_vmap_matches_loop():
@@ -59,7 +60,9 @@ def test_jit_matches_eager_and_vmap_matches_loop():
     states = jnp.stack([make_state(vx=5.0 + 5 * i, vy=0.1, yaw_rate=0.05 * i) for i in range(6)])
     controls = jnp.stack([jax.random.uniform(k, (2,), minval=-0.1, maxval=0.1) for k in keys])
     with jax.disable_jit():
-        eager = np.stack([np.asarray(rk4_step(s, u, p, 1 / 60)) for s, u in zip(states, controls, strict=True)])
+        eager = np.stack(
+            [np.asarray(rk4_step(s, u, p, 1 / 60)) for s, u in zip(states, controls, strict=True)]
+        )
     jitted = np.asarray(jax.jit(jax.vmap(rk4_step, in_axes=(0, 0, None, None)))(states, controls, p, 1 / 60))
     looped = np.stack([np.asarray(step(s, u, p)) for s, u in zip(states, controls, strict=True)])
     batched = np.asarray(step(states, controls, p))

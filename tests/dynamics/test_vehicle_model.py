@@ -9,9 +9,9 @@ import pytest
 
 from dynamics import (
     DUGOFF,
+    GRAVITY,
     LINEAR,
     PACEJKA,
-    GRAVITY,
     VehicleParams,
     lateral_force,
     linearize_continuous,
@@ -38,9 +38,13 @@ def test_steady_state_yaw_rate_gain_and_understeer_gradient(x64, params, speed):
     x = steady_turn(params, speed, steer)
     vx = x[VX]  # tyre drag bleeds a little speed; the gain is a function of the current speed
     wheelbase = params.cg_to_front_axle + params.cg_to_rear_axle
-    k_us = params.mass / wheelbase * (
-        params.cg_to_rear_axle / params.cornering_stiffness_front
-        - params.cg_to_front_axle / params.cornering_stiffness_rear
+    k_us = (
+        params.mass
+        / wheelbase
+        * (
+            params.cg_to_rear_axle / params.cornering_stiffness_front
+            - params.cg_to_front_axle / params.cornering_stiffness_rear
+        )
     )
     assert x[YAW_RATE] / steer == pytest.approx(vx / (wheelbase + k_us * vx**2), rel=2e-3)
     # delta = L / R + K_us a_y with R = v / r, a_y = v r

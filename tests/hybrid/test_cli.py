@@ -1,0 +1,53 @@
+import json
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+
+from dynamics import VehicleParams, default_controller_params
+from dynamics.state import PSI, PY
+from hybrid.cli import main
+from hybrid.scheduled_drive import ModeSchedule, schedule_modes, scheduled_drive
+
+
+def test_drive_command_writes_a_png_and_reports_the_lane_change(tmp_path, capsys):
+    out = tmp_path / "figs" / "drive.png"
+    assert main(["drive", "--out", str(out), "--settle", "3"]) == 0
+    assert out.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+    summary = json.loads(capsys.readouterr().out)
+    assert abs(summary["final_lateral_error_m"]) < 0.1
+    assert abs(summary["final_heading_deg"]) < 0.5
+    assert summary["peak_lateral_accel_mps2"] == pytest.approx(
+        summary["quintic_peak_lateral_accel_mps2"], rel=0.2
+    )
+    assert list(tmp_path.joinpath("figs").iterdir()) == [out]  # no temporary files left behind
+
+
+def test_drive_command_rejects_bad_arguments(tmp_path, capsys):
+    assert main(["drive", "--out", str(tmp_path / "drive.jpg")]) == 2
+    assert "--out must name a .png file" in capsys.readouterr().err
+    with pytest.raises(SystemExit) as err:
+        main(["drive", "--speed", "-3"])
+    assert err.value.code == 2
+    assert "expected a value > 0" in capsys.readouterr().err
+
+
+def test_python_dash_m_hybrid_shows_help():
+    res = subprocess.run(
+        [sys.executable, "-m", "hybrid", "--help"], capture_output=True, text=True, check=True
+    )
+    assert "drive" in res.stdout
+
+
+def test_scheduled_drive_goes_through_the_modes():
+    schedule = ModeSchedule(keep=1.0, prepare=1.0, change=4.0, settle=2.0)
+    modes = np.asarray(schedule_modes(schedule))
+    assert list(np.unique(modes[:60])) == [0] and list(np.unique(modes[60:120])) == [1]
+    assert list(np.unique(modes[120:360])) == [2] and list(np.unique(modes[360:])) == [0]
+    vehicle = VehicleParams()
+    result = scheduled_drive(vehicle, default_controller_params(vehicle), schedule=schedule)
+    x = np.asarray(result.states)
+    assert x.shape == (481, 8) and np.all(np.isfinite(x))
+    assert abs(x[-1, PY] - 1.5 * 3.7) < 0.1 and abs(x[-1, PSI]) < np.radians(0.5)
+    assert x[110, PY] > 1.85 + 0.2  # PREPARE drifted toward the left lane before the change
