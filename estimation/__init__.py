@@ -6,6 +6,19 @@ takes an explicit `jax.random` key. Public functions check concrete inputs at th
 `ValueError`/`TypeError` naming the argument; under `jit`/`vmap`/`grad` the value checks are skipped.
 """
 
+from estimation.hmm import (
+    HMMFilterResult,
+    HMMOnlineState,
+    HMMSmootherResult,
+    ViterbiResult,
+    hmm_backward,
+    hmm_filter,
+    hmm_online_start,
+    hmm_online_step,
+    hmm_sample,
+    hmm_smoother,
+    hmm_viterbi,
+)
 from estimation.kalman import (
     KalmanFilterResult,
     KalmanSmootherResult,
@@ -23,14 +36,25 @@ from estimation.sensors import (
 )
 
 __all__ = [
+    "HMMFilterResult",
+    "HMMOnlineState",
+    "HMMSmootherResult",
     "KalmanFilterResult",
     "KalmanSmootherResult",
     "LinearGaussianSSM",
     "Measurements",
     "MotionModel",
     "SensorModel",
+    "ViterbiResult",
     "constant_acceleration",
     "constant_velocity",
+    "hmm_backward",
+    "hmm_filter",
+    "hmm_online_start",
+    "hmm_online_step",
+    "hmm_sample",
+    "hmm_smoother",
+    "hmm_viterbi",
     "kalman_filter",
     "measure",
     "position_sensor",
