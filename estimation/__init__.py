@@ -19,6 +19,7 @@ from estimation.hmm import (
     hmm_smoother,
     hmm_viterbi,
 )
+from estimation.imm import IMMParams, IMMResult, imm_filter
 from estimation.kalman import (
     KalmanFilterResult,
     KalmanSmootherResult,
@@ -39,6 +40,8 @@ __all__ = [
     "HMMFilterResult",
     "HMMOnlineState",
     "HMMSmootherResult",
+    "IMMParams",
+    "IMMResult",
     "KalmanFilterResult",
     "KalmanSmootherResult",
     "LinearGaussianSSM",
@@ -55,6 +58,7 @@ __all__ = [
     "hmm_sample",
     "hmm_smoother",
     "hmm_viterbi",
+    "imm_filter",
     "kalman_filter",
     "measure",
     "position_sensor",

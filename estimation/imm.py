@@ -1,0 +1,191 @@
+"""Interacting multiple model (IMM) filter: ``K`` mode-conditioned linear-Gaussian filters of one
+state, mixed at each step with a transition matrix the caller supplies per step.
+
+Because the transition matrices are an input ``[T-1, K, K]`` (log probabilities, as in `estimation.hmm`),
+a learned guard that depends on features can drive the mixing. Convention, as in
+`estimation.kalman`: the initial mode probabilities, means and covariances are the prior of the
+first measurement; between consecutive measurements the filter mixes, then predicts with each mode's
+model. (filterpy's ``IMMEstimator`` mixes and predicts before the first measurement: to reproduce
+it, start from the per-filter ``x``, ``P`` and ``cbar`` after its first ``predict()``.)
+
+Missing measurements (NaN or a mask) are skipped as in `kalman_filter`; a step with nothing observed
+leaves the mode probabilities at their prediction. Written for one sequence; batch with ``jax.vmap``.
+"""
+
+from __future__ import annotations
+
+from typing import NamedTuple
+
+import jax
+import jax.numpy as jnp
+
+from estimation import _validation as v
+from estimation.hmm import _condition
+from estimation.kalman import masked_update, predict
+
+
+class IMMParams(NamedTuple):
+    """Mode-conditioned linear-Gaussian models of one state (``K`` modes, state ``D``, measurement ``M``).
+
+    Attributes:
+        log_initial_mode_probs: ``[K]`` log prior probabilities of the modes at the first measurement.
+        initial_means: ``[K, D]``.
+        initial_covs: ``[K, D, D]``.
+        transition_matrices: ``[K, D, D]`` ``F_k``.
+        transition_covs: ``[K, D, D]`` ``Q_k``.
+        emission_matrices: ``[K, M, D]`` ``H_k``.
+        emission_covs: ``[K, M, M]`` ``R_k``.
+    """
+
+    log_initial_mode_probs: jax.Array
+    initial_means: jax.Array
+    initial_covs: jax.Array
+    transition_matrices: jax.Array
+    transition_covs: jax.Array
+    emission_matrices: jax.Array
+    emission_covs: jax.Array
+
+
+class IMMResult(NamedTuple):
+    """Output of `imm_filter` for one sequence.
+
+    Attributes:
+        log_likelihood: scalar ``log p(y_{0:T-1})`` under the IMM approximation.
+        mode_probs: ``[T, K]`` ``p(q_t | y_{0:t})``.
+        means: ``[T, D]`` combined (moment-matched) state mean.
+        covs: ``[T, D, D]`` combined state covariance.
+        mode_means: ``[T, K, D]`` mode-conditioned filtered means.
+        mode_covs: ``[T, K, D, D]`` mode-conditioned filtered covariances.
+    """
+
+    log_likelihood: jax.Array
+    mode_probs: jax.Array
+    means: jax.Array
+    covs: jax.Array
+    mode_means: jax.Array
+    mode_covs: jax.Array
+
+
+def _moment_match(weights, means, covs):
+    """Mean ``[D]`` and covariance ``[D, D]`` of the mixture ``sum_k w_k N(means_k, covs_k)``."""
+    mean = weights @ means
+    spread = means - mean
+    cov = jnp.einsum("k,kij->ij", weights, covs + spread[:, :, None] * spread[:, None, :])
+    return mean, 0.5 * (cov + cov.T)
+
+
+def _mix(mode_probs, transition_matrix, means, covs):
+    """Predicted mode probs ``[K]`` and the mixed priors ``[K, D]``, ``[K, K, D]`` of each mode."""
+    predicted = transition_matrix.T @ mode_probs
+    joint = mode_probs[:, None] * transition_matrix
+    reachable = predicted > 0
+    # Column j holds p(q_{t-1} = i | q_t = j); an unreachable mode j (probability 0) mixes with the
+    # current probabilities, which keeps its state finite and does not matter to the result.
+    mixing = jnp.where(reachable[None, :], joint / jnp.where(reachable, predicted, 1.0)[None, :],
+                       mode_probs[:, None])
+    mixed_means, mixed_covs = jax.vmap(_moment_match, in_axes=(1, None, None))(mixing, means, covs)
+    return predicted, mixed_means, mixed_covs
+
+
+def _update_modes(params, means, covs, measurement, observed):
+    update = jax.vmap(masked_update, in_axes=(0, 0, 0, 0, None, None))
+    means, covs, _, _, log_liks = update(means, covs, params.emission_matrices,
+                                         params.emission_covs, measurement, observed)
+    return means, covs, log_liks
+
+
+@jax.jit
+def _imm_filter(params: IMMParams, log_transition_matrices, measurements, observed) -> IMMResult:
+    transition_matrices = jnp.exp(log_transition_matrices)
+    predict_modes = jax.vmap(predict)
+
+    means_0, covs_0, log_liks_0 = _update_modes(params, params.initial_means, params.initial_covs,
+                                                measurements[0], observed[0])
+    probs_0, log_norm_0 = _condition(jnp.exp(params.log_initial_mode_probs), log_liks_0)
+
+    def step(carry, inputs):
+        mode_probs, means, covs, total = carry
+        transition_matrix, measurement, is_observed = inputs
+        predicted, mixed_means, mixed_covs = _mix(mode_probs, transition_matrix, means, covs)
+        prior_means, prior_covs = predict_modes(mixed_means, mixed_covs, params.transition_matrices,
+                                                params.transition_covs)
+        new_means, new_covs, log_liks = _update_modes(params, prior_means, prior_covs, measurement,
+                                                      is_observed)
+        new_probs, log_norm = _condition(predicted, log_liks)
+        carry = (new_probs, new_means, new_covs, total + log_norm)
+        return carry, (new_probs, new_means, new_covs)
+
+    (_, _, _, total), (probs, means, covs) = jax.lax.scan(
+        step, (probs_0, means_0, covs_0, log_norm_0),
+        (transition_matrices, measurements[1:], observed[1:]))
+    probs = jnp.concatenate([probs_0[None], probs], axis=0)
+    means = jnp.concatenate([means_0[None], means], axis=0)
+    covs = jnp.concatenate([covs_0[None], covs], axis=0)
+    combined_means, combined_covs = jax.vmap(_moment_match)(probs, means, covs)
+    return IMMResult(total, probs, combined_means, combined_covs, means, covs)
+
+
+def validate_imm_params(params: IMMParams, name: str = "params") -> IMMParams:
+    """Check shapes and (for concrete values) covariances and log probabilities of ``params``."""
+    if not isinstance(params, IMMParams):
+        raise TypeError(f"{name}: expected an IMMParams, got {type(params).__name__}")
+    log_p0 = v.as_float_array(f"{name}.log_initial_mode_probs", params.log_initial_mode_probs, 1)
+    k = log_p0.shape[0]
+    m0 = v.as_float_array(f"{name}.initial_means", params.initial_means, ndim=2)
+    d = m0.shape[1]
+    h = v.as_float_array(f"{name}.emission_matrices", params.emission_matrices, ndim=3)
+    m = h.shape[1]
+    p0 = v.as_float_array(f"{name}.initial_covs", params.initial_covs, ndim=3)
+    f = v.as_float_array(f"{name}.transition_matrices", params.transition_matrices, ndim=3)
+    q = v.as_float_array(f"{name}.transition_covs", params.transition_covs, ndim=3)
+    r = v.as_float_array(f"{name}.emission_covs", params.emission_covs, ndim=3)
+    v.check_shape(f"{name}.initial_means", m0, (k, d))
+    v.check_shape(f"{name}.initial_covs", p0, (k, d, d))
+    v.check_shape(f"{name}.transition_matrices", f, (k, d, d))
+    v.check_shape(f"{name}.transition_covs", q, (k, d, d))
+    v.check_shape(f"{name}.emission_matrices", h, (k, m, d))
+    v.check_shape(f"{name}.emission_covs", r, (k, m, m))
+    v.check_log_probabilities(f"{name}.log_initial_mode_probs", log_p0)
+    for label, array in (("initial_means", m0), ("transition_matrices", f),
+                         ("emission_matrices", h)):
+        v.check_finite(f"{name}.{label}", array)
+    v.check_covariance(f"{name}.initial_covs", p0)
+    v.check_covariance(f"{name}.transition_covs", q, strict=False)
+    v.check_covariance(f"{name}.emission_covs", r)
+    dtype = jnp.result_type(log_p0, m0, p0, f, q, h, r)
+    return IMMParams(*(a.astype(dtype) for a in (log_p0, m0, p0, f, q, h, r)))
+
+
+def imm_filter(params: IMMParams, log_transition_matrices, measurements, mask=None) -> IMMResult:
+    """IMM filter of one sequence.
+
+    Args:
+        params: `IMMParams` with ``K`` modes.
+        log_transition_matrices: ``[T-1, K, K]`` (or one ``[K, K]``), entry ``[t, i, j]`` is
+            ``log p(q_{t+1} = j | q_t = i)``; -inf forbids, each row must allow some mode.
+        measurements: ``[T, M]``; NaN marks a missing component.
+        mask: optional boolean ``[T]`` or ``[T, M]``; ``False`` is missing.
+
+    Returns:
+        `IMMResult`.
+    """
+    params = validate_imm_params(params)
+    k = params.log_initial_mode_probs.shape[0]
+    y = v.as_float_array("measurements", measurements, ndim=2)
+    m = params.emission_matrices.shape[1]
+    if y.shape[1] != m or y.shape[0] < 1:
+        raise ValueError(f"measurements: expected shape [T >= 1, {m}] to match emission_matrices, "
+                         f"got {list(y.shape)}")
+    if not v.is_traced(y) and bool(jnp.any(jnp.isinf(y))):
+        raise ValueError("measurements: expected finite values or NaN for missing, got infinity")
+    observed = v.measurement_mask("mask", mask, y)
+    log_trans = v.as_float_array("log_transition_matrices", log_transition_matrices, ndim=(2, 3))
+    steps = y.shape[0]
+    if log_trans.ndim == 2:
+        v.check_shape("log_transition_matrices", log_trans, (k, k))
+        log_trans = jnp.broadcast_to(log_trans, (steps - 1, k, k))
+    else:
+        v.check_shape("log_transition_matrices", log_trans, (steps - 1, k, k))
+    v.check_log_probabilities("log_transition_matrices", log_trans)
+    dtype = params.initial_means.dtype
+    return _imm_filter(params, log_trans.astype(dtype), y.astype(dtype), observed)
