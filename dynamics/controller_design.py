@@ -30,7 +30,8 @@ class GainSchedule(NamedTuple):
     """State-feedback gains over speed: ``delta = -K(v_x) z``.
 
     Attributes:
-        speeds: ``[S]`` increasing grid speeds [m/s].
+        speeds: ``[S]`` evenly spaced, increasing grid speeds [m/s] (even spacing makes the look-up a
+            multiply instead of a search).
         gains: ``[S, 6]`` gains on ``z = [e_y, e_psi, v_y, r, phi, p]`` [rad per unit of each state].
     """
 
@@ -82,4 +83,9 @@ def design_gain_schedule(
 
 def scheduled_gain(schedule: GainSchedule, speed):
     """``[6]`` gain at ``speed`` by linear interpolation (held constant beyond the grid's ends)."""
-    return jnp.stack([jnp.interp(speed, schedule.speeds, schedule.gains[:, i]) for i in range(6)], axis=-1)
+    n = schedule.speeds.shape[0]
+    spacing = schedule.speeds[1] - schedule.speeds[0]
+    position = jnp.clip((speed - schedule.speeds[0]) * (1.0 / spacing), 0.0, n - 1.0)
+    index = jnp.minimum(jnp.floor(position).astype(jnp.int32), n - 2)
+    frac = position - index
+    return schedule.gains[index] * (1.0 - frac) + schedule.gains[index + 1] * frac

@@ -107,30 +107,61 @@ def _batched(step_fn, state, control, params, dt, tyre):
     return out.reshape((*batch, STATE_SIZE))
 
 
-def simulate(initial_state, controls, params: VehicleParams, dt=DT, tyre: str = LINEAR, method: str = RK4):
+def simulate(
+    initial_state, controls, params: VehicleParams, dt=DT, tyre: str = LINEAR, method: str = RK4
+):
     """Open-loop rollout under a control sequence, with ``lax.scan`` over time.
 
+    Batches are stepped with the vehicle index as the fastest-varying axis inside the scan (``vmap`` with
+    ``in_axes=1``), which XLA vectorises much better on a CPU than ``vmap`` of a per-vehicle scan.
+
     Args:
-        initial_state: ``[8]`` state at t = 0.
-        controls: ``[T, 2]`` inputs, ``controls[k]`` held over ``[k dt, (k+1) dt)``.
+        initial_state: ``[8]`` or ``[..., 8]`` states at t = 0.
+        controls: ``[T, 2]`` or ``[T, ..., 2]`` inputs, ``controls[k]`` held over ``[k dt, (k+1) dt)``;
+            ``[T, 2]`` is shared by every vehicle of a batch.
 
     Returns:
-        ``[T + 1, 8]`` states at t = 0, dt, ..., T dt.
+        ``[T + 1, ..., 8]`` states at t = 0, dt, ..., T dt.
     """
     check_step_inputs(initial_state, None, params, dt, tyre, method)
+    state = jnp.asarray(initial_state)
     arr = as_checked_array(controls, "controls")
-    if arr is not None and (arr.ndim != 2 or arr.shape[1] != CONTROL_SIZE):
-        raise ValueError(f"controls must have shape [T, {CONTROL_SIZE}], got {list(arr.shape)}")
-    return _simulate(jnp.asarray(initial_state), jnp.asarray(controls), params, dt, tyre, method)
+    batch = state.shape[:-1]
+    if arr is not None and (
+        arr.ndim < 2 or arr.shape[-1] != CONTROL_SIZE or arr.shape[1:-1] not in ((), batch)
+    ):
+        wanted = "[T, 2]" if not batch else f"[T, 2] or [T, {', '.join(map(str, batch))}, 2]"
+        raise ValueError(f"controls must have shape {wanted}, got {list(arr.shape)}")
+    controls = jnp.asarray(controls, dtype=state.dtype)
+    if not batch:
+        return _simulate_one(state, controls, params, dt, tyre, method)
+    n_steps = controls.shape[0]
+    flat = state.reshape(-1, STATE_SIZE).T
+    u = jnp.broadcast_to(controls.reshape(n_steps, -1, CONTROL_SIZE), (n_steps, flat.shape[1], CONTROL_SIZE))
+    states = _simulate_batch(flat, jnp.swapaxes(u, 1, 2), params, dt, tyre, method)
+    return jnp.swapaxes(states, 1, 2).reshape((n_steps + 1, *batch, STATE_SIZE))
 
 
 @jax.jit(static_argnames=("tyre", "method"))
-def _simulate(initial_state, controls, params, dt, tyre, method):
+def _simulate_one(initial_state, controls, params, dt, tyre, method):
     step_fn = _step_function(method)
 
     def body(x, u):
-        nxt = step_fn(x, u.astype(x.dtype), params, dt, tyre)
+        nxt = step_fn(x, u, params, dt, tyre)
         return nxt, nxt
 
     _, states = jax.lax.scan(body, initial_state, controls)
     return jnp.concatenate([initial_state[None], states], axis=0)
+
+
+@jax.jit(static_argnames=("tyre", "method"))
+def _simulate_batch(initial_states, controls, params, dt, tyre, method):
+    """``initial_states [8, N]``, ``controls [T, 2, N]`` -> ``[T + 1, 8, N]``."""
+    step_fn = jax.vmap(_step_function(method), in_axes=(1, 1, None, None, None), out_axes=1)
+
+    def body(x, u):
+        nxt = step_fn(x, u, params, dt, tyre)
+        return nxt, nxt
+
+    _, states = jax.lax.scan(body, initial_states, controls)
+    return jnp.concatenate([initial_states[None], states], axis=0)

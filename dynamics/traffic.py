@@ -21,7 +21,7 @@ class IDMParams(NamedTuple):
         min_gap: s0, bumper-to-bumper jam distance [m].
         max_accel: a [m/s^2].
         comfortable_decel: b [m/s^2] (positive).
-        exponent: delta [-].
+        exponent: delta [-]; a Python int (the default 4) is computed by multiplications.
     """
 
     desired_speed: float = 30.0
@@ -29,7 +29,7 @@ class IDMParams(NamedTuple):
     min_gap: float = 2.0
     max_accel: float = 1.0
     comfortable_decel: float = 3.0
-    exponent: float = 4.0
+    exponent: float = 4
 
 
 def idm_acceleration(speed, lead_speed, gap, params: IDMParams = IDMParams()):

@@ -90,57 +90,53 @@ def vehicle_derivative(
     m, ms, h = params.mass, params.sprung_mass, params.roll_arm
     lf, lr = params.cg_to_front_axle, params.cg_to_rear_axle
     iz, ixz, ix = params.yaw_inertia, params.roll_yaw_inertia, params.roll_inertia_about_axis
+    inv_wheelbase = 1.0 / params.wheelbase
 
+    # Axle loads with longitudinal load transfer; cornering stiffness scales with load.
     load_f, load_r = axle_loads(accel, params)
-    static_f, static_r = axle_loads(0.0, params)
-    stiff_f = params.cornering_stiffness_front * load_f / static_f
-    stiff_r = params.cornering_stiffness_rear * load_r / static_r
+    transfer = accel * params.cg_height
+    stiff_f = params.cornering_stiffness_front * jnp.maximum(
+        1.0 - transfer * (1.0 / (GRAVITY * lr)), 0.0
+    )
+    stiff_r = params.cornering_stiffness_rear * jnp.maximum(
+        1.0 + transfer * (1.0 / (GRAVITY * lf)), 0.0
+    )
 
-    vx_safe = jnp.maximum(vx, jnp.maximum(params.kinematic_below, 0.1))
+    inv_vx = 1.0 / jnp.maximum(vx, jnp.maximum(params.kinematic_below, 0.1))
     if tyre == LINEAR:
-        slip_f = delta - (vy + lf * r) / vx_safe
-        slip_r = -(vy - lr * r) / vx_safe
-        cos_delta = 1.0
+        slip_f = delta - (vy + lf * r) * inv_vx
+        slip_r = (lr * r - vy) * inv_vx
+        force_f = stiff_f * slip_f
+        force_r = stiff_r * slip_r
     else:
-        slip_f = delta - jnp.arctan((vy + lf * r) / vx_safe)
-        slip_r = -jnp.arctan((vy - lr * r) / vx_safe)
-        cos_delta = jnp.cos(delta)
-    force_f = cos_delta * lateral_force(
-        slip_f,
-        stiff_f,
-        load_f,
-        params.friction,
-        params.pacejka_shape,
-        params.pacejka_curvature,
-        tyre,
-    )
-    force_r = lateral_force(
-        slip_r,
-        stiff_r,
-        load_r,
-        params.friction,
-        params.pacejka_shape,
-        params.pacejka_curvature,
-        tyre,
-    )
+        slip_f = delta - jnp.arctan((vy + lf * r) * inv_vx)
+        slip_r = jnp.arctan((lr * r - vy) * inv_vx)
+        shape, curvature = params.pacejka_shape, params.pacejka_curvature
+        force_f = jnp.cos(delta) * lateral_force(
+            slip_f, stiff_f, load_f, params.friction, shape, curvature, tyre
+        )
+        force_r = lateral_force(slip_r, stiff_r, load_r, params.friction, shape, curvature, tyre)
 
     roll_moment = (ms * GRAVITY * h - params.roll_stiffness) * phi - params.roll_damping * p
     lat_acc_dyn, yaw_acc_dyn = _solve_lateral_yaw(
         force_f + force_r, lf * force_f - lr * force_r, roll_moment, m, ms * h, iz, ixz, ix
     )
 
+    # Kinematic bicycle at low speed: v_y and r relax onto v tan(delta) (l_r, 1) / L.
     tan_delta = jnp.tan(delta)
-    yaw_rate_kin = vx * tan_delta / params.wheelbase
-    yaw_acc_kin = (yaw_rate_kin - r) / KINEMATIC_RELAXATION_TIME + accel * tan_delta / params.wheelbase
-    vy_acc_kin = (lr * yaw_rate_kin - vy) / KINEMATIC_RELAXATION_TIME + lr * accel * tan_delta / (
-        params.wheelbase
-    )
+    curvature_kin = tan_delta * inv_wheelbase
+    yaw_rate_kin = vx * curvature_kin
+    inv_tau = 1.0 / KINEMATIC_RELAXATION_TIME
+    yaw_acc_kin = (yaw_rate_kin - r) * inv_tau + accel * curvature_kin
+    vy_acc_kin = (lr * yaw_rate_kin - vy) * inv_tau + lr * accel * curvature_kin
     lat_acc_kin = vy_acc_kin + vx * r
 
-    weight = _smoothstep((vx - params.kinematic_below) / (params.dynamic_above - params.kinematic_below))
-    lat_acc = weight * lat_acc_dyn + (1.0 - weight) * lat_acc_kin
-    yaw_acc = weight * yaw_acc_dyn + (1.0 - weight) * yaw_acc_kin
-    roll_acc = (roll_moment + ixz * yaw_acc + ms * h * lat_acc) / ix
+    weight = _smoothstep(
+        (vx - params.kinematic_below) * (1.0 / (params.dynamic_above - params.kinematic_below))
+    )
+    lat_acc = lat_acc_kin + weight * (lat_acc_dyn - lat_acc_kin)
+    yaw_acc = yaw_acc_kin + weight * (yaw_acc_dyn - yaw_acc_kin)
+    roll_acc = (roll_moment + ixz * yaw_acc + ms * h * lat_acc) * (1.0 / ix)
 
     return jnp.stack(
         [
