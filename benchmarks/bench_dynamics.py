@@ -99,24 +99,39 @@ def jax_worker(sizes, steps, repeats, variant):
         compile_s = time.perf_counter() - t0
         final = np.asarray(compiled(xj).block_until_ready())
         final = final if batch_axis == 0 else final.T
-        run_s = time_call(lambda: compiled(xj).block_until_ready(), repeats=repeats)
-        out["rows"].append({
-            "n": n,
-            "compile_s": compile_s,
-            "run_s": run_s,
-            "rate": n * steps / run_s,
-            "finite": bool(np.all(np.isfinite(final))),
-            "final": final[: min(n, 100)].tolist(),
-        })
+        run_s = time_call(lambda c=compiled, x=xj: c(x).block_until_ready(), repeats=repeats)
+        out["rows"].append(
+            {
+                "n": n,
+                "compile_s": compile_s,
+                "run_s": run_s,
+                "rate": n * steps / run_s,
+                "finite": bool(np.all(np.isfinite(final))),
+                "final": final[: min(n, 100)].tolist(),
+            }
+        )
     print(json.dumps(out))
 
 
 def run_jax(devices, sizes, steps, repeats, variant="batch-last"):
     env = dict(os.environ)
-    env["XLA_FLAGS"] = (env.get("XLA_FLAGS", "") + f" --xla_force_host_platform_device_count={devices}").strip()
+    env["XLA_FLAGS"] = (
+        env.get("XLA_FLAGS", "") + f" --xla_force_host_platform_device_count={devices}"
+    ).strip()
     env["JAX_PLATFORMS"] = "cpu"
-    cmd = [sys.executable, __file__, "--worker", "--steps", str(steps), "--repeats", str(repeats),
-           "--variant", variant, "--sizes", *map(str, sizes)]
+    cmd = [
+        sys.executable,
+        __file__,
+        "--worker",
+        "--steps",
+        str(steps),
+        "--repeats",
+        str(repeats),
+        "--variant",
+        variant,
+        "--sizes",
+        *map(str, sizes),
+    ]
     res = subprocess.run(cmd, env=env, capture_output=True, text=True, check=True)
     return json.loads(res.stdout.strip().splitlines()[-1])
 
@@ -133,8 +148,15 @@ def run_numpy(sizes, steps):
         x0 = initial_states(n, 1.85)
         n_steps = max(30, min(steps, int(2e6 / n)))  # the rate does not depend on the horizon
         run_s = time_call(lambda x0=x0, k=n_steps: loop.rollout(x0, k), repeats=3)
-        rows.append({"n": n, "steps": n_steps, "run_s": run_s, "rate": n * n_steps / run_s,
-                     "final": loop.rollout(x0, steps)[:100].tolist() if n <= 100 else None})
+        rows.append(
+            {
+                "n": n,
+                "steps": n_steps,
+                "run_s": run_s,
+                "rate": n * n_steps / run_s,
+                "final": loop.rollout(x0, steps)[:100].tolist() if n <= 100 else None,
+            }
+        )
     return rows
 
 
@@ -211,24 +233,34 @@ def main():
         sh = sharded["rows"][i] if sharded else None
         nr = numpy_rows[i]
         best = max(s1["rate"], sh["rate"] if sh else 0.0)
-        rows.append([
-            n,
-            f"{s1['rate'] / 1e6:.2f}",
-            f"{s1['compile_s']:.2f}",
-            f"{sh['rate'] / 1e6:.2f}" if sh else "-",
-            f"{nr['rate'] / 1e6:.3f}",
-            f"{commonroad['rate'] / 1e6:.5f}",
-            f"{best / nr['rate']:.1f}x",
-            f"{best / commonroad['rate']:.0f}x",
-        ])
+        rows.append(
+            [
+                n,
+                f"{s1['rate'] / 1e6:.2f}",
+                f"{s1['compile_s']:.2f}",
+                f"{sh['rate'] / 1e6:.2f}" if sh else "-",
+                f"{nr['rate'] / 1e6:.3f}",
+                f"{commonroad['rate'] / 1e6:.5f}",
+                f"{best / nr['rate']:.1f}x",
+                f"{best / commonroad['rate']:.0f}x",
+            ]
+        )
         payload_rows.append({"n": n, "jax_1dev": s1, "jax_sharded": sh, "numpy": nr})
     for r in payload_rows:
         for key in ("jax_1dev", "jax_sharded", "numpy"):
             if r[key]:
                 r[key].pop("final", None)
     table = markdown_table(
-        ["N", "JAX 1 device [M veh-steps/s]", "compile [s]", f"JAX sharded x{cores} [M/s]",
-         "NumPy [M/s]", "CommonRoad ST per step [M/s]", "best JAX / NumPy", "best JAX / CommonRoad"],
+        [
+            "N",
+            "JAX 1 device [M veh-steps/s]",
+            "compile [s]",
+            f"JAX sharded x{cores} [M/s]",
+            "NumPy [M/s]",
+            "CommonRoad ST per step [M/s]",
+            "best JAX / NumPy",
+            "best JAX / CommonRoad",
+        ],
         rows,
     )
     plain_rate = plain["rows"][0]["rate"]
@@ -238,8 +270,8 @@ def main():
         f"Closed loop = KEEP controller (speed-scheduled LQR + IDM) + RK4 of the 8-state bicycle-plus-roll "
         f"model, {args.steps} steps at 60 Hz, final state kept. NumPy is a line-for-line port of the same "
         f"step (max |JAX - NumPy| on the final states: {agree:.2e}); CommonRoad ST is its 7-state model "
-        f"(no roll) with RK4 and the same LQR in a Python loop, one vehicle per call. JAX runs `lax.scan` over "
-        f"a step vmapped with the vehicle axis last; at N={max(args.sizes)} on one device that gives "
+        f"(no roll) with RK4 and the same LQR in a Python loop, one vehicle per call. JAX runs `lax.scan` "
+        f"over a step vmapped with the vehicle axis last; at N={max(args.sizes)} on one device that gives "
         f"{series_rate / 1e6:.2f} M/s, against {aos_rate / 1e6:.2f} M/s for `vmap` of a per-vehicle scan "
         f"(vehicle axis first) and {plain_rate / 1e6:.2f} M/s with cos/sin of the heading in every RK4 "
         f"stage instead of once per step."

@@ -76,6 +76,8 @@ def design_gain_schedule(
     speeds = np.asarray(speeds, dtype=float)
     if speeds.ndim != 1 or speeds.size < 2 or np.any(np.diff(speeds) <= 0) or speeds[0] <= 0:
         raise ValueError(f"speeds must be an increasing 1-D grid of at least 2 speeds > 0, got {speeds!r}")
+    if not np.allclose(np.diff(speeds), speeds[1] - speeds[0], rtol=1e-9, atol=1e-12):
+        raise ValueError(f"speeds must be evenly spaced (like np.arange), got {speeds!r}")
     a, b, _ = lateral_error_model(params, speeds, tyre)
     gains = np.stack([_dlqr(a[i], b[i], dt, state_weights, steer_weight)[0] for i in range(speeds.size)])
     return GainSchedule(speeds=jnp.asarray(speeds), gains=jnp.asarray(gains))

@@ -107,9 +107,7 @@ def _batched(step_fn, state, control, params, dt, tyre):
     return out.reshape((*batch, STATE_SIZE))
 
 
-def simulate(
-    initial_state, controls, params: VehicleParams, dt=DT, tyre: str = LINEAR, method: str = RK4
-):
+def simulate(initial_state, controls, params: VehicleParams, dt=DT, tyre: str = LINEAR, method: str = RK4):
     """Open-loop rollout under a control sequence, with ``lax.scan`` over time.
 
     Batches are stepped with the vehicle index as the fastest-varying axis inside the scan (``vmap`` with

@@ -21,7 +21,7 @@ class IDMParams(NamedTuple):
         min_gap: s0, bumper-to-bumper jam distance [m].
         max_accel: a [m/s^2].
         comfortable_decel: b [m/s^2] (positive).
-        exponent: delta [-]; a Python int (the default 4) is computed by multiplications.
+        exponent: delta [-]; a whole Python number (the default 4.0) is computed by multiplications.
     """
 
     desired_speed: float = 30.0
@@ -29,7 +29,7 @@ class IDMParams(NamedTuple):
     min_gap: float = 2.0
     max_accel: float = 1.0
     comfortable_decel: float = 3.0
-    exponent: float = 4
+    exponent: float = 4.0
 
 
 def idm_acceleration(speed, lead_speed, gap, params: IDMParams = IDMParams()):
@@ -47,7 +47,10 @@ def idm_acceleration(speed, lead_speed, gap, params: IDMParams = IDMParams()):
     p = params
     v = jnp.maximum(speed, 0.0)
     ratio = jnp.maximum(v / p.desired_speed, 1e-6)
-    free = ratio**p.exponent
+    exponent = p.exponent
+    if isinstance(exponent, int | float) and float(exponent).is_integer():
+        exponent = int(exponent)
+    free = ratio**exponent
     closing = v - lead_speed
     desired = p.min_gap + jnp.maximum(
         0.0, v * p.time_headway + v * closing / (2.0 * jnp.sqrt(p.max_accel * p.comfortable_decel))

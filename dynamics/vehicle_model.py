@@ -95,12 +95,8 @@ def vehicle_derivative(
     # Axle loads with longitudinal load transfer; cornering stiffness scales with load.
     load_f, load_r = axle_loads(accel, params)
     transfer = accel * params.cg_height
-    stiff_f = params.cornering_stiffness_front * jnp.maximum(
-        1.0 - transfer * (1.0 / (GRAVITY * lr)), 0.0
-    )
-    stiff_r = params.cornering_stiffness_rear * jnp.maximum(
-        1.0 + transfer * (1.0 / (GRAVITY * lf)), 0.0
-    )
+    stiff_f = params.cornering_stiffness_front * jnp.maximum(1.0 - transfer * (1.0 / (GRAVITY * lr)), 0.0)
+    stiff_r = params.cornering_stiffness_rear * jnp.maximum(1.0 + transfer * (1.0 / (GRAVITY * lf)), 0.0)
 
     inv_vx = 1.0 / jnp.maximum(vx, jnp.maximum(params.kinematic_below, 0.1))
     if tyre == LINEAR:

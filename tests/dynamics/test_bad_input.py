@@ -40,6 +40,14 @@ U = np.zeros(2)
         (lambda: lateral_error_model(VehicleParams(), np.nan), "speed must be"),
         (lambda: lane_keeping_gain(VehicleParams(), 20.0, state_weights=(1, 1)), "state_weights"),
         (lambda: design_gain_schedule(VehicleParams(), speeds=[10.0, 5.0]), "speeds must be an increasing"),
+        (
+            lambda: design_gain_schedule(VehicleParams(), speeds=[5.0, 6.0, 8.0]),
+            "speeds must be evenly spaced",
+        ),
+        (
+            lambda: simulate(np.zeros((3, 8)), np.zeros((10, 4, 2)), VehicleParams()),
+            r"controls must have shape \[T, 2\] or \[T, 3, 2\]",
+        ),
         (lambda: VehicleParams(mass=np.nan), "VehicleParams.mass must be finite"),
     ],
 )

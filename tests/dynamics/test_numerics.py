@@ -71,6 +71,22 @@ def test_jit_matches_eager_and_vmap_matches_loop():
     assert step(states.reshape(2, 3, 8), controls.reshape(2, 3, 2), p).shape == (2, 3, 8)
 
 
+def test_batched_simulate_matches_one_vehicle_at_a_time():
+    p = VehicleParams()
+    x0 = jnp.stack([make_state(vx=8.0 + 4 * i, vy=0.05 * i) for i in range(6)]).reshape(2, 3, 8)
+    controls = np.random.default_rng(1).normal(scale=0.05, size=(90, 2, 3, 2)).astype(np.float32)
+    batched = np.asarray(simulate(x0, controls, p))
+    assert batched.shape == (91, 2, 3, 8)
+    for i in range(2):
+        for j in range(3):
+            one = np.asarray(simulate(x0[i, j], controls[:, i, j], p))
+            np.testing.assert_allclose(batched[:, i, j], one, rtol=1e-6, atol=1e-6)
+    shared = np.asarray(simulate(x0, controls[:, 0, 0], p))
+    np.testing.assert_allclose(
+        shared[:, 1, 2], np.asarray(simulate(x0[1, 2], controls[:, 0, 0], p)), atol=1e-6
+    )
+
+
 def test_drift_plus_input_effect_is_the_step():
     p = VehicleParams()
     x = make_state(vx=20.0, vy=0.2, yaw_rate=0.1, roll=0.01)
