@@ -1,10 +1,10 @@
 """Small-matrix products, Cholesky factorisation and triangular solves for filtering.
 
-On a CPU, LAPACK calls inside a vmapped `lax.scan` cost far more than the arithmetic of a 2x2 or
-4x4 matrix. Up to `UNROLL_MAX` rows the factorisation and solves are unrolled into elementwise
-operations, which XLA fuses and vectorises over the batch; larger matrices use `jnp.linalg`. The
-same holds for products of two batched small matrices, which XLA's CPU backend runs as many tiny
-matrix multiplications.
+On a CPU, LAPACK calls and matrix multiplications inside a `lax.scan` (vmapped or not) cost far more
+than the arithmetic of a 2x2 or 4x4 matrix. Up to `UNROLL_MAX` rows, products are written as
+broadcast-multiply-sum and the factorisation and solves are unrolled into elementwise operations:
+XLA fuses them and vectorises them over a batch. Larger matrices use `jnp.linalg`. (Unrolling the
+products too made gradients take tens of seconds to compile, for no gain at run time.)
 Shapes are static, so the Python loops below unroll at trace time.
 """
 
@@ -20,40 +20,24 @@ def _small(*arrays: jax.Array) -> bool:
     return all(dim <= UNROLL_MAX for array in arrays for dim in array.shape)
 
 
-def _stack_rows(rows: list[list[jax.Array]]) -> jax.Array:
-    return jnp.stack([jnp.stack(row) for row in rows])
-
-
 def matmul(a: jax.Array, b: jax.Array) -> jax.Array:
     """``a [N, K] @ b [K, P]``."""
     if not _small(a, b):
         return a @ b
-    n, k = a.shape
-    p = b.shape[1]
-    return _stack_rows([[sum(a[i, l] * b[l, j] for l in range(k)) for j in range(p)]
-                        for i in range(n)])
+    return jnp.sum(a[:, :, None] * b[None, :, :], axis=1)
 
 
 def matvec(a: jax.Array, x: jax.Array) -> jax.Array:
     """``a [N, K] @ x [K]``."""
     if not _small(a, x):
         return a @ x
-    n, k = a.shape
-    return jnp.stack([sum(a[i, l] * x[l] for l in range(k)) for i in range(n)])
+    return jnp.sum(a * x[None, :], axis=1)
 
 
 def sandwich(a: jax.Array, p: jax.Array) -> jax.Array:
-    """``a [N, K] @ p [K, K] @ a^T`` for symmetric ``p``; the result is exactly symmetric."""
-    if not _small(a, p):
-        out = a @ p @ a.T
-        return 0.5 * (out + out.T)
-    n, k = a.shape
-    ap = [[sum(a[i, l] * p[l, j] for l in range(k)) for j in range(k)] for i in range(n)]
-    out = [[None] * n for _ in range(n)]
-    for i in range(n):
-        for j in range(i, n):
-            out[i][j] = out[j][i] = sum(ap[i][l] * a[j, l] for l in range(k))
-    return _stack_rows(out)
+    """``a [N, K] @ p [K, K] @ a^T`` for symmetric ``p``, symmetrised."""
+    product = matmul(matmul(a, p), a.T)
+    return 0.5 * (product + product.T)
 
 
 def cholesky(matrix: jax.Array) -> jax.Array:
