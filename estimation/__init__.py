@@ -6,6 +6,7 @@ takes an explicit `jax.random` key. Public functions check concrete inputs at th
 `ValueError`/`TypeError` naming the argument; under `jit`/`vmap`/`grad` the value checks are skipped.
 """
 
+from estimation.filterpy_bridge import from_filterpy, to_filterpy
 from estimation.hmm import (
     HMMFilterResult,
     HMMOnlineState,
@@ -35,6 +36,7 @@ from estimation.sensors import (
     position_sensor,
     position_velocity_sensor,
 )
+from estimation.tracks import TrackerParams, Tracks, track, track_identities
 
 __all__ = [
     "HMMFilterResult",
@@ -48,9 +50,12 @@ __all__ = [
     "Measurements",
     "MotionModel",
     "SensorModel",
+    "TrackerParams",
+    "Tracks",
     "ViterbiResult",
     "constant_acceleration",
     "constant_velocity",
+    "from_filterpy",
     "hmm_backward",
     "hmm_filter",
     "hmm_online_start",
@@ -64,4 +69,7 @@ __all__ = [
     "position_sensor",
     "position_velocity_sensor",
     "rts_smoother",
+    "to_filterpy",
+    "track",
+    "track_identities",
 ]

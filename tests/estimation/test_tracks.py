@@ -1,0 +1,114 @@
+"""Tracks of known identities against a reference built from filterpy and plain Python bookkeeping."""
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+from filterpy.kalman import KalmanFilter
+
+from estimation import (
+    LinearGaussianSSM,
+    TrackerParams,
+    constant_velocity,
+    position_sensor,
+    track,
+    track_identities,
+)
+
+
+@pytest.fixture(autouse=True, scope="module")
+def _float64():
+    with jax.enable_x64(True):
+        yield
+
+
+def _model():
+    motion = constant_velocity(0.1, 2.0)
+    sensor = position_sensor(0.5)
+    return LinearGaussianSSM(jnp.zeros(4), jnp.diag(jnp.array([100.0, 100.0, 25.0, 25.0])),
+                             motion.transition_matrix, motion.transition_cov,
+                             sensor.emission_matrix, sensor.noise_cov)
+
+
+def _reference(model, ys, max_misses):
+    """filterpy filters started, coasted and ended by hand."""
+    m0, p0, f, q, h, r = (np.asarray(a) for a in model)
+    kf, misses, out = None, 0, []
+    for y in ys:
+        detected = bool(np.all(np.isfinite(y)))
+        started = False
+        if kf is None and detected:
+            kf = KalmanFilter(dim_x=4, dim_z=2)
+            kf.x, kf.P, kf.F, kf.Q, kf.H, kf.R = m0.reshape(-1, 1), p0.copy(), f, q, h, r
+            kf.update(y)
+            misses, started = 0, True
+        elif kf is not None:
+            kf.predict()
+            if detected:
+                kf.update(y)
+                misses = 0
+            else:
+                misses += 1
+                if misses > max_misses:
+                    kf = None
+        if kf is None:
+            out.append((m0, p0, False, misses if not detected else 0, started))
+            misses = 0
+        else:
+            out.append((np.ravel(kf.x).copy(), kf.P.copy(), True, misses, started))
+    means, covs, valid, miss, start = zip(*out, strict=True)
+    return np.array(means), np.array(covs), np.array(valid), np.array(miss), np.array(start)
+
+
+def _detections(rng, steps):
+    truth = np.cumsum(rng.normal(size=(steps, 2)), axis=0) + 20.0
+    ys = truth + rng.normal(scale=0.5, size=truth.shape)
+    seen = rng.uniform(size=steps) > 0.45
+    seen[:3] = False
+    return np.where(seen[:, None], ys, np.nan)
+
+
+@pytest.mark.parametrize("max_misses", [0, 1, 3])
+def test_track_matches_reference(max_misses):
+    rng = np.random.default_rng(max_misses)
+    model = _model()
+    ys = _detections(rng, 80)
+    means, covs, valid, misses, started = _reference(model, ys, max_misses)
+    ours = track(TrackerParams(model, max_misses), ys)
+    np.testing.assert_array_equal(ours.valid, valid)
+    np.testing.assert_array_equal(ours.started, started)
+    np.testing.assert_array_equal(ours.misses[valid], misses[valid])
+    np.testing.assert_allclose(ours.means[valid], means[valid], rtol=0, atol=1e-9)
+    np.testing.assert_allclose(ours.covs[valid], covs[valid], rtol=0, atol=1e-9)
+    assert started.sum() >= 2  # the data end and restart tracks
+
+
+def test_identities_are_independent_columns():
+    rng = np.random.default_rng(9)
+    model = _model()
+    ys = np.stack([_detections(rng, 40) for _ in range(4)], axis=1)
+    params = TrackerParams(model, 2)
+    together = track_identities(params, ys)
+    for n in range(4):
+        alone = track(params, ys[:, n])
+        for a, b in zip(together, alone, strict=True):
+            np.testing.assert_allclose(np.asarray(a)[:, n], b, rtol=0, atol=1e-12)
+
+
+def test_mask_and_nan_give_the_same_tracks():
+    rng = np.random.default_rng(10)
+    model = _model()
+    ys = _detections(rng, 40)
+    seen = np.isfinite(ys[:, 0])
+    filled = np.where(seen[:, None], ys, 123.0)
+    a = track(TrackerParams(model, 1), ys)
+    b = track(TrackerParams(model, 1), filled, seen)
+    for x, y in zip(a, b, strict=True):
+        np.testing.assert_allclose(x, y, rtol=0, atol=1e-12)
+
+
+def test_never_detected_identity_has_no_track():
+    model = _model()
+    result = track(TrackerParams(model, 2), np.full((10, 2), np.nan))
+    assert not np.any(result.valid)
+    assert np.all(np.isfinite(result.means))
