@@ -107,17 +107,21 @@ def track_lateral_reference(state, y_ref, y_ref_rate, y_ref_accel, gains, vehicl
     psi_ref = (y_ref_rate - vy_ref) / vx
     roll_ref = vehicle.roll_gradient * lat_acc
     feedforward = vehicle.wheelbase * curvature + vehicle.understeer_gradient * lat_acc
-    error = jnp.stack(
-        [
-            state[PY] - y_ref,
-            state[PSI] - psi_ref,
-            state[VY] - vy_ref,
-            state[YAW_RATE] - r_ref,
-            state[ROLL] - roll_ref,
-            state[ROLL_RATE],
-        ]
+    error = (
+        state[PY] - y_ref,
+        state[PSI] - psi_ref,
+        state[VY] - vy_ref,
+        state[YAW_RATE] - r_ref,
+        state[ROLL] - roll_ref,
+        state[ROLL_RATE],
     )
-    return feedforward - scheduled_gain(gains, state[VX]) @ error
+    gain = scheduled_gain(gains, state[VX])
+    # Written out rather than `gain @ error`: under vmap a small dot or reduction is far slower on a CPU
+    # than six multiply-adds.
+    feedback = gain[0] * error[0]
+    for i in range(1, 6):
+        feedback = feedback + gain[i] * error[i]
+    return feedforward - feedback
 
 
 def _following_accel(state, context: DrivingContext, params: ControllerParams):

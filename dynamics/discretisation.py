@@ -29,6 +29,9 @@ def rk4_step(state, control, params: VehicleParams, dt, tyre: str = LINEAR):
     The heading's cos/sin are evaluated once per step; the stages rotate them by the small heading
     increment with a series (see ``vehicle_derivative``), which saves three of four sin/cos pairs.
     """
+    # The input is held over the step: materialise it once, or XLA may fuse (and so recompute) whatever
+    # produced it, a controller say, into each of the four stages (5x slower in a batched closed loop).
+    control = jax.lax.optimization_barrier(control)
     psi0 = state[PSI]
     trig = (psi0, jnp.cos(psi0), jnp.sin(psi0))
 
@@ -44,6 +47,7 @@ def rk4_step(state, control, params: VehicleParams, dt, tyre: str = LINEAR):
 
 def euler_step(state, control, params: VehicleParams, dt, tyre: str = LINEAR):
     """One forward-Euler step (for comparison: unstable below about 4.5 m/s at 60 Hz)."""
+    control = jax.lax.optimization_barrier(control)
     return state + dt * vehicle_derivative(state, control, params, tyre)
 
 
