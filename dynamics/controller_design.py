@@ -8,7 +8,6 @@ from __future__ import annotations
 
 from typing import NamedTuple
 
-import control as ct
 import jax.numpy as jnp
 import numpy as np
 
@@ -59,6 +58,8 @@ def _dlqr(a, b, dt, state_weights, steer_weight):
     q = np.diag(np.asarray(state_weights, dtype=float))
     if q.shape != (6, 6) or np.any(np.diag(q) < 0):
         raise ValueError(f"state_weights must be 6 non-negative numbers, got {state_weights!r}")
+    import control as ct  # imported here: python-control takes seconds to import, and only design needs it
+
     ad, bd = zero_order_hold(a, b, dt)
     k, _, eig = ct.dlqr(ad, bd, q, np.array([[steer_weight]]))
     return np.asarray(k)[0], np.asarray(eig)

@@ -9,7 +9,6 @@ it drives.
 
 from __future__ import annotations
 
-import control as ct
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -45,11 +44,12 @@ def linearize_step(params: VehicleParams, state, control, dt=DT, tyre: str = LIN
     return a, b
 
 
-def to_state_space(a, b, dt=None, c=None, d=None, state_names=STATE_NAMES) -> ct.StateSpace:
+def to_state_space(a, b, dt=None, c=None, d=None, state_names=STATE_NAMES):
     """A ``control.StateSpace`` from linearised matrices (discrete when ``dt`` is given).
 
     ``c`` defaults to the identity (all states measured) and ``d`` to zeros.
     """
+    import control as ct  # imported here: python-control takes seconds to import
     a, b = np.asarray(a, dtype=float), np.asarray(b, dtype=float)
     n, m = b.shape
     c = np.eye(n) if c is None else np.asarray(c, dtype=float)

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 import sys
 from pathlib import Path
 
@@ -79,9 +80,24 @@ def build_parser() -> argparse.ArgumentParser:
     return parser
 
 
+def enable_compilation_cache() -> None:
+    """Keep compiled XLA programs on disk between runs (``HYBRID_INTENT_JAX_CACHE``; ``off`` disables it).
+
+    The default folder is ``~/.cache/hybrid-intent/jax``; a second run of a command skips most compilation.
+    """
+    where = os.environ.get("HYBRID_INTENT_JAX_CACHE", str(Path.home() / ".cache" / "hybrid-intent" / "jax"))
+    if where.lower() in ("", "0", "off", "none"):
+        return
+    import jax
+
+    jax.config.update("jax_compilation_cache_dir", where)
+    jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.2)
+
+
 def main(argv: list[str] | None = None) -> int:
     """Entry point of the ``hybrid-intent`` console command."""
     args = build_parser().parse_args(argv)
+    enable_compilation_cache()
     if args.out.suffix.lower() != ".png":
         print(
             f"hybrid-intent: error: --out must name a .png file, got {str(args.out)!r}",

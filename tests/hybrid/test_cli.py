@@ -1,4 +1,5 @@
 import json
+import os
 import subprocess
 import sys
 
@@ -33,7 +34,12 @@ def test_drive_command_rejects_bad_arguments(tmp_path, capsys):
     assert "expected a value > 0" in capsys.readouterr().err
 
 
-def test_python_dash_m_hybrid_shows_help():
+def test_python_dash_m_hybrid_runs_and_keeps_compiled_programs(tmp_path):
+    env = {**os.environ, "HYBRID_INTENT_JAX_CACHE": str(tmp_path / "cache")}
+    command = [sys.executable, "-m", "hybrid", "drive", "--out", str(tmp_path / "d.png"), "--settle", "1"]
+    res = subprocess.run(command, capture_output=True, text=True, env=env, check=True)
+    assert json.loads(res.stdout)["finite"] is True
+    assert any((tmp_path / "cache").iterdir())
     res = subprocess.run(
         [sys.executable, "-m", "hybrid", "--help"], capture_output=True, text=True, check=True
     )
