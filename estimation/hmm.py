@@ -9,15 +9,12 @@ Inputs, for one sequence of ``T`` steps and ``K`` modes (natural logarithms thro
   at least one mode;
 - ``log_likelihoods [T, K]``: ``log p(data_t | q_t = k)``.
 
-The forward filter (and the online step) propagates normalised probabilities and sums the log of
-each step's normaliser, as dynamax does: each step costs a ``K x K`` product and ``K`` exponentials,
-and nothing underflows because the likelihoods are shifted by their maximum over the modes that
-are still possible. Transition probabilities are ``exp(log_transition_matrices)``; one below the
-dtype's smallest normal number (log below about -87 in float32) counts as forbidden. The backward
-pass, smoother, Viterbi and sampling work in log space throughout, with a logsumexp that returns
--inf (not NaN) for an all -inf input and has a zero gradient there. Forbidden transitions and
-unreachable modes give no NaN in values or gradients. Written for one sequence; batch with
-``jax.vmap``.
+Everything stays in log space, with a logsumexp that returns -inf (not NaN) for an all -inf input and
+has a zero gradient there: forbidden transitions and unreachable modes give no NaN in values or
+gradients, and a transition as unlikely as exp(-1000) still counts, which matters in float32, where
+probabilities below about exp(-87) do not exist. (A filter that propagates probabilities, as
+dynamax's does, is cheaper per step but loses such transitions, and its gradients overflow when a
+predicted probability is tiny.) Written for one sequence; batch with ``jax.vmap``.
 """
 
 from __future__ import annotations
@@ -35,23 +32,23 @@ class HMMFilterResult(NamedTuple):
 
     Attributes:
         marginal_log_likelihood: scalar ``log p(data_{0:T-1})``.
-        filtered_probs: ``[T, K]`` ``p(q_t | data_{0:t})``, each row sums to 1.
-        predicted_probs: ``[T, K]`` ``p(q_t | data_{0:t-1})`` (step 0: the initial probs).
+        log_filtered_probs: ``[T, K]`` ``log p(q_t | data_{0:t})``, normalised per step.
+        log_predicted_probs: ``[T, K]`` ``log p(q_t | data_{0:t-1})`` (step 0: the initial probs).
     """
 
     marginal_log_likelihood: jax.Array
-    filtered_probs: jax.Array
-    predicted_probs: jax.Array
+    log_filtered_probs: jax.Array
+    log_predicted_probs: jax.Array
 
     @property
-    def log_filtered_probs(self) -> jax.Array:
-        """``[T, K]`` log of `filtered_probs` (-inf for impossible modes)."""
-        return safe_log(self.filtered_probs)
+    def filtered_probs(self) -> jax.Array:
+        """``[T, K]`` filtered probabilities; each row sums to 1."""
+        return jnp.exp(self.log_filtered_probs)
 
     @property
-    def log_predicted_probs(self) -> jax.Array:
-        """``[T, K]`` log of `predicted_probs`."""
-        return safe_log(self.predicted_probs)
+    def predicted_probs(self) -> jax.Array:
+        """``[T, K]`` predicted probabilities."""
+        return jnp.exp(self.log_predicted_probs)
 
 
 class HMMSmootherResult(NamedTuple):
@@ -89,17 +86,17 @@ class HMMOnlineState(NamedTuple):
     """State of the streaming filter after the latest step.
 
     Attributes:
-        filtered_probs: ``[K]`` ``p(q_t | data_{0:t})``.
+        log_filtered_probs: ``[K]`` ``log p(q_t | data_{0:t})``.
         marginal_log_likelihood: scalar ``log p(data_{0:t})``.
     """
 
-    filtered_probs: jax.Array
+    log_filtered_probs: jax.Array
     marginal_log_likelihood: jax.Array
 
     @property
-    def log_filtered_probs(self) -> jax.Array:
-        """``[K]`` log of `filtered_probs`."""
-        return safe_log(self.filtered_probs)
+    def filtered_probs(self) -> jax.Array:
+        """``[K]`` filtered probabilities."""
+        return jnp.exp(self.log_filtered_probs)
 
 
 def safe_log(probs: jax.Array) -> jax.Array:
@@ -125,48 +122,35 @@ def _normalise(log_weights: jax.Array) -> tuple[jax.Array, jax.Array]:
     return log_weights - safe_norm, log_norm
 
 
-def _condition(predicted: jax.Array, log_likelihood: jax.Array) -> tuple[jax.Array, jax.Array]:
-    """Filtered probs ``[K]`` from predicted probs ``[K]`` and ``log_likelihood [K]``, and the log
-    normaliser ``log sum_k predicted_k exp(log_likelihood_k)``."""
-    # Shifting by the largest likelihood among the possible modes keeps that mode's weight equal to
-    # its predicted probability (> 0), so the normaliser cannot underflow to 0.
-    lowest = jnp.finfo(log_likelihood.dtype).min
-    shift = jnp.max(jnp.where(predicted > 0, log_likelihood, lowest))
-    shift = jax.lax.stop_gradient(shift)
-    # Modes with predicted probability 0 may lie above the shift: clip so they give 0, not 0 * inf.
-    # (`where`, not `minimum`: the gradient at the tie of the shifting mode must be 1, not 1/2.)
-    excess = log_likelihood - shift
-    weights = predicted * jnp.exp(jnp.where(excess > 0, 0.0, excess))
-    total = jnp.sum(weights)
-    # total is 0 only when the data are impossible under every possible mode (log_norm = -inf).
-    filtered = weights / jnp.maximum(total, jnp.finfo(weights.dtype).tiny)
-    return filtered, jnp.log(total) + shift
+def _condition(log_predicted: jax.Array, log_likelihood: jax.Array):
+    """Normalised ``log p(q_t | data_{0:t}) [K]`` and the log normaliser, from ``[K]`` inputs."""
+    return _normalise(log_predicted + log_likelihood)
 
 
-def _predict(filtered: jax.Array, transition_matrix: jax.Array) -> jax.Array:
-    """``sum_i p(i) A[i, j]`` for ``filtered [K]`` and ``transition_matrix [K, K]``."""
-    return transition_matrix.T @ filtered
+def _predict(log_filtered: jax.Array, log_transition_matrix: jax.Array) -> jax.Array:
+    """``log sum_i p(i) A[i, j]`` for ``log_filtered [K]`` and ``log_transition_matrix [K, K]``."""
+    return logsumexp(log_filtered[:, None] + log_transition_matrix, axis=0)
 
 
 @jax.jit
 def _hmm_filter(log_initial_probs, log_transition_matrices, log_likelihoods) -> HMMFilterResult:
     num_steps = log_likelihoods.shape[0]
-    transition_matrices = jnp.exp(log_transition_matrices)
+    if num_steps == 1:
+        log_filtered, log_norm = _condition(log_initial_probs, log_likelihoods[0])
+        return HMMFilterResult(log_norm, log_filtered[None], log_initial_probs[None])
 
     def step(carry, inputs):
-        predicted, total = carry
+        log_predicted, total = carry
         t, log_likelihood = inputs
-        filtered, log_norm = _condition(predicted, log_likelihood)
+        log_filtered, log_norm = _condition(log_predicted, log_likelihood)
         # The last step's prediction is never used; it reuses the last matrix to stay in bounds.
-        transition_matrix = transition_matrices[jnp.minimum(t, num_steps - 2)]
-        return (_predict(filtered, transition_matrix), total + log_norm), (filtered, predicted)
+        log_transition = log_transition_matrices[jnp.minimum(t, num_steps - 2)]
+        carry = (_predict(log_filtered, log_transition), total + log_norm)
+        return carry, (log_filtered, log_predicted)
 
-    if num_steps == 1:
-        filtered, log_norm = _condition(jnp.exp(log_initial_probs), log_likelihoods[0])
-        return HMMFilterResult(log_norm, filtered[None], jnp.exp(log_initial_probs)[None])
     zero = jnp.zeros((), log_likelihoods.dtype)
     (_, total), (filtered, predicted) = jax.lax.scan(
-        step, (jnp.exp(log_initial_probs), zero), (jnp.arange(num_steps), log_likelihoods))
+        step, (log_initial_probs, zero), (jnp.arange(num_steps), log_likelihoods))
     return HMMFilterResult(total, filtered, predicted)
 
 
@@ -190,7 +174,7 @@ def _hmm_backward(log_transition_matrices, log_likelihoods) -> jax.Array:
 def _hmm_smoother(log_initial_probs, log_transition_matrices, log_likelihoods):
     filtered = _hmm_filter(log_initial_probs, log_transition_matrices, log_likelihoods)
     betas = _hmm_backward(log_transition_matrices, log_likelihoods)
-    log_filtered = safe_log(filtered.filtered_probs)
+    log_filtered = filtered.log_filtered_probs
     smoothed, _ = jax.vmap(_normalise)(log_filtered + betas)
     return HMMSmootherResult(filtered.marginal_log_likelihood, log_filtered, smoothed)
 
@@ -227,7 +211,7 @@ def _hmm_viterbi(log_initial_probs, log_transition_matrices, log_likelihoods) ->
 @jax.jit
 def _hmm_sample(key, log_initial_probs, log_transition_matrices, log_likelihoods):
     filtered = _hmm_filter(log_initial_probs, log_transition_matrices, log_likelihoods)
-    log_filtered = safe_log(filtered.filtered_probs)
+    log_filtered = filtered.log_filtered_probs
     num_steps = log_likelihoods.shape[0]
     keys = jax.random.split(key, num_steps)
     last = jax.random.categorical(keys[-1], log_filtered[-1]).astype(jnp.int32)
@@ -245,15 +229,14 @@ def _hmm_sample(key, log_initial_probs, log_transition_matrices, log_likelihoods
 
 @jax.jit
 def _online_start(log_initial_probs, log_likelihood) -> HMMOnlineState:
-    filtered, log_norm = _condition(jnp.exp(log_initial_probs), log_likelihood)
-    return HMMOnlineState(filtered, log_norm)
+    return HMMOnlineState(*_condition(log_initial_probs, log_likelihood))
 
 
 @jax.jit
 def _online_step(state: HMMOnlineState, log_transition_matrix, log_likelihood) -> HMMOnlineState:
-    predicted = _predict(state.filtered_probs, jnp.exp(log_transition_matrix))
-    filtered, log_norm = _condition(predicted, log_likelihood)
-    return HMMOnlineState(filtered, state.marginal_log_likelihood + log_norm)
+    log_predicted = _predict(state.log_filtered_probs, log_transition_matrix)
+    log_filtered, log_norm = _condition(log_predicted, log_likelihood)
+    return HMMOnlineState(log_filtered, state.marginal_log_likelihood + log_norm)
 
 
 def _validate(log_initial_probs, log_transition_matrices, log_likelihoods):
@@ -282,7 +265,7 @@ def _validate(log_initial_probs, log_transition_matrices, log_likelihoods):
 
 
 def hmm_filter(log_initial_probs, log_transition_matrices, log_likelihoods) -> HMMFilterResult:
-    """Forward filter: ``p(q_t | data_{0:t})``, normalised per step, and the marginal log-likelihood.
+    """Forward filter: normalised ``log p(q_t | data_{0:t})`` and the marginal log-likelihood.
 
     Args:
         log_initial_probs: ``[K]``.
@@ -355,11 +338,11 @@ def hmm_online_step(state: HMMOnlineState, log_transition_matrix,
     """
     if not isinstance(state, HMMOnlineState):
         raise TypeError(f"state: expected an HMMOnlineState, got {type(state).__name__}")
-    num_modes = state.filtered_probs.shape[-1]
+    num_modes = state.log_filtered_probs.shape[-1]
     log_trans = v.as_float_array("log_transition_matrix", log_transition_matrix, ndim=2)
     v.check_shape("log_transition_matrix", log_trans, (num_modes, num_modes))
     log_lik = v.as_float_array("log_likelihood", log_likelihood, ndim=1)
     v.check_shape("log_likelihood", log_lik, (num_modes,))
     v.check_log_probabilities("log_transition_matrix", log_trans)
-    dtype = state.filtered_probs.dtype
+    dtype = state.log_filtered_probs.dtype
     return _online_step(state, log_trans.astype(dtype), log_lik.astype(dtype))

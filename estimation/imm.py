@@ -20,7 +20,7 @@ import jax
 import jax.numpy as jnp
 
 from estimation import _validation as v
-from estimation.hmm import _condition
+from estimation.hmm import _condition, logsumexp
 from estimation.kalman import masked_update, predict
 
 
@@ -74,17 +74,21 @@ def _moment_match(weights, means, covs):
     return mean, 0.5 * (cov + cov.T)
 
 
-def _mix(mode_probs, transition_matrix, means, covs):
-    """Predicted mode probs ``[K]`` and the mixed priors ``[K, D]``, ``[K, K, D]`` of each mode."""
-    predicted = transition_matrix.T @ mode_probs
-    joint = mode_probs[:, None] * transition_matrix
-    reachable = predicted > 0
+def _mix(log_mode_probs, log_transition_matrix, means, covs):
+    """Log predicted mode probs ``[K]`` and the mixed priors ``[K, D]``, ``[K, K, D]`` of each mode.
+
+    Mixing weights come from log space, so transitions too unlikely for float32 probabilities
+    still count.
+    """
+    log_joint = log_mode_probs[:, None] + log_transition_matrix
+    log_predicted = logsumexp(log_joint, axis=0)
+    reachable = jnp.isfinite(log_predicted)
     # Column j holds p(q_{t-1} = i | q_t = j); an unreachable mode j (probability 0) mixes with the
     # current probabilities, which keeps its state finite and does not matter to the result.
-    mixing = jnp.where(reachable[None, :], joint / jnp.where(reachable, predicted, 1.0)[None, :],
-                       mode_probs[:, None])
+    mixing = jnp.exp(log_joint - jnp.where(reachable, log_predicted, 0.0)[None, :])
+    mixing = jnp.where(reachable[None, :], mixing, jnp.exp(log_mode_probs)[:, None])
     mixed_means, mixed_covs = jax.vmap(_moment_match, in_axes=(1, None, None))(mixing, means, covs)
-    return predicted, mixed_means, mixed_covs
+    return log_predicted, mixed_means, mixed_covs
 
 
 def _update_modes(params, means, covs, measurement, observed):
@@ -96,29 +100,28 @@ def _update_modes(params, means, covs, measurement, observed):
 
 @jax.jit
 def _imm_filter(params: IMMParams, log_transition_matrices, measurements, observed) -> IMMResult:
-    transition_matrices = jnp.exp(log_transition_matrices)
     predict_modes = jax.vmap(predict)
 
     means_0, covs_0, log_liks_0 = _update_modes(params, params.initial_means, params.initial_covs,
                                                 measurements[0], observed[0])
-    probs_0, log_norm_0 = _condition(jnp.exp(params.log_initial_mode_probs), log_liks_0)
+    log_probs_0, log_norm_0 = _condition(params.log_initial_mode_probs, log_liks_0)
 
     def step(carry, inputs):
-        mode_probs, means, covs, total = carry
-        transition_matrix, measurement, is_observed = inputs
-        predicted, mixed_means, mixed_covs = _mix(mode_probs, transition_matrix, means, covs)
+        log_mode_probs, means, covs, total = carry
+        log_transition, measurement, is_observed = inputs
+        log_predicted, mixed_means, mixed_covs = _mix(log_mode_probs, log_transition, means, covs)
         prior_means, prior_covs = predict_modes(mixed_means, mixed_covs, params.transition_matrices,
                                                 params.transition_covs)
         new_means, new_covs, log_liks = _update_modes(params, prior_means, prior_covs, measurement,
                                                       is_observed)
-        new_probs, log_norm = _condition(predicted, log_liks)
+        new_probs, log_norm = _condition(log_predicted, log_liks)
         carry = (new_probs, new_means, new_covs, total + log_norm)
         return carry, (new_probs, new_means, new_covs)
 
     (_, _, _, total), (probs, means, covs) = jax.lax.scan(
-        step, (probs_0, means_0, covs_0, log_norm_0),
-        (transition_matrices, measurements[1:], observed[1:]))
-    probs = jnp.concatenate([probs_0[None], probs], axis=0)
+        step, (log_probs_0, means_0, covs_0, log_norm_0),
+        (log_transition_matrices, measurements[1:], observed[1:]))
+    probs = jnp.exp(jnp.concatenate([log_probs_0[None], probs], axis=0))
     means = jnp.concatenate([means_0[None], means], axis=0)
     covs = jnp.concatenate([covs_0[None], covs], axis=0)
     combined_means, combined_covs = jax.vmap(_moment_match)(probs, means, covs)
