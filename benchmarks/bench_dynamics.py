@@ -115,9 +115,7 @@ def jax_worker(sizes, steps, repeats, variant):
 
 def run_jax(devices, sizes, steps, repeats, variant="batch-last"):
     env = dict(os.environ)
-    env["XLA_FLAGS"] = (
-        env.get("XLA_FLAGS", "") + f" --xla_force_host_platform_device_count={devices}"
-    ).strip()
+    env["XLA_FLAGS"] = (env.get("XLA_FLAGS", "") + f" --xla_force_host_platform_device_count={devices}").strip()
     env["JAX_PLATFORMS"] = "cpu"
     cmd = [
         sys.executable,

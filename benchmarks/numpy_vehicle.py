@@ -27,9 +27,13 @@ class NumpyKeepLoop:
         p = self.p
         p["L"] = p["cg_to_front_axle"] + p["cg_to_rear_axle"]
         p["ix"] = p["roll_inertia"] + p["sprung_mass"] * p["roll_arm"] ** 2
-        p["K_us"] = p["mass"] / p["L"] * (
-            p["cg_to_rear_axle"] / p["cornering_stiffness_front"]
-            - p["cg_to_front_axle"] / p["cornering_stiffness_rear"]
+        p["K_us"] = (
+            p["mass"]
+            / p["L"]
+            * (
+                p["cg_to_rear_axle"] / p["cornering_stiffness_front"]
+                - p["cg_to_front_axle"] / p["cornering_stiffness_rear"]
+            )
         )
         msh = p["sprung_mass"] * p["roll_arm"]
         p["roll_gradient"] = msh / (p["roll_stiffness"] - msh * G)
@@ -84,8 +88,16 @@ class NumpyKeepLoop:
         yaw = w * yaw_dyn + (1 - w) * yaw_kin
         roll_acc = (roll_m + ixz * yaw + msh * lat) / ix
         return np.stack(
-            [vx * cos_psi - vy * sin_psi, vx * sin_psi + vy * cos_psi, r, accel + vy * r, lat - vx * r, yaw, pr,
-             roll_acc],
+            [
+                vx * cos_psi - vy * sin_psi,
+                vx * sin_psi + vy * cos_psi,
+                r,
+                accel + vy * r,
+                lat - vx * r,
+                yaw,
+                pr,
+                roll_acc,
+            ],
             axis=1,
         )
 

@@ -146,9 +146,7 @@ def prepare_control(state, context: DrivingContext, params: ControllerParams, ve
     y_ref, y_rate, y_acc = quintic_profile(context.time_in_mode, params.prepare_ramp_time, start, end)
     steer = track_lateral_reference(state, y_ref, y_rate, y_acc, params.gains, vehicle)
     follow = _following_accel(state, context, params)
-    align = params.gap_position_gain * context.gap_offset + params.gap_speed_gain * (
-        context.gap_speed - state[VX]
-    )
+    align = params.gap_position_gain * context.gap_offset + params.gap_speed_gain * (context.gap_speed - state[VX])
     accel = jnp.where(context.gap_present > 0.5, jnp.minimum(follow, align), follow)
     return jnp.stack([steer, accel])
 

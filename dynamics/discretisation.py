@@ -129,9 +129,7 @@ def simulate(initial_state, controls, params: VehicleParams, dt=DT, tyre: str = 
     state = jnp.asarray(initial_state)
     arr = as_checked_array(controls, "controls")
     batch = state.shape[:-1]
-    if arr is not None and (
-        arr.ndim < 2 or arr.shape[-1] != CONTROL_SIZE or arr.shape[1:-1] not in ((), batch)
-    ):
+    if arr is not None and (arr.ndim < 2 or arr.shape[-1] != CONTROL_SIZE or arr.shape[1:-1] not in ((), batch)):
         wanted = "[T, 2]" if not batch else f"[T, 2] or [T, {', '.join(map(str, batch))}, 2]"
         raise ValueError(f"controls must have shape {wanted}, got {list(arr.shape)}")
     controls = jnp.asarray(controls, dtype=state.dtype)

@@ -50,6 +50,7 @@ def to_state_space(a, b, dt=None, c=None, d=None, state_names=STATE_NAMES):
     ``c`` defaults to the identity (all states measured) and ``d`` to zeros.
     """
     import control as ct  # imported here: python-control takes seconds to import
+
     a, b = np.asarray(a, dtype=float), np.asarray(b, dtype=float)
     n, m = b.shape
     c = np.eye(n) if c is None else np.asarray(c, dtype=float)

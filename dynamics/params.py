@@ -208,9 +208,7 @@ def _validate(params: VehicleParams) -> None:
         return all(n in concrete for n in names)
 
     if have("sprung_mass", "mass") and np.any(concrete["sprung_mass"] > concrete["mass"]):
-        raise ValueError(
-            f"VehicleParams.sprung_mass must be <= mass, got {params.sprung_mass!r} > {params.mass!r}"
-        )
+        raise ValueError(f"VehicleParams.sprung_mass must be <= mass, got {params.sprung_mass!r} > {params.mass!r}")
     if have("roll_stiffness", "sprung_mass", "roll_arm"):
         tipping = concrete["sprung_mass"] * GRAVITY * concrete["roll_arm"]
         if np.any(concrete["roll_stiffness"] <= tipping):
@@ -223,14 +221,11 @@ def _validate(params: VehicleParams) -> None:
         raise ValueError(f"VehicleParams.max_steer must be < pi/2 rad, got {params.max_steer!r}")
     if have("pacejka_shape") and np.any(concrete["pacejka_shape"] >= 2.0):
         raise ValueError(
-            f"VehicleParams.pacejka_shape must be in (0, 2) for a saturating tyre, "
-            f"got {params.pacejka_shape!r}"
+            f"VehicleParams.pacejka_shape must be in (0, 2) for a saturating tyre, got {params.pacejka_shape!r}"
         )
     if have("pacejka_curvature") and np.any(concrete["pacejka_curvature"] > 1.0):
         raise ValueError(f"VehicleParams.pacejka_curvature must be <= 1, got {params.pacejka_curvature!r}")
-    if have("kinematic_below", "dynamic_above") and np.any(
-        concrete["dynamic_above"] <= concrete["kinematic_below"]
-    ):
+    if have("kinematic_below", "dynamic_above") and np.any(concrete["dynamic_above"] <= concrete["kinematic_below"]):
         raise ValueError(
             "VehicleParams.dynamic_above must be > kinematic_below, got "
             f"{params.dynamic_above!r} <= {params.kinematic_below!r}"

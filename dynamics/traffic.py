@@ -148,11 +148,7 @@ def leaders(position, lane, length, present=None):
     ahead = position[None, :] - position[:, None]
     gap = ahead - 0.5 * (length[None, :] + length[:, None])
     candidate = (
-        (lane[None, :] == lane[:, None])
-        & (ahead > 0.0)
-        & ~jnp.eye(n, dtype=bool)
-        & present[None, :]
-        & present[:, None]
+        (lane[None, :] == lane[:, None]) & (ahead > 0.0) & ~jnp.eye(n, dtype=bool) & present[None, :] & present[:, None]
     )
     gap = jnp.where(candidate, gap, jnp.inf)
     index = jnp.argmin(gap, axis=1).astype(jnp.int32)

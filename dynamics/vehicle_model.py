@@ -108,9 +108,7 @@ def vehicle_derivative(
         slip_f = delta - jnp.arctan((vy + lf * r) * inv_vx)
         slip_r = jnp.arctan((lr * r - vy) * inv_vx)
         shape, curvature = params.pacejka_shape, params.pacejka_curvature
-        force_f = jnp.cos(delta) * lateral_force(
-            slip_f, stiff_f, load_f, params.friction, shape, curvature, tyre
-        )
+        force_f = jnp.cos(delta) * lateral_force(slip_f, stiff_f, load_f, params.friction, shape, curvature, tyre)
         force_r = lateral_force(slip_r, stiff_r, load_r, params.friction, shape, curvature, tyre)
 
     roll_moment = (ms * GRAVITY * h - params.roll_stiffness) * phi - params.roll_damping * p
@@ -127,9 +125,7 @@ def vehicle_derivative(
     vy_acc_kin = (lr * yaw_rate_kin - vy) * inv_tau + lr * accel * curvature_kin
     lat_acc_kin = vy_acc_kin + vx * r
 
-    weight = _smoothstep(
-        (vx - params.kinematic_below) * (1.0 / (params.dynamic_above - params.kinematic_below))
-    )
+    weight = _smoothstep((vx - params.kinematic_below) * (1.0 / (params.dynamic_above - params.kinematic_below)))
     lat_acc = lat_acc_kin + weight * (lat_acc_dyn - lat_acc_kin)
     yaw_acc = yaw_acc_kin + weight * (yaw_acc_dyn - yaw_acc_kin)
     roll_acc = (roll_moment + ixz * yaw_acc + ms * h * lat_acc) * (1.0 / ix)

@@ -73,9 +73,7 @@ def plot_drive(result, road: Road = Road(), path=None, title: str | None = None)
     for i in range(road.n_lanes):
         axes[0].axhline((i + 0.5) * road.lane_width, color="grey", ls=":", lw=0.8)
     axes[-1].set_xlabel("time [s]")
-    handles = [
-        matplotlib.patches.Patch(color=c, label=n) for c, n in zip(MODE_COLOURS, MODE_NAMES, strict=True)
-    ]
+    handles = [matplotlib.patches.Patch(color=c, label=n) for c, n in zip(MODE_COLOURS, MODE_NAMES, strict=True)]
     axes[0].legend(handles=handles, loc="upper left", ncol=3, fontsize=8)
     fig.suptitle(title or "Closed-loop drive: KEEP -> PREPARE -> CHANGE -> KEEP")
     fig.tight_layout()

@@ -111,9 +111,7 @@ def test_prepare_drifts_toward_the_target_lane_and_matches_the_gap(vehicle, cont
     assert float(xs[PY]) == pytest.approx(LANE0 + float(controls.prepare_offset), abs=0.03)
     assert float(us[0, 1]) < -1.0  # the gap is behind and slower: slow down
     right = ctx._replace(lane_y=LANE1, target_lane_y=LANE0, mode_start_y=LANE1)
-    u_right = prepare_control(
-        make_state(py=LANE1, vx=17.0), right._replace(time_in_mode=0.5), controls, vehicle
-    )
+    u_right = prepare_control(make_state(py=LANE1, vx=17.0), right._replace(time_in_mode=0.5), controls, vehicle)
     assert float(u_right[0]) < 0  # steering right, toward lane 0
 
 

@@ -32,10 +32,7 @@ def test_step_jacobians_match_central_differences(x64):
     np.testing.assert_allclose(b, fd_b, atol=1e-7)
     ac, bc = linearize_continuous(p, x, u)
     fd_ac = np.stack(
-        [
-            (vehicle_derivative(x + h * e, u, p) - vehicle_derivative(x - h * e, u, p)) / (2 * h)
-            for e in jnp.eye(8)
-        ],
+        [(vehicle_derivative(x + h * e, u, p) - vehicle_derivative(x - h * e, u, p)) / (2 * h) for e in jnp.eye(8)],
         axis=1,
     )
     np.testing.assert_allclose(ac, fd_ac, atol=1e-6)

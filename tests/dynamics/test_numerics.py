@@ -60,9 +60,7 @@ def test_jit_matches_eager_and_vmap_matches_loop():
     states = jnp.stack([make_state(vx=5.0 + 5 * i, vy=0.1, yaw_rate=0.05 * i) for i in range(6)])
     controls = jnp.stack([jax.random.uniform(k, (2,), minval=-0.1, maxval=0.1) for k in keys])
     with jax.disable_jit():
-        eager = np.stack(
-            [np.asarray(rk4_step(s, u, p, 1 / 60)) for s, u in zip(states, controls, strict=True)]
-        )
+        eager = np.stack([np.asarray(rk4_step(s, u, p, 1 / 60)) for s, u in zip(states, controls, strict=True)])
     jitted = np.asarray(jax.jit(jax.vmap(rk4_step, in_axes=(0, 0, None, None)))(states, controls, p, 1 / 60))
     looped = np.stack([np.asarray(step(s, u, p)) for s, u in zip(states, controls, strict=True)])
     batched = np.asarray(step(states, controls, p))
@@ -82,9 +80,7 @@ def test_batched_simulate_matches_one_vehicle_at_a_time():
             one = np.asarray(simulate(x0[i, j], controls[:, i, j], p))
             np.testing.assert_allclose(batched[:, i, j], one, rtol=1e-6, atol=1e-6)
     shared = np.asarray(simulate(x0, controls[:, 0, 0], p))
-    np.testing.assert_allclose(
-        shared[:, 1, 2], np.asarray(simulate(x0[1, 2], controls[:, 0, 0], p)), atol=1e-6
-    )
+    np.testing.assert_allclose(shared[:, 1, 2], np.asarray(simulate(x0[1, 2], controls[:, 0, 0], p)), atol=1e-6)
 
 
 def test_drift_plus_input_effect_is_the_step():

@@ -21,13 +21,9 @@ def test_lanes_centres_and_offsets_by_hand():
     road = Road(n_lanes=3, lane_width=3.5)
     np.testing.assert_allclose(lane_centres(road), [1.75, 5.25, 8.75])
     assert float(lane_centre(road, 1)) == 5.25
-    np.testing.assert_array_equal(
-        lane_index(road, jnp.array([-1.0, 0.1, 3.49, 3.51, 10.4, 12.0])), [0, 0, 0, 1, 2, 2]
-    )
+    np.testing.assert_array_equal(lane_index(road, jnp.array([-1.0, 0.1, 3.49, 3.51, 10.4, 12.0])), [0, 0, 0, 1, 2, 2])
     np.testing.assert_allclose(lateral_offset(road, jnp.array([1.0, 5.75, 8.0])), [-0.75, 0.5, -0.75])
-    np.testing.assert_array_equal(
-        on_road(road, jnp.array([-0.1, 0.0, 10.5, 10.6])), [False, True, True, False]
-    )
+    np.testing.assert_array_equal(on_road(road, jnp.array([-0.1, 0.0, 10.5, 10.6])), [False, True, True, False])
 
 
 def test_box_extent_and_lane_membership():

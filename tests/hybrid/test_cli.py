@@ -19,9 +19,7 @@ def test_drive_command_writes_a_png_and_reports_the_lane_change(tmp_path, capsys
     summary = json.loads(capsys.readouterr().out)
     assert abs(summary["final_lateral_error_m"]) < 0.1
     assert abs(summary["final_heading_deg"]) < 0.5
-    assert summary["peak_lateral_accel_mps2"] == pytest.approx(
-        summary["quintic_peak_lateral_accel_mps2"], rel=0.2
-    )
+    assert summary["peak_lateral_accel_mps2"] == pytest.approx(summary["quintic_peak_lateral_accel_mps2"], rel=0.2)
     assert list(tmp_path.joinpath("figs").iterdir()) == [out]  # no temporary files left behind
 
 
@@ -40,9 +38,7 @@ def test_python_dash_m_hybrid_runs_and_keeps_compiled_programs(tmp_path):
     res = subprocess.run(command, capture_output=True, text=True, env=env, check=True)
     assert json.loads(res.stdout)["finite"] is True
     assert any((tmp_path / "cache").iterdir())
-    res = subprocess.run(
-        [sys.executable, "-m", "hybrid", "--help"], capture_output=True, text=True, check=True
-    )
+    res = subprocess.run([sys.executable, "-m", "hybrid", "--help"], capture_output=True, text=True, check=True)
     assert "drive" in res.stdout
 
 

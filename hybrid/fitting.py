@@ -1,0 +1,180 @@
+"""Gradient fitting of the joint hybrid model with optax: minibatches, early stopping, a fit history."""
+
+from __future__ import annotations
+
+import time
+from typing import NamedTuple
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import optax
+
+from .features import Normaliser
+from .guards import weight_penalty
+from .joint import Episode, HybridConfig, HybridParams, marginal_log_likelihood, supervised_log_likelihood
+
+SUPERVISED = "supervised"
+LATENT = "latent"
+OBJECTIVES = (SUPERVISED, LATENT)
+
+
+class FitHistory(NamedTuple):
+    """What happened during a fit.
+
+    Attributes:
+        step: iteration of each evaluation.
+        train_loss: mean negative log-likelihood per step on the minibatch (penalty included).
+        val_loss: the same on the validation episodes (NaN without them).
+        best_step: iteration whose parameters were returned.
+        stopped_early: True when validation stopped improving for ``patience`` evaluations.
+        seconds: wall time of the fit.
+    """
+
+    step: list
+    train_loss: list
+    val_loss: list
+    best_step: int
+    stopped_early: bool
+    seconds: float
+
+
+def trainable_mask(
+    params: HybridParams, learn_gains: bool = False, learn_idm: bool = False, learn_label_noise: bool = False
+) -> HybridParams:
+    """Boolean pytree: which leaves a fit updates (the LQR schedule and IDM are physics, fixed by default)."""
+    mask = jax.tree_util.tree_map(lambda _: True, params)
+    controls = mask.dynamics.controls
+    controls = controls._replace(
+        gains=jax.tree_util.tree_map(lambda _: learn_gains, controls.gains),
+        idm=jax.tree_util.tree_map(lambda _: learn_idm, controls.idm),
+    )
+    return mask._replace(
+        dynamics=mask.dynamics._replace(controls=controls),
+        label_logits=learn_label_noise,
+    )
+
+
+def _project(params: HybridParams) -> HybridParams:
+    """Keep physical parameters in range after a gradient step."""
+    d = params.dynamics
+    c = d.controls
+    return params._replace(
+        dynamics=d._replace(
+            lateral_speed=jnp.maximum(d.lateral_speed, 1e-2),
+            lateral_scale=jnp.maximum(d.lateral_scale, 1e-2),
+            log_noise_std=jnp.clip(d.log_noise_std, -12.0, 3.0),
+            controls=c._replace(
+                desired_speed=jnp.maximum(c.desired_speed, 1.0),
+                prepare_offset=jnp.clip(c.prepare_offset, 0.0, 1.5),
+            ),
+        )
+    )
+
+
+def make_loss(
+    config: HybridConfig,
+    vehicle,
+    normaliser: Normaliser,
+    objective: str,
+    label_noise: bool = False,
+    l2: float = 0.0,
+    l1: float = 0.0,
+):
+    """``loss(params, batch) -> mean negative log-likelihood per step + penalty`` over a batch of episodes."""
+    if objective not in OBJECTIVES:
+        raise ValueError(f"objective must be one of {OBJECTIVES}, got {objective!r}")
+
+    def per_episode(params, episode):
+        if objective == SUPERVISED:
+            return supervised_log_likelihood(params, config, vehicle, normaliser, episode)
+        return marginal_log_likelihood(params, config, vehicle, normaliser, episode, label_noise)
+
+    def loss(params, batch: Episode, n_total_steps):
+        logliks, steps = jax.vmap(per_episode, in_axes=(None, 0))(params, batch)
+        penalty = weight_penalty(params.guard.weights, config.graph.allowed, l2, l1) / n_total_steps
+        return -jnp.sum(logliks) / jnp.sum(steps) + penalty
+
+    return loss
+
+
+def fit(
+    params: HybridParams,
+    config: HybridConfig,
+    vehicle,
+    normaliser: Normaliser,
+    train: Episode,
+    validation: Episode | None = None,
+    objective: str = SUPERVISED,
+    label_noise: bool = False,
+    optimizer: optax.GradientTransformation | None = None,
+    n_steps: int = 1000,
+    batch_size: int = 16,
+    eval_every: int = 10,
+    patience: int = 20,
+    l2: float = 1e-3,
+    l1: float = 0.0,
+    mask: HybridParams | None = None,
+    key=None,
+):
+    """Fit ``params`` to batched ``train`` episodes (leading axis ``B``); returns ``(params, FitHistory)``.
+
+    The default optimiser is Adam (learning rate 1e-2) with gradient clipping. With ``validation`` episodes the
+    parameters of the best validation loss are returned and the fit stops after ``patience`` evaluations without
+    improvement; without them, the last parameters.
+    """
+    n_episodes = int(train.states.shape[0])
+    if n_episodes == 0:
+        raise ValueError("train holds no episodes")
+    if not batch_size >= 1:
+        raise ValueError(f"batch_size must be >= 1, got {batch_size}")
+    batch_size = min(batch_size, n_episodes)
+    optimizer = optimizer or optax.chain(optax.clip_by_global_norm(10.0), optax.adam(1e-2))
+    mask = mask if mask is not None else trainable_mask(params, learn_label_noise=label_noise)
+    loss = make_loss(config, vehicle, normaliser, objective, label_noise, l2, l1)
+    n_total = float(np.asarray(train.weights).sum())
+    opt_state = optimizer.init(params)
+    key = jax.random.PRNGKey(0) if key is None else key
+
+    @jax.jit
+    def update(params, opt_state, batch):
+        value, grads = jax.value_and_grad(loss)(params, batch, n_total)
+        grads = jax.tree_util.tree_map(lambda g, m: jnp.where(m, g, 0.0), grads, mask)
+        updates, opt_state = optimizer.update(grads, opt_state, params)
+        updates = jax.tree_util.tree_map(lambda u, m: jnp.where(m, u, 0.0), updates, mask)
+        return _project(optax.apply_updates(params, updates)), opt_state, value
+
+    evaluate = jax.jit(lambda p, b: loss(p, b, n_total))
+    history = {"step": [], "train_loss": [], "val_loss": []}
+    best, best_val, best_step, bad, stopped = params, np.inf, 0, 0, False
+    start = time.perf_counter()
+    for step in range(1, n_steps + 1):
+        key, sub = jax.random.split(key)
+        idx = jax.random.choice(sub, n_episodes, (batch_size,), replace=False)
+        batch = jax.tree_util.tree_map(lambda a, i=idx: a[i], train)
+        params, opt_state, value = update(params, opt_state, batch)
+        if step % eval_every == 0 or step == n_steps:
+            val = float(evaluate(params, validation)) if validation is not None else float("nan")
+            history["step"].append(step)
+            history["train_loss"].append(float(value))
+            history["val_loss"].append(val)
+            if not np.isfinite(float(value)):
+                raise FloatingPointError(f"the {objective} loss became {float(value)} at step {step}")
+            if validation is not None:
+                if val < best_val - 1e-6:
+                    best, best_val, best_step, bad = params, val, step, 0
+                else:
+                    bad += 1
+                    if bad >= patience:
+                        stopped = True
+                        break
+    if validation is None:
+        best, best_step = params, step
+    return best, FitHistory(
+        history["step"],
+        history["train_loss"],
+        history["val_loss"],
+        best_step,
+        stopped,
+        time.perf_counter() - start,
+    )

@@ -1,0 +1,83 @@
+"""Guards: multinomial-logistic mode transitions driven by features, and the study's static classifier.
+
+Transition guard (weights per (from, to) pair, forbidden edges masked):
+
+    log P(q_{k+1} = j | q_k = i, z_k) = b_ij + w_ij . z_k - logsumexp_{j' allowed from i} (b_ij' + w_ij' . z_k)
+
+Static classifier (the study's logistic regression): ``log P(q_k = j | z_k) = log softmax_j (b_j + w_j . z_k)``.
+"""
+
+from __future__ import annotations
+
+from typing import NamedTuple
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+
+class GuardParams(NamedTuple):
+    """Transition guard parameters (a pytree).
+
+    Attributes:
+        bias: ``[K, K]`` b_ij.
+        weights: ``[K, K, F]`` w_ij.
+    """
+
+    bias: jnp.ndarray
+    weights: jnp.ndarray
+
+
+class StaticParams(NamedTuple):
+    """Static classifier parameters: ``bias [K]``, ``weights [K, F]``."""
+
+    bias: jnp.ndarray
+    weights: jnp.ndarray
+
+
+def init_guard(allowed, n_features: int, stay_log_odds: float = 4.0, dtype=jnp.float32) -> GuardParams:
+    """Zero weights; biases that favour staying (``stay_log_odds`` over each allowed move)."""
+    allowed = np.asarray(allowed, dtype=bool)
+    k = allowed.shape[0]
+    bias = np.where(np.eye(k, dtype=bool), stay_log_odds, 0.0)
+    return GuardParams(jnp.asarray(bias, dtype), jnp.zeros((k, k, n_features), dtype))
+
+
+def init_static(n_modes: int, n_features: int, dtype=jnp.float32) -> StaticParams:
+    return StaticParams(jnp.zeros(n_modes, dtype), jnp.zeros((n_modes, n_features), dtype))
+
+
+def guard_log_probs(params: GuardParams, z, allowed):
+    """``[K, K]`` log transition matrix at features ``z [F]``; rows sum to one over allowed targets.
+
+    Forbidden entries are exactly ``-inf``; gradients with respect to parameters are finite everywhere.
+    """
+    allowed = jnp.asarray(allowed, dtype=bool)
+    logits = params.bias + params.weights @ z
+    return jax.nn.log_softmax(jnp.where(allowed, logits, -jnp.inf), axis=1)
+
+
+def transition_log_matrices(params: GuardParams, features, allowed):
+    """``[T, K, K]`` log transition matrices from ``[T, F]`` features (row k governs step k -> k+1)."""
+    return jax.vmap(guard_log_probs, in_axes=(None, 0, None))(params, features, allowed)
+
+
+def static_log_probs(params: StaticParams, z):
+    """``[..., K]`` log P(q | z) for features ``[..., F]``."""
+    return jax.nn.log_softmax(params.bias + z @ params.weights.T, axis=-1)
+
+
+def weight_penalty(weights, allowed=None, l2: float = 0.0, l1: float = 0.0):
+    """``l2/2 ||w||^2 + l1 ||w||_1`` over the weights (masked edges of a guard excluded); biases are free."""
+    if allowed is not None:
+        weights = jnp.where(jnp.asarray(allowed, bool)[..., None], weights, 0.0)
+    penalty = 0.5 * l2 * jnp.sum(weights**2)
+    if l1:
+        penalty = penalty + l1 * jnp.sum(jnp.sqrt(weights**2 + 1e-12))
+    return penalty
+
+
+def guard_in_raw_units(params: GuardParams, mean, scale) -> GuardParams:
+    """The same guard acting on raw features: ``w_raw = w / scale``, ``b_raw = b - w_raw . mean``."""
+    weights = params.weights / scale
+    return GuardParams(params.bias - weights @ mean, weights)

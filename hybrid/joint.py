@@ -1,0 +1,146 @@
+"""The joint hybrid model as pure functions: parameters, per-episode terms, the two fitting objectives.
+
+For an episode of ``T`` frames (ego states ``x_0..x_{T-1}``, raw features ``z_k``, traffic contexts), the mode
+``q_k`` drives the step ``x_k -> x_{k+1}`` (k = 0..T-2) and the guard at ``z_k`` draws ``q_{k+1}``:
+
+    log p(x, q) = log pi(q_0) + sum_k log P(q_{k+1} | q_k, z_k) + sum_k log p(x_{k+1} | x_k, q_k).
+
+Supervised: labels known, maximise that sum. Latent: sum the modes out with the forward filter
+(``estimation.hmm_filter``). Optional label noise: an observed label ``l_k`` is the true mode through a
+confusion matrix, ``log p(l_k | q_k)`` added to the step's likelihood.
+"""
+
+from __future__ import annotations
+
+from typing import NamedTuple
+
+import jax
+import jax.numpy as jnp
+
+from dynamics.controllers import DrivingContext
+from dynamics.discretisation import DT
+from dynamics.params import VehicleParams
+from dynamics.road import Road
+from estimation import hmm_filter
+
+from .features import FeatureSpec, Normaliser
+from .guards import GuardParams, transition_log_matrices
+from .mode_dynamics import OBSERVED, ModeDynamicsParams, transition_log_likelihoods
+from .modes import ModeGraph
+
+
+class HybridParams(NamedTuple):
+    """Everything a fit learns (a pytree).
+
+    Attributes:
+        guard: transition guard.
+        dynamics: mode dynamics theta_q, Sigma_q.
+        initial_logits: ``[K]`` unnormalised log initial mode probabilities.
+        label_logits: ``[K, K]`` unnormalised log confusion ``p(label | mode)`` (used by the label-noise model).
+    """
+
+    guard: GuardParams
+    dynamics: ModeDynamicsParams
+    initial_logits: jnp.ndarray
+    label_logits: jnp.ndarray
+
+
+class HybridConfig(NamedTuple):
+    """What a fit does not learn: structure and fixed physics (hashable, static under jit)."""
+
+    graph: ModeGraph
+    spec: FeatureSpec = FeatureSpec()
+    road: Road = Road()
+    dt: float = DT
+    observed: tuple = OBSERVED
+
+    def __hash__(self):
+        return hash(
+            (
+                self.graph.names,
+                self.graph.allowed.tobytes(),
+                self.graph.base_modes,
+                self.spec,
+                self.road,
+                self.dt,
+                self.observed,
+            )
+        )
+
+    def __eq__(self, other):
+        return isinstance(other, HybridConfig) and hash(self) == hash(other)
+
+
+class Episode(NamedTuple):
+    """One episode's arrays (batch episodes of equal length with a leading axis).
+
+    Attributes:
+        states: ``[T, 8]`` ego states.
+        features: ``[T, F]`` raw (unnormalised) features.
+        contexts: ``DrivingContext`` with ``[T]`` fields.
+        labels: ``[T]`` int modes (true or human labels); ignored by the latent objective without label noise.
+        weights: ``[T - 1]`` 1 for steps that count, 0 for padding.
+    """
+
+    states: jnp.ndarray
+    features: jnp.ndarray
+    contexts: DrivingContext
+    labels: jnp.ndarray
+    weights: jnp.ndarray
+
+
+def episode_terms(
+    params: HybridParams,
+    config: HybridConfig,
+    vehicle: VehicleParams,
+    normaliser: Normaliser,
+    episode: Episode,
+):
+    """``(log_initial [K], log_transitions [T-2, K, K], log_likelihoods [T-1, K])`` of one episode."""
+    z = normaliser(episode.features)
+    log_trans = transition_log_matrices(params.guard, z[:-2], config.graph.allowed)
+    log_lik = transition_log_likelihoods(
+        episode.states,
+        episode.contexts,
+        params.dynamics,
+        vehicle,
+        config.road,
+        config.graph.base_modes,
+        config.observed,
+        config.dt,
+    )
+    log_lik = log_lik * episode.weights[:, None]
+    return jax.nn.log_softmax(params.initial_logits), log_trans, log_lik
+
+
+def supervised_log_likelihood(params: HybridParams, config: HybridConfig, vehicle, normaliser, episode: Episode):
+    """``(total, n_steps)``: labelled log-likelihood of one episode and the number of weighted steps."""
+    log_init, log_trans, log_lik = episode_terms(params, config, vehicle, normaliser, episode)
+    labels = episode.labels[:-1]
+    steps = jnp.arange(labels.shape[0])
+    emission = jnp.sum(log_lik[steps, labels])
+    w = episode.weights
+    trans = log_trans[steps[:-1], labels[:-1], labels[1:]]
+    trans = jnp.sum(jnp.where(w[1:] > 0, trans, 0.0))
+    return log_init[labels[0]] + trans + emission, jnp.sum(w)
+
+
+def label_log_likelihoods(params: HybridParams, labels):
+    """``[T, K]`` log p(observed label | true mode) under the confusion model."""
+    log_confusion = jax.nn.log_softmax(params.label_logits, axis=1)
+    return log_confusion[:, labels].T
+
+
+def marginal_log_likelihood(
+    params: HybridParams,
+    config: HybridConfig,
+    vehicle,
+    normaliser,
+    episode: Episode,
+    label_noise: bool = False,
+):
+    """``(log p(x | z), n_steps)`` with the modes summed out (and, with ``label_noise``, the labels observed)."""
+    log_init, log_trans, log_lik = episode_terms(params, config, vehicle, normaliser, episode)
+    if label_noise:
+        log_lik = log_lik + label_log_likelihoods(params, episode.labels[:-1]) * episode.weights[:, None]
+    return hmm_filter(log_init, log_trans, log_lik).marginal_log_likelihood, jnp.sum(episode.weights)

@@ -1,0 +1,162 @@
+"""``HybridModel``: the thin object layer over the functional core (fit, posterior, stream, sample, save, load)."""
+
+from __future__ import annotations
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from dynamics.controllers import ControllerParams, default_controller_params
+from dynamics.discretisation import DT
+from dynamics.params import VehicleParams
+from dynamics.road import Road
+
+from .environment import episode_environment
+from .features import FeatureSpec, Normaliser, episode_features, fit_normaliser
+from .fitting import SUPERVISED, fit
+from .guards import init_guard
+from .joint import Episode, HybridConfig, HybridParams
+from .mode_dynamics import OBSERVED, default_mode_dynamics
+from .modes import ModeGraph, three_mode_graph
+from .posterior import StreamingPosterior, episode_posterior
+from .sampling import sample_rollout
+
+
+class HybridModel:
+    """A hybrid driver-intent model: guard + mode dynamics + initial mode distribution.
+
+    Args:
+        graph: modes and allowed transitions (default: the study's three modes).
+        spec: feature configuration.
+        road: the road.
+        vehicle: ego vehicle parameters (fixed).
+        controls: controller parameters theta (default: LQR designed for ``vehicle``).
+        dt: sample time [s] (1/60 for the study; any rate works).
+        observed: ego state components the dynamics likelihood uses.
+    """
+
+    def __init__(
+        self,
+        graph: ModeGraph | None = None,
+        spec: FeatureSpec = FeatureSpec(),
+        road: Road = Road(),
+        vehicle: VehicleParams | None = None,
+        controls: ControllerParams | None = None,
+        dt: float = DT,
+        observed=OBSERVED,
+    ):
+        self.config = HybridConfig(graph or three_mode_graph(), spec.check(), road, float(dt), tuple(observed))
+        self.vehicle = vehicle if vehicle is not None else VehicleParams()
+        controls = controls if controls is not None else default_controller_params(self.vehicle, dt=dt)
+        k, f = self.config.graph.n_modes, spec.size
+        self.params = HybridParams(
+            guard=init_guard(self.config.graph.allowed, f),
+            dynamics=default_mode_dynamics(controls, k, self.config.observed),
+            initial_logits=jnp.zeros(k),
+            label_logits=jnp.asarray(np.where(np.eye(k, dtype=bool), 3.0, 0.0), dtype=jnp.float32),
+        )
+        self.normaliser = Normaliser(jnp.zeros(f), jnp.ones(f))
+        self.history = None
+
+    @property
+    def graph(self) -> ModeGraph:
+        return self.config.graph
+
+    def episode(self, ego_states, positions, velocities, present, labels=None, weights=None) -> Episode:
+        """Package one recorded or simulated episode (``[T, 8]``, ``[T, M, 2]`` x2, ``[T, M]``, ``[T]``)."""
+        raw = episode_features(ego_states, positions, velocities, present, self.config.road, self.config.spec)
+        contexts = episode_environment(ego_states, positions, velocities, present, self.config.road, self.config.spec)
+        t = raw.shape[0]
+        if t < 3:
+            raise ValueError(f"an episode needs at least 3 frames, got {t}")
+        if labels is None:
+            labels = np.zeros(t, dtype=np.int32)
+        else:
+            labels = np.asarray(labels)
+            if labels.shape != (t,):
+                raise ValueError(f"labels must have shape [T={t}], got {list(labels.shape)}")
+            labels = self.graph.check_labels(labels)
+        weights = np.ones(t - 1, np.float32) if weights is None else np.asarray(weights, np.float32)
+        return Episode(jnp.asarray(ego_states, jnp.float32), raw, contexts, jnp.asarray(labels), jnp.asarray(weights))
+
+    def check_transitions(self, episodes: Episode) -> None:
+        """Raise ``ValueError`` naming the first labelled transition the graph forbids."""
+        labels = np.asarray(episodes.labels)
+        labels = labels.reshape(-1, labels.shape[-1])
+        allowed = self.graph.allowed
+        bad = ~allowed[labels[:, :-2], labels[:, 1:-1]]
+        if bad.any():
+            e, k = np.argwhere(bad)[0]
+            a, b = labels[e, k], labels[e, k + 1]
+            raise ValueError(
+                f"labels of episode {e} go {self.graph.names[a]} -> {self.graph.names[b]} at step {k}, "
+                "a transition the mode graph forbids"
+            )
+
+    def fit(
+        self,
+        train: Episode,
+        validation: Episode | None = None,
+        objective: str = SUPERVISED,
+        refit_normaliser: bool = True,
+        **options,
+    ):
+        """Fit on batched episodes (leading axis); options as ``hybrid.fitting.fit``. Returns ``self``."""
+        if refit_normaliser:
+            self.normaliser = fit_normaliser(np.asarray(train.features))
+        if objective == SUPERVISED:
+            self.check_transitions(train)
+        self.params, self.history = fit(
+            self.params,
+            self.config,
+            self.vehicle,
+            self.normaliser,
+            train,
+            validation,
+            objective=objective,
+            **options,
+        )
+        return self
+
+    def posterior(self, episode: Episode):
+        """Filter, smoother and Viterbi for one episode, or a batch (leading axis)."""
+        fn = jax.jit(lambda p, n, e: episode_posterior(p, self.config, self.vehicle, n, e))
+        if episode.states.ndim == 3:
+            return jax.jit(
+                jax.vmap(lambda e: episode_posterior(self.params, self.config, self.vehicle, self.normaliser, e))
+            )(episode)
+        return fn(self.params, self.normaliser, episode)
+
+    def stream(self) -> StreamingPosterior:
+        """A streaming posterior that takes one frame at a time."""
+        return StreamingPosterior(self.params, self.config, self.vehicle, self.normaliser)
+
+    def sample(self, key, initial_state, initial_mode, positions, velocities, present):
+        """Roll out the model (``hybrid.sampling.sample_rollout``); batch with leading axes on all arguments."""
+        fn = lambda k, x0, q0, p, v, m: sample_rollout(  # noqa: E731
+            k, self.params, self.config, self.vehicle, self.normaliser, x0, q0, p, v, m
+        )
+        initial_state = jnp.asarray(initial_state)
+        for _ in range(initial_state.ndim - 1):
+            fn = jax.vmap(fn)
+        return jax.jit(fn)(
+            key,
+            initial_state,
+            jnp.asarray(initial_mode, jnp.int32),
+            jnp.asarray(positions),
+            jnp.asarray(velocities),
+            jnp.asarray(present, bool),
+        )
+
+    def save(self, path):
+        """Write the fitted model to ``path`` (``.npz``) atomically; see ``hybrid.model_io``."""
+        from .model_io import save_model
+
+        return save_model(self, path)
+
+    @classmethod
+    def load(cls, path) -> HybridModel:
+        """Read a model written by ``save``; a corrupt or mismatched file gets a clear error."""
+        from .model_io import load_model
+
+        return load_model(path)

@@ -1,0 +1,111 @@
+"""Posterior over modes from an episode: filter (online, causal), smoother (offline), Viterbi, and streaming.
+
+The fitted model turns an episode into log transition matrices (the guard at each step's features) and
+per-step log likelihoods (the mode dynamics), which ``estimation``'s discrete-mode routines consume. Entry
+``k`` of every result is the mode that drove the step ``x_k -> x_{k+1}`` (``T - 1`` entries for ``T`` frames).
+"""
+
+from __future__ import annotations
+
+from typing import NamedTuple
+
+import jax
+import jax.numpy as jnp
+
+from estimation import hmm_online_start, hmm_online_step, hmm_smoother, hmm_viterbi
+
+from .environment import environment
+from .features import features
+from .guards import guard_log_probs
+from .joint import Episode, HybridConfig, HybridParams, episode_terms
+from .mode_dynamics import transition_log_likelihoods
+
+
+class Posterior(NamedTuple):
+    """Mode posteriors of one episode (``[T - 1, K]`` probabilities, ``[T - 1]`` path).
+
+    Attributes:
+        filtered: ``p(q_k | data up to x_{k+1})``, causal.
+        smoothed: ``p(q_k | whole episode)``.
+        viterbi: most probable mode path.
+        marginal_log_likelihood: ``log p(x | z)``.
+    """
+
+    filtered: jnp.ndarray
+    smoothed: jnp.ndarray
+    viterbi: jnp.ndarray
+    marginal_log_likelihood: jnp.ndarray
+
+
+def episode_posterior(params: HybridParams, config: HybridConfig, vehicle, normaliser, episode: Episode) -> Posterior:
+    """Filter, smoother and Viterbi for ONE episode (``vmap`` over a batch)."""
+    log_init, log_trans, log_lik = episode_terms(params, config, vehicle, normaliser, episode)
+    smooth = hmm_smoother(log_init, log_trans, log_lik)
+    path = hmm_viterbi(log_init, log_trans, log_lik).path
+    return Posterior(
+        jnp.exp(smooth.log_filtered_probs),
+        jnp.exp(smooth.log_smoothed_probs),
+        path,
+        smooth.marginal_log_likelihood,
+    )
+
+
+class StreamingPosterior:
+    """Causal mode posterior, one frame at a time (for real-time use).
+
+    ``update`` takes the ego state and the neighbours of the newest frame and returns ``p(q | data so far)``
+    over the ``K`` modes for the mode that drove the latest step (``None`` after the first frame, when no
+    step has been seen). It gives the numbers of ``episode_posterior(...).filtered``.
+    """
+
+    def __init__(self, params: HybridParams, config: HybridConfig, vehicle, normaliser):
+        self.params, self.config, self.vehicle, self.normaliser = params, config, vehicle, normaliser
+        self._previous = None  # (state, context, z) of the last frame
+        self._before = None  # z of the frame before it
+        self._state = None
+        self._step = jax.jit(self._frame_terms)
+
+    def _frame_terms(self, x_prev, ctx_prev, z_before, x, positions, velocities, present):
+        cfg = self.config
+        states = jnp.stack([x_prev, x])
+        ctx = jax.tree_util.tree_map(lambda a: jnp.stack([a, a]), ctx_prev)
+        log_lik = transition_log_likelihoods(
+            states,
+            ctx,
+            self.params.dynamics,
+            self.vehicle,
+            cfg.road,
+            cfg.graph.base_modes,
+            cfg.observed,
+            cfg.dt,
+        )[0]
+        log_trans = guard_log_probs(self.params.guard, self.normaliser(z_before), cfg.graph.allowed)
+        raw = features(x, positions, velocities, present, cfg.road, cfg.spec)
+        context = environment(x, positions, velocities, present, cfg.road, cfg.spec)
+        return log_lik, log_trans, raw, context
+
+    def update(self, ego_state, positions, velocities, present):
+        """Add one frame (``[8]``, ``[M, 2]``, ``[M, 2]``, ``[M]``); returns ``[K]`` probabilities or ``None``."""
+        x = jnp.asarray(ego_state)
+        present = jnp.asarray(present, dtype=bool)
+        positions = jnp.where(present[:, None], jnp.asarray(positions), 0.0)
+        velocities = jnp.where(present[:, None], jnp.asarray(velocities), 0.0)
+        cfg = self.config
+        if self._previous is None:
+            raw = features(x, positions, velocities, present, cfg.road, cfg.spec)
+            context = environment(x, positions, velocities, present, cfg.road, cfg.spec)
+            self._previous = (x, context, raw)
+            return None
+        x_prev, ctx_prev, z_prev = self._previous
+        z_before = self._before if self._before is not None else z_prev
+        log_lik, log_trans, raw, context = self._step(x_prev, ctx_prev, z_before, x, positions, velocities, present)
+        if self._state is None:
+            self._state = hmm_online_start(jax.nn.log_softmax(self.params.initial_logits), log_lik)
+        else:
+            self._state = hmm_online_step(self._state, log_trans, log_lik)
+        self._before, self._previous = z_prev, (x, context, raw)
+        return self._state.filtered_probs
+
+    @property
+    def marginal_log_likelihood(self):
+        return None if self._state is None else self._state.marginal_log_likelihood
