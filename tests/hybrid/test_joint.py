@@ -1,0 +1,163 @@
+"""The joint model's pieces against direct computation, and its posteriors against brute-force enumeration."""
+
+import copy
+import itertools
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+from scipy.special import logsumexp
+from scipy.stats import norm
+
+from hybrid.guards import guard_log_probs
+from hybrid.joint import episode_terms, marginal_log_likelihood, supervised_log_likelihood
+from hybrid.mode_dynamics import mode_step
+from tests.hybrid.scenarios import simulate_episodes, true_model
+
+
+@pytest.fixture(scope="module")
+def data():
+    model = true_model()
+    states, modes, pos, vel, present = simulate_episodes(model, 2, 400, seed=7)
+    return model, states, modes, pos, vel, present
+
+
+def short_episode(data, start=150, length=6):
+    model, states, modes, pos, vel, present = data
+    sl = slice(start, start + length)
+    ep = model.episode(states[0, sl], pos[0, sl], vel[0, sl], present[0, sl], labels=modes[0, sl])
+    return model, ep
+
+
+def test_terms_match_direct_computation(data):
+    model, ep = short_episode(data)
+    log_init, log_trans, log_lik = (
+        np.asarray(a) for a in episode_terms(model.params, model.config, model.vehicle, model.normaliser, ep)
+    )
+    cfg, d = model.config, model.params.dynamics
+    obs = list(cfg.observed)
+    for k in range(ep.states.shape[0] - 1):
+        ctx = jax.tree_util.tree_map(lambda a, k=k: a[k], ep.contexts)
+        for q in range(3):
+            pred = np.asarray(mode_step(q, ep.states[k], ctx, d, model.vehicle, cfg.road, cfg.dt))
+            std = np.exp(np.asarray(d.log_noise_std[q]))
+            direct = norm.logpdf(np.asarray(ep.states[k + 1])[obs], pred[obs], std).sum()
+            assert log_lik[k, q] == pytest.approx(direct, rel=1e-4, abs=1e-3)
+    for k in range(ep.states.shape[0] - 2):
+        direct = guard_log_probs(model.params.guard, model.normaliser(ep.features[k]), cfg.graph.allowed)
+        np.testing.assert_allclose(log_trans[k], direct, rtol=1e-6)
+    np.testing.assert_allclose(np.exp(log_init).sum(), 1.0, rtol=1e-6)
+
+
+def brute_force(log_init, log_trans, log_lik):
+    t, k = log_lik.shape
+    paths = list(itertools.product(range(k), repeat=t))
+    scores = []
+    for path in paths:
+        s = log_init[path[0]] + sum(log_lik[i, q] for i, q in enumerate(path))
+        s += sum(log_trans[i, path[i], path[i + 1]] for i in range(t - 1))
+        scores.append(s)
+    scores = np.array(scores)
+    marginal = logsumexp(scores)
+    weights = np.exp(scores - marginal)
+    smoothed = np.zeros((t, k))
+    for w, path in zip(weights, paths, strict=True):
+        smoothed[np.arange(t), path] += w
+    filtered = np.zeros((t, k))
+    for i in range(t):
+        # p(q_i | data_0..i): enumerate prefixes
+        prefix_scores = {}
+        for path in itertools.product(range(k), repeat=i + 1):
+            s = log_init[path[0]] + sum(log_lik[j, q] for j, q in enumerate(path))
+            s += sum(log_trans[j, path[j], path[j + 1]] for j in range(i))
+            prefix_scores[path] = s
+        total = logsumexp(list(prefix_scores.values()))
+        for path, s in prefix_scores.items():
+            filtered[i, path[-1]] += np.exp(s - total)
+    return marginal, filtered, smoothed, np.array(paths[int(np.argmax(scores))]), scores
+
+
+def test_posteriors_and_likelihoods_match_enumeration_of_all_mode_paths(data):
+    model, ep = short_episode(data)
+    model = copy.copy(model)
+    cfg = model.config
+    # soften the dynamics so that every mode has weight and the check is not trivial
+    model.params = model.params._replace(
+        dynamics=model.params.dynamics._replace(log_noise_std=model.params.dynamics.log_noise_std + 3.0)
+    )
+    terms = [
+        np.asarray(a, dtype=np.float64) for a in episode_terms(model.params, cfg, model.vehicle, model.normaliser, ep)
+    ]
+    marginal, filtered, smoothed, best, scores = brute_force(*terms)
+    post = model.posterior(ep)
+    assert float(post.marginal_log_likelihood) == pytest.approx(marginal, rel=1e-5)
+    mll, n = marginal_log_likelihood(model.params, cfg, model.vehicle, model.normaliser, ep)
+    assert float(mll) == pytest.approx(marginal, rel=1e-5) and float(n) == ep.states.shape[0] - 1
+    np.testing.assert_allclose(post.filtered, filtered, atol=1e-4)
+    np.testing.assert_allclose(post.smoothed, smoothed, atol=1e-4)
+    np.testing.assert_array_equal(post.viterbi, best)
+    assert smoothed.max(axis=1).min() > 0.05  # several modes carry weight somewhere
+    # the supervised log-likelihood is the score of the labelled path
+    labels = tuple(int(q) for q in np.asarray(ep.labels[:-1]))
+    sup, _ = supervised_log_likelihood(model.params, cfg, model.vehicle, model.normaliser, ep)
+    paths = list(itertools.product(range(3), repeat=len(labels)))
+    assert float(sup) == pytest.approx(scores[paths.index(labels)], rel=1e-5)
+
+
+def test_streaming_posterior_equals_the_batch_filter(data):
+    model, states, modes, pos, vel, present = data
+    ep = model.episode(states[1, :120], pos[1, :120], vel[1, :120], present[1, :120])
+    batch = np.asarray(model.posterior(ep).filtered)
+    stream = model.stream()
+    assert stream.update(states[1, 0], pos[1, 0], vel[1, 0], present[1, 0]) is None
+    online = np.stack(
+        [np.asarray(stream.update(states[1, k], pos[1, k], vel[1, k], present[1, k])) for k in range(1, 120)]
+    )
+    np.testing.assert_allclose(online, batch, atol=1e-4)
+    assert float(stream.marginal_log_likelihood) == pytest.approx(
+        float(model.posterior(ep).marginal_log_likelihood), rel=1e-4
+    )
+
+
+def test_marginal_likelihood_gradient_matches_finite_differences(data):
+    model, ep = short_episode(data, length=40)
+    cfg = model.config
+
+    def mll(scale, speed):
+        d = model.params.dynamics
+        params = model.params._replace(
+            dynamics=d._replace(
+                lateral_scale=d.lateral_scale.at[2].set(scale),
+                lateral_speed=d.lateral_speed.at[1].set(speed),
+                log_noise_std=d.log_noise_std + 1.0,
+            )
+        )
+        return marginal_log_likelihood(params, cfg, model.vehicle, model.normaliser, ep)[0]
+
+    g = jax.grad(mll, argnums=(0, 1))(1.2, 0.3)
+    assert all(np.isfinite(v) for v in g)
+    for i, h in ((0, 1e-2), (1, 1e-2)):
+        args_p, args_m = [1.2, 0.3], [1.2, 0.3]
+        args_p[i] += h
+        args_m[i] -= h
+        fd = (float(mll(*args_p)) - float(mll(*args_m))) / (2 * h)
+        assert float(g[i]) == pytest.approx(fd, rel=2e-2, abs=1e-2)
+
+
+def test_batched_posterior_equals_one_at_a_time(data):
+    model, states, modes, pos, vel, present = data
+    eps = [model.episode(states[e, :60], pos[e, :60], vel[e, :60], present[e, :60]) for e in range(2)]
+    batch = jax.tree_util.tree_map(lambda *a: jnp.stack(a), *eps)
+    post = model.posterior(batch)
+    for e in range(2):
+        np.testing.assert_allclose(post.smoothed[e], model.posterior(eps[e]).smoothed, atol=1e-5)
+
+
+def test_sampling_is_reproducible_and_moves_through_the_modes(data):
+    model, states, modes, pos, vel, present = data
+    again = simulate_episodes(model, 2, 400, seed=7)
+    np.testing.assert_array_equal(again[1], modes)
+    np.testing.assert_allclose(again[0], states, atol=1e-6)
+    assert set(np.unique(modes)) == {0, 1, 2}
+    assert np.all(np.isfinite(states))
