@@ -340,10 +340,11 @@ def main(argv: list[str] | None = None) -> None:
 NOTES = """\
 Per sequence-step times are medians of repeats, float32, in one process. filterpy runs predict() +
 update() per step in a Python loop over a few thousand steps (without its log-likelihood, which costs
-more); dynamax and ours are jitted. Our Kalman filter returns more than dynamax's (predicted means and
-covariances, innovations, innovation covariances and per-step log-likelihoods) and, fully observed,
-is called with nan_is_missing=False so that the covariance recursion is shared by the batch; the
-masked row shows the per-track cost when tracks miss detections, which dynamax cannot represent.
+more); dynamax and ours are jitted. Our Kalman filter returns more than dynamax's (innovations, innovation
+covariances and per-step log-likelihoods besides the filtered means, covariances and log-likelihood)
+and, fully observed, is called with nan_is_missing=False so that the covariance recursion is shared by
+the batch; the masked row shows the per-track cost when tracks miss detections, which dynamax cannot
+represent.
 Our forward filter works in log space throughout (exact for transitions below exp(-87), which float32
 probabilities cannot hold, and with finite gradients where a probability-space filter overflows);
 dynamax's works on probabilities, so it is shown both with the probabilities precomputed and with

@@ -61,8 +61,6 @@ class KalmanFilterResult(NamedTuple):
         log_likelihood: scalar ``log p(y_{0:T-1})`` of the observed components (nats).
         filtered_means: ``[T, D]`` mean of ``x_t`` given ``y_{0:t}``.
         filtered_covs: ``[T, D, D]``.
-        predicted_means: ``[T, D]`` mean of ``x_t`` given ``y_{0:t-1}`` (the prior of step ``t``).
-        predicted_covs: ``[T, D, D]``.
         innovations: ``[T, M]`` ``y_t - H predicted_mean_t``, 0 for missing components.
         innovation_covs: ``[T, M, M]`` ``H P H^T + R``; rows/columns of missing components are those
             of the identity.
@@ -72,8 +70,6 @@ class KalmanFilterResult(NamedTuple):
     log_likelihood: jax.Array
     filtered_means: jax.Array
     filtered_covs: jax.Array
-    predicted_means: jax.Array
-    predicted_covs: jax.Array
     innovations: jax.Array
     innovation_covs: jax.Array
     step_log_likelihoods: jax.Array
@@ -167,13 +163,13 @@ def _kalman_filter(params: LinearGaussianSSM, measurements: jax.Array, observed:
         post_mean, post_cov, innovation, innovation_cov, log_lik = masked_update(
             prior_mean, prior_cov, H, R, measurement, is_observed)
         next_mean, next_cov = predict(post_mean, post_cov, F, Q)
-        outputs = (post_mean, post_cov, prior_mean, prior_cov, innovation, innovation_cov, log_lik)
+        outputs = (post_mean, post_cov, innovation, innovation_cov, log_lik)
         return (next_mean, next_cov), outputs
 
     _, outputs = jax.lax.scan(step, (mean, cov), (measurements, observed))
-    filtered_means, filtered_covs, predicted_means, predicted_covs, innovations, s, step_ll = outputs
-    return KalmanFilterResult(jnp.sum(step_ll), filtered_means, filtered_covs, predicted_means,
-                              predicted_covs, innovations, s, step_ll)
+    filtered_means, filtered_covs, innovations, innovation_covs, step_ll = outputs
+    return KalmanFilterResult(jnp.sum(step_ll), filtered_means, filtered_covs, innovations,
+                              innovation_covs, step_ll)
 
 
 @jax.jit
@@ -183,7 +179,9 @@ def _rts_backward(params: LinearGaussianSSM, filtered: KalmanFilterResult) -> Ka
 
     def step(carry, inputs):
         next_smoothed_mean, next_smoothed_cov = carry
-        filtered_mean, filtered_cov, next_predicted_mean, next_predicted_cov = inputs
+        filtered_mean, filtered_cov = inputs
+        # The prediction is recomputed rather than stored by the filter: cheaper than writing it.
+        next_predicted_mean, next_predicted_cov = predict(filtered_mean, filtered_cov, F, Q)
         chol = _linalg.cholesky(next_predicted_cov)
         gain = _linalg.cho_solve(chol, _linalg.matmul(F, filtered_cov)).T
         mean = filtered_mean + _linalg.matvec(gain, next_smoothed_mean - next_predicted_mean)
@@ -194,8 +192,7 @@ def _rts_backward(params: LinearGaussianSSM, filtered: KalmanFilterResult) -> Ka
         return (mean, cov), (mean, cov, gain)
 
     last = (filtered.filtered_means[-1], filtered.filtered_covs[-1])
-    inputs = (filtered.filtered_means[:-1], filtered.filtered_covs[:-1],
-              filtered.predicted_means[1:], filtered.predicted_covs[1:])
+    inputs = (filtered.filtered_means[:-1], filtered.filtered_covs[:-1])
     _, (means, covs, gains) = jax.lax.scan(step, last, inputs, reverse=True)
     smoothed_means = jnp.concatenate([means, last[0][None]], axis=0)
     smoothed_covs = jnp.concatenate([covs, last[1][None]], axis=0)
