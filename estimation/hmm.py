@@ -116,10 +116,19 @@ def logsumexp(values: jax.Array, axis: int = -1) -> jax.Array:
 
 
 def _normalise(log_weights: jax.Array) -> tuple[jax.Array, jax.Array]:
-    """``(log_weights - log_norm, log_norm)`` for ``log_weights [K]``."""
-    log_norm = logsumexp(log_weights)
-    safe_norm = jnp.where(jnp.isfinite(log_norm), log_norm, 0.0)
-    return log_weights - safe_norm, log_norm
+    """``(log_weights - log_norm, log_norm)`` for ``log_weights [K]``.
+
+    The maximum is subtracted before the small ``log sum exp`` remainder, so the normalised values
+    keep float32 resolution when the weights are large (``w - (top + r)`` would round at ``top``).
+    """
+    top = jnp.max(log_weights)
+    top = jax.lax.stop_gradient(jnp.where(jnp.isfinite(top), top, 0.0))
+    shifted = log_weights - top
+    total = jnp.sum(jnp.exp(shifted))
+    positive = total > 0
+    remainder = jnp.where(positive, jnp.log(jnp.where(positive, total, 1.0)), -jnp.inf)
+    safe_remainder = jnp.where(positive, remainder, 0.0)
+    return shifted - safe_remainder, top + remainder
 
 
 def _condition(log_predicted: jax.Array, log_likelihood: jax.Array):

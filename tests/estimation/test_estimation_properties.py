@@ -28,7 +28,7 @@ def _assert_spd(covs):
     assert np.all(np.linalg.eigvalsh(covs.astype(np.float64)) > 0)
 
 
-@settings(max_examples=4, deadline=None)
+@settings(max_examples=4, deadline=None, derandomize=True)
 @given(dt=st.sampled_from([1 / 60, 0.1, 0.5]), log_q=st.floats(-6.0, 3.0),
        log_r=st.floats(-4.0, 2.0), miss=st.floats(0.0, 0.9), seed=st.integers(0, 2**16))
 def test_covariances_stay_positive_definite_over_1e5_float32_steps(dt, log_q, log_r, miss, seed):
@@ -66,7 +66,7 @@ def _hmm_problems(draw, extreme=1e6):
     return log_init, logits.astype(np.float32), mask, log_lik
 
 
-@settings(max_examples=40, deadline=None)
+@settings(max_examples=40, deadline=None, derandomize=True)
 @given(problem=_hmm_problems())
 def test_posteriors_sum_to_one_and_stay_finite_for_extreme_inputs(problem):
     log_init, logits, mask, log_lik = problem
@@ -100,7 +100,7 @@ def test_posteriors_sum_to_one_and_stay_finite_for_extreme_inputs(problem):
     assert np.all(np.isfinite(np.asarray(jax.grad(smoothed_objective)(jnp.asarray(log_lik)))))
 
 
-@settings(max_examples=10, deadline=None)
+@settings(max_examples=10, deadline=None, derandomize=True)
 @given(scale=st.sampled_from([1e-3, 1.0, 1e3]), offset=st.floats(-1e4, 1e4),
        seed=st.integers(0, 2**16))
 def test_kalman_values_and_gradients_are_finite_for_extreme_inputs(scale, offset, seed):

@@ -34,7 +34,7 @@ def _van_loan(order, dt, q):
     return f, f @ exp[:n, n:]
 
 
-@settings(max_examples=25, deadline=None)
+@settings(max_examples=25, deadline=None, derandomize=True)
 @given(dt=st.floats(1e-3, 5.0), q=st.floats(1e-3, 1e3))
 def test_constant_velocity_and_acceleration_are_exact(dt, q):
     for order, model in ((2, constant_velocity), (3, constant_acceleration)):
