@@ -348,7 +348,11 @@ represent.
 Our forward filter works in log space throughout (exact for transitions below exp(-87), which float32
 probabilities cannot hold, and with finite gradients where a probability-space filter overflows);
 dynamax's works on probabilities, so it is shown both with the probabilities precomputed and with
-exp() of the same log matrices inside the timed call."""
+exp() of the same log matrices inside the timed call. A log-space step costs K^2 exponentials and
+K + 1 logs inside the loop against K exponentials and one log for a probability-space step: that, not
+the bookkeeping, is the gap. A single Kalman track is bound by the cost of one iteration of XLA's CPU
+while loop (about a microsecond), so the 500x over filterpy needs batching; batched and fully
+observed, most of the time is writing the shared covariances that vmap copies into every track."""
 
 
 if __name__ == "__main__":
