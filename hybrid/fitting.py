@@ -62,7 +62,7 @@ def _project(params: HybridParams) -> HybridParams:
     return params._replace(
         dynamics=d._replace(
             lateral_speed=jnp.maximum(d.lateral_speed, 1e-2),
-            lateral_scale=jnp.maximum(d.lateral_scale, 1e-2),
+            lateral_gain=jnp.maximum(d.lateral_gain, 1e-2),
             log_noise_std=jnp.clip(d.log_noise_std, -12.0, 3.0),
             controls=c._replace(
                 desired_speed=jnp.maximum(c.desired_speed, 1.0),
@@ -70,6 +70,36 @@ def _project(params: HybridParams) -> HybridParams:
             ),
         )
     )
+
+
+def _polish(params, loss, train, n_total, mask, n_iter):
+    """Full-batch L-BFGS on the trainable leaves."""
+
+    def objective(p):
+        return loss(p, train, n_total)
+
+    def masked_grad(p):
+        value, grad = jax.value_and_grad(objective)(p)
+        return value, jax.tree_util.tree_map(lambda g, m: jnp.where(m, g, 0.0), grad, mask)
+
+    solver = optax.lbfgs()
+
+    @jax.jit
+    def run(p):
+        def body(carry, _):
+            p, state = carry
+            value, grad = masked_grad(p)
+            updates, state = solver.update(grad, state, p, value=value, grad=grad, value_fn=objective)
+            updates = jax.tree_util.tree_map(lambda u, m: jnp.where(m, u, 0.0), updates, mask)
+            return (_project(optax.apply_updates(p, updates)), state), value
+
+        (p, _), values = jax.lax.scan(body, (p, solver.init(p)), None, length=n_iter)
+        return p, values
+
+    polished, values = run(params)
+    if not bool(jnp.isfinite(values[-1])):
+        return params
+    return polished
 
 
 def make_loss(
@@ -115,13 +145,16 @@ def fit(
     l2: float = 1e-3,
     l1: float = 0.0,
     mask: HybridParams | None = None,
+    polish_steps: int = 50,
     key=None,
 ):
     """Fit ``params`` to batched ``train`` episodes (leading axis ``B``); returns ``(params, FitHistory)``.
 
-    The default optimiser is Adam (learning rate 1e-2) with gradient clipping. With ``validation`` episodes the
-    parameters of the best validation loss are returned and the fit stops after ``patience`` evaluations without
-    improvement; without them, the last parameters.
+    Minibatch phase: ``optimizer`` (default Adam, learning rate decaying from 0.1 to 1e-4 on a cosine, gradients
+    clipped) for up to ``n_steps`` steps of ``batch_size`` episodes. With ``validation`` episodes the parameters
+    of the best validation loss are kept and the phase stops after ``patience`` evaluations without improvement.
+    Polish phase: up to ``polish_steps`` full-batch L-BFGS iterations from there, which take the estimate to the
+    optimum that minibatch noise leaves a little way off; kept unless the validation loss gets worse.
     """
     n_episodes = int(train.states.shape[0])
     if n_episodes == 0:
@@ -129,7 +162,9 @@ def fit(
     if not batch_size >= 1:
         raise ValueError(f"batch_size must be >= 1, got {batch_size}")
     batch_size = min(batch_size, n_episodes)
-    optimizer = optimizer or optax.chain(optax.clip_by_global_norm(10.0), optax.adam(1e-2))
+    if optimizer is None:
+        schedule = optax.cosine_decay_schedule(1e-1, n_steps, alpha=1e-3)
+        optimizer = optax.chain(optax.clip_by_global_norm(10.0), optax.adam(schedule))
     mask = mask if mask is not None else trainable_mask(params, learn_label_noise=label_noise)
     loss = make_loss(config, vehicle, normaliser, objective, label_noise, l2, l1)
     n_total = float(np.asarray(train.weights).sum())
@@ -170,6 +205,13 @@ def fit(
                         break
     if validation is None:
         best, best_step = params, step
+    if polish_steps > 0:
+        polished = _polish(best, loss, train, n_total, mask, polish_steps)
+        if validation is None or float(evaluate(polished, validation)) <= float(evaluate(best, validation)) + 1e-7:
+            best = polished
+            history["step"].append(history["step"][-1] + polish_steps if history["step"] else polish_steps)
+            history["train_loss"].append(float(evaluate(best, train)))
+            history["val_loss"].append(float(evaluate(best, validation)) if validation is not None else float("nan"))
     return best, FitHistory(
         history["step"],
         history["train_loss"],

@@ -9,7 +9,8 @@ must be Markov in ``(x, traffic)``, so each mode's lateral law is a state feedba
 * CHANGE: the next lane centre in the direction the car moves laterally (the other lane while it barely
   moves), so the target stays the new lane after the car has crossed the line.
 
-The car follows the lateral speed ``lateral_speed_q * tanh((target - y) / lateral_scale_q)`` through the
+The car follows the lateral speed ``v_q tanh(g_q (target - y) / v_q)`` (``v_q = lateral_speed``, ``g_q =
+lateral_gain``: the gain near the target, the speed far from it) through the
 speed-scheduled LQR of ``dynamics``; speed comes from IDM (PREPARE also matches the other lane's gap).
 ``log p(x_{k+1} | x_k, q) = log N(x_{k+1}[obs]; F_q(x_k)[obs], diag(sigma_q^2))`` on the observed components.
 """
@@ -49,14 +50,14 @@ class ModeDynamicsParams(NamedTuple):
         controls: the controller parameters shared by the modes (LQR schedule, desired speed, IDM,
             ``prepare_offset``, gap gains).
         lateral_speed: ``[3]`` largest lateral speed of KEEP, PREPARE, CHANGE [m/s].
-        lateral_scale: ``[3]`` offset from the target at which that speed is reached (tanh scale) [m].
+        lateral_gain: ``[3]`` lateral speed per metre of offset near the target [1/s].
         log_noise_std: ``[K, O]`` log standard deviation of the one-step prediction error of each mode on each
             observed component (units of the component).
     """
 
     controls: ControllerParams
     lateral_speed: jnp.ndarray
-    lateral_scale: jnp.ndarray
+    lateral_gain: jnp.ndarray
     log_noise_std: jnp.ndarray
 
 
@@ -66,7 +67,7 @@ def default_mode_dynamics(controls: ControllerParams, n_modes: int = 3, observed
     return ModeDynamicsParams(
         controls=controls,
         lateral_speed=jnp.array([0.4, 0.3, 1.2]),
-        lateral_scale=jnp.array([0.8, 0.4, 1.2]),
+        lateral_gain=jnp.array([0.5, 0.75, 1.0]),
         log_noise_std=jnp.asarray(np.tile(noise, (n_modes, 1)), dtype=jnp.float32),
     )
 
@@ -98,7 +99,8 @@ def mode_control(
     """``[2]`` control of a base mode (int, may be traced) from the state and the traffic."""
     y = ego_state[PY]
     target = lateral_target(base_mode, ego_state, context, params, road)
-    speed_ref = params.lateral_speed[base_mode] * jnp.tanh((target - y) / params.lateral_scale[base_mode])
+    speed = params.lateral_speed[base_mode]
+    speed_ref = speed * jnp.tanh(params.lateral_gain[base_mode] * (target - y) / speed)
     steer = track_lateral_reference(ego_state, y, speed_ref, 0.0, params.controls.gains, vehicle)
     c = params.controls
     idm = c.idm._replace(desired_speed=c.desired_speed)

@@ -128,7 +128,7 @@ def test_marginal_likelihood_gradient_matches_finite_differences(data):
         d = model.params.dynamics
         params = model.params._replace(
             dynamics=d._replace(
-                lateral_scale=d.lateral_scale.at[2].set(scale),
+                lateral_gain=d.lateral_gain.at[2].set(scale),
                 lateral_speed=d.lateral_speed.at[1].set(speed),
                 log_noise_std=d.log_noise_std + 1.0,
             )

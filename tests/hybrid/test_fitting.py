@@ -1,0 +1,168 @@
+"""Parameter recovery: data sampled from a known hybrid driver, fitted with and without labels."""
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from hybrid.guards import guard_in_raw_units, transition_log_matrices
+from hybrid.joint import episode_terms
+from hybrid.model import HybridModel
+from tests.hybrid.scenarios import simulate_episodes, true_model
+
+N_EPISODES, N_FRAMES = 72, 900  # 64 700 labelled steps
+KEY_WEIGHTS = (((0, 1), "lead_TTC"), ((1, 2), "other_behind_dx"), ((2, 0), "ego_heading"))
+
+
+@pytest.fixture(scope="module")
+def dataset():
+    truth = true_model()
+    states, modes, pos, vel, present = simulate_episodes(truth, N_EPISODES, N_FRAMES, seed=11)
+    model = HybridModel()
+    eps = [model.episode(states[e], pos[e], vel[e], present[e], labels=modes[e]) for e in range(N_EPISODES)]
+    batch = jax.tree_util.tree_map(lambda *a: jnp.stack(a), *eps)
+    train = jax.tree_util.tree_map(lambda a: a[:60], batch)
+    validation = jax.tree_util.tree_map(lambda a: a[60:], batch)
+    return truth, train, validation, modes
+
+
+def perturbed_model():
+    """Start far from the truth: slower, wider lateral laws, 3x the noise, another drift and speed."""
+    model = HybridModel()
+    d = model.params.dynamics
+    d = d._replace(
+        lateral_speed=d.lateral_speed * 0.6,
+        lateral_gain=d.lateral_gain * 1.6,
+        log_noise_std=d.log_noise_std + np.log(3.0),
+        controls=d.controls._replace(prepare_offset=0.2, desired_speed=16.0),
+    )
+    model.params = model.params._replace(dynamics=d)
+    return model
+
+
+def dynamics_vector(d):
+    return jnp.concatenate(
+        [
+            d.lateral_speed,
+            d.lateral_gain,
+            d.log_noise_std.ravel(),
+            jnp.stack([d.controls.prepare_offset, d.controls.desired_speed]),
+        ]
+    )
+
+
+def with_dynamics_vector(d, v):
+    k = d.log_noise_std.size
+    return d._replace(
+        lateral_speed=v[:3],
+        lateral_gain=v[3:6],
+        log_noise_std=v[6 : 6 + k].reshape(d.log_noise_std.shape),
+        controls=d.controls._replace(prepare_offset=v[6 + k], desired_speed=v[7 + k]),
+    )
+
+
+def dynamics_standard_errors(model, episodes):
+    """sqrt(diag(H^-1)) of the labelled emission log-likelihood in the dynamics parameters."""
+    d0 = model.params.dynamics
+
+    def neg_loglik(v):
+        params = model.params._replace(dynamics=with_dynamics_vector(d0, v))
+
+        def one(ep):
+            _, _, log_lik = episode_terms(params, model.config, model.vehicle, model.normaliser, ep)
+            return jnp.sum(log_lik[jnp.arange(log_lik.shape[0]), ep.labels[:-1]])
+
+        return -jnp.sum(jax.lax.map(one, episodes))
+
+    with jax.enable_x64(True):  # 65 000 terms: the curvature needs float64 sums
+        v0 = dynamics_vector(d0).astype(jnp.float64)
+        hessian = jax.jit(jax.hessian(neg_loglik))(v0)
+    return np.sqrt(np.diag(np.linalg.inv(np.asarray(hessian, dtype=np.float64))))
+
+
+def guard_contrast_standard_errors(model, episodes):
+    """Standard errors of the off-diagonal allowed guard entries (contrasts to staying), raw feature units."""
+    allowed = model.config.graph.allowed
+    edges = [(i, j) for i in range(3) for j in range(3) if allowed[i, j] and i != j]
+    g0 = model.params.guard
+    f = g0.weights.shape[-1]
+
+    def with_vector(v):
+        bias, weights = g0.bias, g0.weights
+        for n, (i, j) in enumerate(edges):
+            block = v[n * (f + 1) : (n + 1) * (f + 1)]
+            bias, weights = bias.at[i, j].set(block[0]), weights.at[i, j].set(block[1:])
+        return g0._replace(bias=bias, weights=weights)
+
+    def neg_loglik(v):
+        guard = with_vector(v)
+
+        def one(ep):
+            lm = transition_log_matrices(guard, model.normaliser(ep.features[:-2]), allowed)
+            labels = ep.labels[:-1]
+            return jnp.sum(lm[jnp.arange(lm.shape[0]), labels[:-1], labels[1:]])
+
+        return -jnp.sum(jax.lax.map(one, episodes))
+
+    v0 = jnp.concatenate([jnp.concatenate([g0.bias[i, j][None], g0.weights[i, j]]) for i, j in edges])
+    with jax.enable_x64(True):
+        cov = np.linalg.pinv(np.asarray(jax.jit(jax.hessian(neg_loglik))(v0.astype(jnp.float64)), dtype=np.float64))
+    se = {}
+    for n, (i, j) in enumerate(edges):
+        w_se = np.sqrt(np.diag(cov)[n * (f + 1) + 1 : (n + 1) * (f + 1)])
+        se[(i, j)] = w_se / np.asarray(model.normaliser.scale)
+    return se
+
+
+def raw_contrast(guard, normaliser, edge, feature_index):
+    raw = guard_in_raw_units(guard, normaliser.mean, normaliser.scale)
+    i, j = edge
+    return float(raw.weights[i, j, feature_index] - raw.weights[i, i, feature_index])
+
+
+@pytest.mark.slow
+def test_supervised_fit_recovers_guard_and_dynamics_within_a_few_standard_errors(dataset):
+    truth, train, validation, _ = dataset
+    model = perturbed_model()
+    model.fit(
+        train, validation, objective="supervised", n_steps=500, batch_size=12, l2=1e-4, eval_every=10, patience=15
+    )
+    assert model.history.val_loss[-1] < model.history.val_loss[0]
+    names = model.config.spec.names
+    # dynamics: every parameter within 4 standard errors (and the SEs are small: the data say a lot)
+    se = dynamics_standard_errors(model, train)
+    fitted = np.asarray(dynamics_vector(model.params.dynamics))
+    target = np.asarray(dynamics_vector(truth.params.dynamics))
+    z = (fitted - target) / se
+    assert np.all(np.abs(z) < 4.0), (fitted, target, se)
+    # guard: the weights that drive the switches, as contrasts to staying, in raw feature units
+    guard_se = guard_contrast_standard_errors(model, train)
+    for edge, name in KEY_WEIGHTS:
+        k = names.index(name)
+        est = raw_contrast(model.params.guard, model.normaliser, edge, k)
+        true = float(truth.params.guard.weights[edge][k])
+        assert abs(est - true) < 4.0 * guard_se[edge][k] + 0.05 * abs(true), (edge, name, est, true, guard_se[edge][k])
+
+
+@pytest.mark.slow
+def test_latent_fit_recovers_the_dynamics_and_the_modes_from_unlabelled_data(dataset):
+    truth, train, validation, modes = dataset
+    model = perturbed_model()
+    model.fit(train, validation, objective="latent", n_steps=300, batch_size=12, l2=1e-4, eval_every=10, patience=10)
+    d, t = model.params.dynamics, truth.params.dynamics
+    np.testing.assert_allclose(d.lateral_speed, t.lateral_speed, rtol=0.15)
+    np.testing.assert_allclose(d.lateral_gain, t.lateral_gain, rtol=0.25)
+    np.testing.assert_allclose(jnp.exp(d.log_noise_std), jnp.exp(t.log_noise_std), rtol=0.15)
+    assert float(d.controls.desired_speed) == pytest.approx(float(t.controls.desired_speed), rel=0.02)
+    # the switching weights keep their sign and size
+    names = model.config.spec.names
+    for edge, name in KEY_WEIGHTS:
+        k = names.index(name)
+        est = raw_contrast(model.params.guard, model.normaliser, edge, k)
+        true = float(truth.params.guard.weights[edge][k])
+        assert np.sign(est) == np.sign(true) and 0.5 < est / true < 2.0, (edge, name, est, true)
+    # and the smoothed posterior finds the true modes of held-out episodes
+    post = model.posterior(validation)
+    true_modes = modes[60:, :-1]
+    accuracy = float(np.mean(np.asarray(post.smoothed).argmax(-1) == true_modes))
+    assert accuracy > 0.95
