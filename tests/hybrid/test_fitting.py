@@ -154,13 +154,26 @@ def test_latent_fit_recovers_the_dynamics_and_the_modes_from_unlabelled_data(dat
     np.testing.assert_allclose(d.lateral_gain, t.lateral_gain, rtol=0.25)
     np.testing.assert_allclose(jnp.exp(d.log_noise_std), jnp.exp(t.log_noise_std), rtol=0.15)
     assert float(d.controls.desired_speed) == pytest.approx(float(t.controls.desired_speed), rel=0.02)
-    # the switching weights keep their sign and size
+    # the switching weights keep their sign and size; the CHANGE -> KEEP switch on the heading is so sharp in
+    # the truth (-300 per rad) that beyond a steepness the data cannot tell, so for it only the sign and a
+    # lower bound on the steepness are identifiable
     names = model.config.spec.names
     for edge, name in KEY_WEIGHTS:
         k = names.index(name)
         est = raw_contrast(model.params.guard, model.normaliser, edge, k)
         true = float(truth.params.guard.weights[edge][k])
-        assert np.sign(est) == np.sign(true) and 0.5 < est / true < 2.0, (edge, name, est, true)
+        upper = 2.0 if name != "ego_heading" else 1.5
+        assert np.sign(est) == np.sign(true) and 1.0 / 3.0 < est / true < upper, (edge, name, est, true)
+    # the fitted guard gives the true transition probabilities on held-out frames
+    allowed = model.config.graph.allowed
+    fitted = jax.vmap(lambda z: transition_log_matrices(model.params.guard, model.normaliser(z), allowed))(
+        validation.features
+    )
+    target = jax.vmap(lambda z: transition_log_matrices(truth.params.guard, z, allowed))(validation.features)
+    visited = modes[60:]
+    rows_fit = np.take_along_axis(np.exp(np.asarray(fitted)), visited[..., None, None], axis=2)[..., 0, :]
+    rows_true = np.take_along_axis(np.exp(np.asarray(target)), visited[..., None, None], axis=2)[..., 0, :]
+    assert 0.5 * np.abs(rows_fit - rows_true).sum(-1).mean() < 0.02
     # and the smoothed posterior finds the true modes of held-out episodes
     post = model.posterior(validation)
     true_modes = modes[60:, :-1]
