@@ -54,6 +54,8 @@ def jax_worker(sizes, steps, repeats, variant):
     dt = 1.0 / 60.0
 
     def plain_rk4(x, u):
+        u = jax.lax.optimization_barrier(u)  # as rk4_step: the held input is computed once
+
         def deriv(z):
             return vehicle_derivative(z, u, vehicle)
 

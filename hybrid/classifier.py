@@ -75,3 +75,140 @@ def _rows(X, name):
         r, c = np.argwhere(~np.isfinite(X))[0]
         raise ValueError(f"{name} must be finite; NaN or inf at row {r}, column {c}")
     return X
+
+
+def frame_table(episode_id, ego_states, positions, velocities, present) -> np.ndarray:
+    """Rows ``[episode_id, ego_state (8), positions (M x 2), velocities (M x 2), present (M)]``, one per frame.
+
+    Args:
+        episode_id: a number identifying the episode.
+        ego_states: ``[T, 8]``; positions, velocities: ``[T, M, 2]``; present: ``[T, M]``.
+    """
+    ego_states = np.asarray(ego_states, np.float64)
+    t = ego_states.shape[0]
+    positions = np.where(np.asarray(present)[..., None], np.asarray(positions, np.float64), 0.0)
+    velocities = np.where(np.asarray(present)[..., None], np.asarray(velocities, np.float64), 0.0)
+    return np.concatenate(
+        [
+            np.full((t, 1), float(episode_id)),
+            ego_states,
+            positions.reshape(t, -1),
+            velocities.reshape(t, -1),
+            np.asarray(present, np.float64).reshape(t, -1),
+        ],
+        axis=1,
+    )
+
+
+def _split_table(X):
+    """Contiguous episodes of a frame table: list of ``(rows slice, states, positions, velocities, present)``."""
+    X = np.asarray(X, dtype=np.float64)
+    if X.ndim != 2 or X.shape[1] < 14 or (X.shape[1] - 9) % 5:
+        raise ValueError(
+            "X must be a frame table [N, 9 + 5 M] (episode id, ego state, M neighbours' positions, velocities, "
+            f"presence; see frame_table), got shape {list(X.shape)}"
+        )
+    m = (X.shape[1] - 9) // 5
+    ids = X[:, 0]
+    starts = np.flatnonzero(np.r_[True, ids[1:] != ids[:-1]])
+    ends = np.r_[starts[1:], len(ids)]
+    if len(np.unique(ids)) != len(starts):
+        raise ValueError("X must hold each episode's frames contiguously (an episode id appears in two runs)")
+    out = []
+    for a, b in zip(starts, ends, strict=True):
+        rows = X[a:b]
+        if b - a < 3:
+            raise ValueError(f"episode {ids[a]:g} has {b - a} frames; at least 3 are needed")
+        out.append(
+            (
+                slice(a, b),
+                rows[:, 1:9],
+                rows[:, 9 : 9 + 2 * m].reshape(-1, m, 2),
+                rows[:, 9 + 2 * m : 9 + 4 * m].reshape(-1, m, 2),
+                rows[:, 9 + 4 * m :] > 0.5,
+            )
+        )
+    return out
+
+
+class TemporalIntentClassifier(ClassifierMixin, BaseEstimator):
+    """The hybrid model's mode posterior as a scikit-learn classifier over frame tables (see ``frame_table``).
+
+    ``fit`` runs the supervised joint fit on the labelled frames; ``predict_proba`` gives, for frame k, the
+    filtered posterior of the mode driving the step from frame k (``p(q_k | data up to frame k + 1)``; the last
+    frame of an episode gets the guard's one-step prediction), or the smoothed posterior with
+    ``posterior="smoothed"``.
+
+    Args:
+        n_steps, batch_size, l2: passed to the fit.
+        posterior: ``"filtered"`` (causal, one frame of latency) or ``"smoothed"`` (offline).
+    """
+
+    def __init__(self, n_steps: int = 300, batch_size: int = 8, l2: float = 1e-3, posterior: str = "filtered"):
+        self.n_steps = n_steps
+        self.batch_size = batch_size
+        self.l2 = l2
+        self.posterior = posterior
+
+    def _episodes(self, X, y=None):
+        import jax
+        import jax.numpy as jnp
+
+        parts = _split_table(X)
+        length = max(p[1].shape[0] for p in parts)
+        episodes = []
+        for rows, states, pos, vel, present in parts:
+            labels = None if y is None else y[rows]
+            ep = self.model_.episode(states, pos, vel, present, labels=labels)
+            pad = length - states.shape[0]
+            if pad:
+                ep = jax.tree_util.tree_map(lambda a, pad=pad: jnp.concatenate([a, jnp.repeat(a[-1:], pad, 0)]), ep)
+                ep = ep._replace(weights=ep.weights.at[-pad:].set(0.0))
+            episodes.append(ep)
+        return parts, jax.tree_util.tree_map(lambda *a: jnp.stack(a), *episodes)
+
+    def fit(self, X, y):
+        from .model import HybridModel
+
+        if self.posterior not in ("filtered", "smoothed"):
+            raise ValueError(f"posterior must be 'filtered' or 'smoothed', got {self.posterior!r}")
+        y = np.asarray(y)
+        if y.shape != (np.shape(X)[0],):
+            raise ValueError(f"y must have shape [{np.shape(X)[0]}] to match X, got {list(y.shape)}")
+        self.model_ = HybridModel()
+        names = self.model_.graph.names
+        if y.dtype.kind in "US":
+            unknown = sorted(set(y.tolist()) - set(names))
+            if unknown:
+                raise ValueError(f"y holds labels {unknown} that are not modes {list(names)}")
+            codes = np.array([names.index(v) for v in y])
+            self.classes_ = np.array(names)
+        else:
+            codes = self.model_.graph.check_labels(y, "y")
+            self.classes_ = np.arange(len(names))
+        _, batch = self._episodes(X, codes)
+        self.model_.fit(batch, objective="supervised", n_steps=self.n_steps, batch_size=self.batch_size, l2=self.l2)
+        self.n_features_in_ = np.shape(X)[1]
+        return self
+
+    def predict_proba(self, X):
+        import jax
+        import jax.numpy as jnp
+
+        from .guards import guard_log_probs
+
+        check_is_fitted(self, "model_")
+        parts, batch = self._episodes(X)
+        post = self.model_.posterior(batch)
+        probs = np.asarray(post.smoothed if self.posterior == "smoothed" else post.filtered, dtype=np.float64)
+        out = np.zeros((np.shape(X)[0], len(self.classes_)))
+        m = self.model_
+        for e, (rows, *_rest) in enumerate(parts):
+            n = rows.stop - rows.start
+            out[rows.start : rows.stop - 1] = probs[e, : n - 1]
+            last = guard_log_probs(m.params.guard, m.normaliser(batch.features[e, n - 2]), m.graph.allowed)
+            out[rows.stop - 1] = np.asarray(jnp.exp(jax.nn.logsumexp(jnp.log(probs[e, n - 2])[:, None] + last, 0)))
+        return out / out.sum(axis=1, keepdims=True)
+
+    def predict(self, X):
+        return self.classes_[np.argmax(self.predict_proba(X), axis=1)]

@@ -256,7 +256,7 @@ def episode_features(
     spec = spec.check()
     ego_states = jnp.asarray(ego_states)
     positions, velocities, present = jnp.asarray(positions), jnp.asarray(velocities), jnp.asarray(present)
-    _check_episode(ego_states, positions, velocities, present)
+    check_episode(ego_states, positions, velocities, present)
     positions = jnp.where(present[..., None], positions, 0.0)
     velocities = jnp.where(present[..., None], velocities, 0.0)
     return _episode_features(ego_states, positions, velocities, present.astype(bool), road, spec)
@@ -285,7 +285,7 @@ def features_from_tracks(ego_states, track_means, track_valid, road: Road = Road
     return episode_features(ego_states, track_means[..., :2], track_means[..., 2:4], track_valid, road, spec)
 
 
-def _check_episode(ego_states, positions, velocities, present):
+def check_episode(ego_states, positions, velocities, present):
     if ego_states.ndim != 2 or ego_states.shape[1] != 8:
         raise ValueError(f"ego_states must have shape [T, 8], got {list(ego_states.shape)}")
     t = ego_states.shape[0]

@@ -12,7 +12,7 @@ from dynamics.params import VehicleParams
 from dynamics.road import Road
 
 from .environment import episode_environment
-from .features import FeatureSpec, Normaliser, episode_features, fit_normaliser
+from .features import FeatureSpec, Normaliser, _episode_features, check_episode, episode_features, fit_normaliser
 from .fitting import SUPERVISED, fit
 from .guards import init_guard
 from .joint import Episode, HybridConfig, HybridParams
@@ -20,6 +20,14 @@ from .mode_dynamics import OBSERVED, default_mode_dynamics
 from .modes import ModeGraph, three_mode_graph
 from .posterior import StreamingPosterior, episode_posterior
 from .sampling import sample_rollout
+
+
+@jax.jit(static_argnames=("road", "spec"))
+def _batch_features(ego_states, positions, velocities, present, road, spec):
+    def one(x, p, v, m):
+        return _episode_features(x, p, v, m, road, spec), episode_environment(x, p, v, m, road, spec)
+
+    return jax.vmap(one)(ego_states, positions, velocities, present)
 
 
 class HybridModel:
@@ -55,6 +63,8 @@ class HybridModel:
             initial_logits=jnp.zeros(k),
             label_logits=jnp.asarray(np.where(np.eye(k, dtype=bool), 3.0, 0.0), dtype=jnp.float32),
         )
+        # every leaf an array of the default float type, so that files round-trip exactly
+        self.params = jax.tree_util.tree_map(lambda a: jnp.asarray(a, dtype=jnp.result_type(float)), self.params)
         self.normaliser = Normaliser(jnp.zeros(f), jnp.ones(f))
         self.history = None
 
@@ -78,6 +88,36 @@ class HybridModel:
             labels = self.graph.check_labels(labels)
         weights = np.ones(t - 1, np.float32) if weights is None else np.asarray(weights, np.float32)
         return Episode(jnp.asarray(ego_states, jnp.float32), raw, contexts, jnp.asarray(labels), jnp.asarray(weights))
+
+    def episodes(self, ego_states, positions, velocities, present, labels=None) -> Episode:
+        """Package a batch of equal-length episodes at once: ``[E, T, 8]``, ``[E, T, M, 2]`` x2, ``[E, T, M]``,
+        ``[E, T]`` -> an ``Episode`` with a leading ``E`` axis (vectorised; for many episodes)."""
+        ego_states = np.asarray(ego_states, np.float32)
+        if ego_states.ndim != 3 or ego_states.shape[-1] != 8:
+            raise ValueError(f"ego_states must have shape [E, T, 8], got {list(ego_states.shape)}")
+        e, t = ego_states.shape[:2]
+        if t < 3:
+            raise ValueError(f"an episode needs at least 3 frames, got {t}")
+
+        def as_one_long_episode(a):
+            return jnp.asarray(np.asarray(a).reshape((e * t, *np.shape(a)[2:])))
+
+        check_episode(*(as_one_long_episode(a) for a in (ego_states, positions, velocities, present)))
+        labels = np.zeros((e, t), np.int32) if labels is None else self.graph.check_labels(labels)
+        if labels.shape != (e, t):
+            raise ValueError(f"labels must have shape [E={e}, T={t}], got {list(labels.shape)}")
+        present = np.asarray(present, bool)
+        positions = np.where(present[..., None], np.asarray(positions, np.float32), 0.0)
+        velocities = np.where(present[..., None], np.asarray(velocities, np.float32), 0.0)
+        raw, contexts = _batch_features(
+            jnp.asarray(ego_states),
+            jnp.asarray(positions),
+            jnp.asarray(velocities),
+            jnp.asarray(present),
+            self.config.road,
+            self.config.spec,
+        )
+        return Episode(jnp.asarray(ego_states), raw, contexts, jnp.asarray(labels), jnp.ones((e, t - 1), jnp.float32))
 
     def check_transitions(self, episodes: Episode) -> None:
         """Raise ``ValueError`` naming the first labelled transition the graph forbids."""

@@ -1,0 +1,143 @@
+"""The object layer: files, bad input, the scikit-learn temporal classifier, the label-noise fit."""
+
+import json
+import zipfile
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+from sklearn.model_selection import GroupKFold, cross_val_score
+
+from hybrid.classifier import TemporalIntentClassifier, frame_table
+from hybrid.features import STANDARD, FeatureSpec
+from hybrid.model import HybridModel
+from tests.hybrid.scenarios import simulate_episodes, true_model
+
+
+@pytest.fixture(scope="module")
+def data():
+    model = true_model()
+    return model, *simulate_episodes(model, 6, 600, seed=5)
+
+
+def batch_of(model, states, modes, pos, vel, present):
+    eps = [model.episode(states[e], pos[e], vel[e], present[e], labels=modes[e]) for e in range(len(states))]
+    return jax.tree_util.tree_map(lambda *a: jnp.stack(a), *eps)
+
+
+def test_save_and_load_round_trip(tmp_path, data):
+    model, states, modes, pos, vel, present = data
+    model.normaliser = model.normaliser._replace(mean=model.normaliser.mean + 0.1)
+    path = model.save(tmp_path / "models" / "driver.npz")
+    assert sorted(p.name for p in path.parent.iterdir()) == ["driver.npz"]  # no temporary file left
+    loaded = HybridModel.load(path)
+    assert loaded.config == model.config
+    assert loaded.config.spec.names == model.config.spec.names
+    for a, b in zip(jax.tree_util.tree_leaves(loaded.params), jax.tree_util.tree_leaves(model.params), strict=True):
+        np.testing.assert_array_equal(a, b)
+    ep = model.episode(states[0], pos[0], vel[0], present[0])
+    np.testing.assert_allclose(loaded.posterior(ep).smoothed, model.posterior(ep).smoothed, atol=1e-6)
+    model.normaliser = model.normaliser._replace(mean=model.normaliser.mean - 0.1)
+
+
+def test_corrupt_and_mismatched_files_get_clear_errors(tmp_path, data):
+    model = data[0]
+    path = model.save(tmp_path / "m.npz")
+    with pytest.raises(ValueError, match="was fitted with features"):
+        HybridModel.load(path).__class__  # loads fine
+        from hybrid.model_io import load_model
+
+        load_model(path, expected_spec=FeatureSpec(kind=STANDARD))
+    truncated = tmp_path / "truncated.npz"
+    truncated.write_bytes(path.read_bytes()[:2000])
+    with pytest.raises(ValueError, match="not a readable hybrid-intent model file"):
+        HybridModel.load(truncated)
+    # an edited array fails its checksum
+    edited = tmp_path / "edited.npz"
+    with np.load(path) as f:
+        arrays = {k: f[k] for k in f.files}
+    header = json.loads(str(arrays["__header__"]))
+    key = header["array_keys"]["['params'].guard.bias"]
+    arrays[key] = arrays[key] + 1.0
+    np.savez(edited, **arrays)
+    with pytest.raises(ValueError, match=r"corrupt: array \['params'\]\.guard\.bias does not match its checksum"):
+        HybridModel.load(edited)
+    header["schema_version"] = 99
+    arrays["__header__"] = np.array(json.dumps(header))
+    newer = tmp_path / "newer.npz"
+    np.savez(newer, **arrays)
+    with pytest.raises(ValueError, match="schema version 99"):
+        HybridModel.load(newer)
+    with zipfile.ZipFile(tmp_path / "other.npz", "w") as z:
+        z.writestr("x.npy", b"nonsense")
+    with pytest.raises(ValueError, match="not a readable"):
+        HybridModel.load(tmp_path / "other.npz")
+    with pytest.raises(FileNotFoundError, match="does not exist"):
+        HybridModel.load(tmp_path / "missing.npz")
+    with pytest.raises(ValueError, match=r"must end in \.npz"):
+        model.save(tmp_path / "m.json")
+
+
+def test_bad_episodes_and_labels(data):
+    model, states, modes, pos, vel, present = data
+    with pytest.raises(ValueError, match=r"labels must be modes in 0\.\.2"):
+        model.episode(states[0], pos[0], vel[0], present[0], labels=np.full(600, 3))
+    with pytest.raises(ValueError, match=r"labels must have shape \[T=600\]"):
+        model.episode(states[0], pos[0], vel[0], present[0], labels=modes[0][:10])
+    with pytest.raises(ValueError, match="at least 3 frames"):
+        model.episode(states[0, :2], pos[0, :2], vel[0, :2], present[0, :2])
+    with pytest.raises(ValueError, match="ego_states is empty"):
+        model.episode(states[0, :0], pos[0, :0], vel[0, :0], present[0, :0])
+    bad = states[0].copy()
+    bad[10, 1] = np.nan
+    with pytest.raises(ValueError, match="ego_states must be finite, got NaN or inf at step 10, component 1"):
+        model.episode(bad, pos[0], vel[0], present[0])
+    labels = modes[0].copy()
+    labels[100:103] = [0, 2, 2]  # KEEP -> CHANGE is forbidden by default
+    labels[99] = 0
+    batch = batch_of(model, states[:1], labels[None], pos[:1], vel[:1], present[:1])
+    with pytest.raises(ValueError, match="labels of episode 0 go KEEP -> CHANGE at step 100"):
+        HybridModel().fit(batch, n_steps=1)
+    with pytest.raises(ValueError, match="objective must be one of"):
+        HybridModel().fit(batch_of(model, states[:1], modes[:1], pos[:1], vel[:1], present[:1]), objective="em")
+
+
+def test_temporal_classifier_in_cross_validation(data):
+    model, states, modes, pos, vel, present = data
+    X = np.concatenate([frame_table(e, states[e], pos[e], vel[e], present[e]) for e in range(6)])
+    y = np.array(model.graph.names)[modes.ravel()]
+    clf = TemporalIntentClassifier(n_steps=150, batch_size=4)
+    assert clf.get_params()["posterior"] == "filtered"
+    scores = cross_val_score(clf, X, y, groups=X[:, 0], cv=GroupKFold(n_splits=3))
+    assert np.all(scores > 0.9), scores
+    fitted = clf.fit(X, y)
+    proba = fitted.predict_proba(X)
+    np.testing.assert_allclose(proba.sum(axis=1), 1.0, rtol=1e-9)
+    assert set(fitted.predict(X)) <= set(model.graph.names)
+    with pytest.raises(ValueError, match="frame table"):
+        fitted.predict(X[:, :10])
+    with pytest.raises(ValueError, match="contiguously"):
+        fitted.predict(np.concatenate([X[:100], X[700:800], X[100:200]]))
+    with pytest.raises(ValueError, match="not modes"):
+        TemporalIntentClassifier().fit(X, np.where(y == "KEEP", "CRUISE", y))
+
+
+@pytest.mark.slow
+def test_label_noise_model_learns_how_labels_were_corrupted(data):
+    """Human-like labels: 8 % of frames relabelled at random; the latent fit with label noise finds the rate."""
+    truth = data[0]
+    states, modes, pos, vel, present = simulate_episodes(truth, 24, 900, seed=21)
+    rng = np.random.default_rng(0)
+    noisy = modes.copy()
+    flip = rng.random(modes.shape) < 0.08
+    noisy[flip] = (modes[flip] + rng.integers(1, 3, flip.sum())) % 3
+    model = HybridModel()
+    batch = batch_of(model, states, noisy, pos, vel, present)
+    model.fit(batch, objective="latent", label_noise=True, n_steps=200, batch_size=8, l2=1e-4)
+    confusion = np.exp(np.asarray(jax.nn.log_softmax(model.params.label_logits, axis=1)))
+    for q in range(3):
+        truth_row = np.bincount(noisy[modes == q], minlength=3) / np.sum(modes == q)
+        np.testing.assert_allclose(confusion[q], truth_row, atol=0.04)
+    post = model.posterior(batch)
+    assert np.mean(np.asarray(post.smoothed).argmax(-1) == modes[:, :-1]) > 0.97
