@@ -140,14 +140,22 @@ class TemporalIntentClassifier(ClassifierMixin, BaseEstimator):
     ``posterior="smoothed"``.
 
     Args:
-        n_steps, batch_size, l2: passed to the fit.
+        n_steps, batch_size, l2, polish_steps: passed to the fit (``hybrid.fitting.fit``).
         posterior: ``"filtered"`` (causal, one frame of latency) or ``"smoothed"`` (offline).
     """
 
-    def __init__(self, n_steps: int = 300, batch_size: int = 8, l2: float = 1e-3, posterior: str = "filtered"):
+    def __init__(
+        self,
+        n_steps: int = 300,
+        batch_size: int = 8,
+        l2: float = 1e-3,
+        polish_steps: int = 50,
+        posterior: str = "filtered",
+    ):
         self.n_steps = n_steps
         self.batch_size = batch_size
         self.l2 = l2
+        self.polish_steps = polish_steps
         self.posterior = posterior
 
     def _episodes(self, X, y=None):
@@ -187,7 +195,14 @@ class TemporalIntentClassifier(ClassifierMixin, BaseEstimator):
             codes = self.model_.graph.check_labels(y, "y")
             self.classes_ = np.arange(len(names))
         _, batch = self._episodes(X, codes)
-        self.model_.fit(batch, objective="supervised", n_steps=self.n_steps, batch_size=self.batch_size, l2=self.l2)
+        self.model_.fit(
+            batch,
+            objective="supervised",
+            n_steps=self.n_steps,
+            batch_size=self.batch_size,
+            l2=self.l2,
+            polish_steps=self.polish_steps,
+        )
         self.n_features_in_ = np.shape(X)[1]
         return self
 

@@ -52,6 +52,11 @@ def episode_environment(
     """``DrivingContext`` with ``[T]`` fields for an episode (shapes as ``features.episode_features``)."""
     positions = jnp.where(jnp.asarray(present)[..., None], jnp.asarray(positions), 0.0)
     velocities = jnp.where(jnp.asarray(present)[..., None], jnp.asarray(velocities), 0.0)
+    return _episode_environment(jnp.asarray(ego_states), positions, velocities, jnp.asarray(present, bool), road, spec)
+
+
+@jax.jit(static_argnames=("road", "spec"))
+def _episode_environment(ego_states, positions, velocities, present, road, spec):
     return jax.vmap(environment, in_axes=(0, 0, 0, 0, None, None))(
-        jnp.asarray(ego_states), positions, velocities, jnp.asarray(present, bool), road, spec
+        ego_states, positions, velocities, present, road, spec
     )

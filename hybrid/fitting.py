@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import functools
 import time
 from typing import NamedTuple
 
@@ -72,34 +73,28 @@ def _project(params: HybridParams) -> HybridParams:
     )
 
 
-def _polish(params, loss, train, n_total, mask, n_iter):
-    """Full-batch L-BFGS on the trainable leaves."""
+def objective_loss(
+    params,
+    batch: Episode,
+    n_total_steps,
+    vehicle,
+    normaliser,
+    config: HybridConfig,
+    objective: str,
+    label_noise: bool = False,
+    l2: float = 0.0,
+    l1: float = 0.0,
+):
+    """Mean negative log-likelihood per step of a batch of episodes, plus the guard penalty per training step."""
 
-    def objective(p):
-        return loss(p, train, n_total)
+    def per_episode(episode):
+        if objective == SUPERVISED:
+            return supervised_log_likelihood(params, config, vehicle, normaliser, episode)
+        return marginal_log_likelihood(params, config, vehicle, normaliser, episode, label_noise)
 
-    def masked_grad(p):
-        value, grad = jax.value_and_grad(objective)(p)
-        return value, jax.tree_util.tree_map(lambda g, m: jnp.where(m, g, 0.0), grad, mask)
-
-    solver = optax.lbfgs()
-
-    @jax.jit
-    def run(p):
-        def body(carry, _):
-            p, state = carry
-            value, grad = masked_grad(p)
-            updates, state = solver.update(grad, state, p, value=value, grad=grad, value_fn=objective)
-            updates = jax.tree_util.tree_map(lambda u, m: jnp.where(m, u, 0.0), updates, mask)
-            return (_project(optax.apply_updates(p, updates)), state), value
-
-        (p, _), values = jax.lax.scan(body, (p, solver.init(p)), None, length=n_iter)
-        return p, values
-
-    polished, values = run(params)
-    if not bool(jnp.isfinite(values[-1])):
-        return params
-    return polished
+    logliks, steps = jax.vmap(per_episode)(batch)
+    penalty = weight_penalty(params.guard.weights, config.graph.allowed, l2, l1) / n_total_steps
+    return -jnp.sum(logliks) / jnp.sum(steps) + penalty
 
 
 def make_loss(
@@ -111,21 +106,69 @@ def make_loss(
     l2: float = 0.0,
     l1: float = 0.0,
 ):
-    """``loss(params, batch) -> mean negative log-likelihood per step + penalty`` over a batch of episodes."""
+    """``loss(params, batch, n_total_steps)``: ``objective_loss`` with everything else fixed."""
+    _check_objective(objective)
+
+    def loss(params, batch, n_total_steps):
+        return objective_loss(params, batch, n_total_steps, vehicle, normaliser, config, objective, label_noise, l2, l1)
+
+    return loss
+
+
+def _check_objective(objective):
     if objective not in OBJECTIVES:
         raise ValueError(f"objective must be one of {OBJECTIVES}, got {objective!r}")
 
-    def per_episode(params, episode):
-        if objective == SUPERVISED:
-            return supervised_log_likelihood(params, config, vehicle, normaliser, episode)
-        return marginal_log_likelihood(params, config, vehicle, normaliser, episode, label_noise)
 
-    def loss(params, batch: Episode, n_total_steps):
-        logliks, steps = jax.vmap(per_episode, in_axes=(None, 0))(params, batch)
-        penalty = weight_penalty(params.guard.weights, config.graph.allowed, l2, l1) / n_total_steps
-        return -jnp.sum(logliks) / jnp.sum(steps) + penalty
+_STATIC = ("config", "objective", "label_noise", "l2", "l1")
 
-    return loss
+
+def _masked(tree, mask):
+    return jax.tree_util.tree_map(lambda g, m: jnp.where(m, g, 0.0), tree, mask)
+
+
+@jax.jit(static_argnames=(*_STATIC, "optimizer"))
+def _update(
+    params, opt_state, batch, n_total, vehicle, normaliser, mask, *, config, objective, label_noise, l2, l1, optimizer
+):
+    def loss(p):
+        return objective_loss(p, batch, n_total, vehicle, normaliser, config, objective, label_noise, l2, l1)
+
+    value, grads = jax.value_and_grad(loss)(params)
+    updates, opt_state = optimizer.update(_masked(grads, mask), opt_state, params)
+    return _project(optax.apply_updates(params, _masked(updates, mask))), opt_state, value
+
+
+@jax.jit(static_argnames=_STATIC)
+def _evaluate(params, batch, n_total, vehicle, normaliser, *, config, objective, label_noise, l2, l1):
+    return objective_loss(params, batch, n_total, vehicle, normaliser, config, objective, label_noise, l2, l1)
+
+
+@jax.jit(static_argnames=(*_STATIC, "n_iter"))
+def _polish(params, train, n_total, vehicle, normaliser, mask, *, config, objective, label_noise, l2, l1, n_iter):
+    """Full-batch L-BFGS on the trainable leaves; returns the parameters and the loss of each iteration."""
+
+    def loss(p):
+        return objective_loss(p, train, n_total, vehicle, normaliser, config, objective, label_noise, l2, l1)
+
+    solver = optax.lbfgs()
+
+    def body(carry, _):
+        p, state = carry
+        value, grad = jax.value_and_grad(loss)(p)
+        grad = _masked(grad, mask)
+        updates, state = solver.update(grad, state, p, value=value, grad=grad, value_fn=loss)
+        return (_project(optax.apply_updates(p, _masked(updates, mask))), state), value
+
+    (p, _), values = jax.lax.scan(body, (params, solver.init(params)), None, length=n_iter)
+    return p, values
+
+
+@functools.lru_cache(maxsize=16)
+def default_optimizer(n_steps: int) -> optax.GradientTransformation:
+    """Adam, learning rate from 0.1 down to 1e-4 on a cosine over ``n_steps``, gradients clipped at norm 10."""
+    schedule = optax.cosine_decay_schedule(1e-1, n_steps, alpha=1e-3)
+    return optax.chain(optax.clip_by_global_norm(10.0), optax.adam(schedule))
 
 
 def fit(
@@ -156,40 +199,36 @@ def fit(
     Polish phase: up to ``polish_steps`` full-batch L-BFGS iterations from there, which take the estimate to the
     optimum that minibatch noise leaves a little way off; kept unless the validation loss gets worse.
     """
+    _check_objective(objective)
     n_episodes = int(train.states.shape[0])
     if n_episodes == 0:
         raise ValueError("train holds no episodes")
     if not batch_size >= 1:
         raise ValueError(f"batch_size must be >= 1, got {batch_size}")
     batch_size = min(batch_size, n_episodes)
-    if optimizer is None:
-        schedule = optax.cosine_decay_schedule(1e-1, n_steps, alpha=1e-3)
-        optimizer = optax.chain(optax.clip_by_global_norm(10.0), optax.adam(schedule))
+    optimizer = optimizer if optimizer is not None else default_optimizer(n_steps)
     mask = mask if mask is not None else trainable_mask(params, learn_label_noise=label_noise)
-    loss = make_loss(config, vehicle, normaliser, objective, label_noise, l2, l1)
-    n_total = float(np.asarray(train.weights).sum())
+    static = dict(config=config, objective=objective, label_noise=label_noise, l2=float(l2), l1=float(l1))
+    n_total = jnp.float32(np.asarray(train.weights).sum())
     opt_state = optimizer.init(params)
     key = jax.random.PRNGKey(0) if key is None else key
 
-    @jax.jit
-    def update(params, opt_state, batch):
-        value, grads = jax.value_and_grad(loss)(params, batch, n_total)
-        grads = jax.tree_util.tree_map(lambda g, m: jnp.where(m, g, 0.0), grads, mask)
-        updates, opt_state = optimizer.update(grads, opt_state, params)
-        updates = jax.tree_util.tree_map(lambda u, m: jnp.where(m, u, 0.0), updates, mask)
-        return _project(optax.apply_updates(params, updates)), opt_state, value
+    def evaluate(p, batch):
+        return float(_evaluate(p, batch, n_total, vehicle, normaliser, **static))
 
-    evaluate = jax.jit(lambda p, b: loss(p, b, n_total))
     history = {"step": [], "train_loss": [], "val_loss": []}
     best, best_val, best_step, bad, stopped = params, np.inf, 0, 0, False
     start = time.perf_counter()
+    step = 0
     for step in range(1, n_steps + 1):
         key, sub = jax.random.split(key)
         idx = jax.random.choice(sub, n_episodes, (batch_size,), replace=False)
         batch = jax.tree_util.tree_map(lambda a, i=idx: a[i], train)
-        params, opt_state, value = update(params, opt_state, batch)
+        params, opt_state, value = _update(
+            params, opt_state, batch, n_total, vehicle, normaliser, mask, optimizer=optimizer, **static
+        )
         if step % eval_every == 0 or step == n_steps:
-            val = float(evaluate(params, validation)) if validation is not None else float("nan")
+            val = evaluate(params, validation) if validation is not None else float("nan")
             history["step"].append(step)
             history["train_loss"].append(float(value))
             history["val_loss"].append(val)
@@ -206,12 +245,13 @@ def fit(
     if validation is None:
         best, best_step = params, step
     if polish_steps > 0:
-        polished = _polish(best, loss, train, n_total, mask, polish_steps)
-        if validation is None or float(evaluate(polished, validation)) <= float(evaluate(best, validation)) + 1e-7:
+        polished, values = _polish(best, train, n_total, vehicle, normaliser, mask, n_iter=int(polish_steps), **static)
+        better = validation is None or evaluate(polished, validation) <= evaluate(best, validation) + 1e-7
+        if bool(jnp.isfinite(values[-1])) and better:
             best = polished
-            history["step"].append(history["step"][-1] + polish_steps if history["step"] else polish_steps)
-            history["train_loss"].append(float(evaluate(best, train)))
-            history["val_loss"].append(float(evaluate(best, validation)) if validation is not None else float("nan"))
+            history["step"].append(step + polish_steps)
+            history["train_loss"].append(evaluate(best, train))
+            history["val_loss"].append(evaluate(best, validation) if validation is not None else float("nan"))
     return best, FitHistory(
         history["step"],
         history["train_loss"],

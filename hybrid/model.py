@@ -30,6 +30,26 @@ def _batch_features(ego_states, positions, velocities, present, road, spec):
     return jax.vmap(one)(ego_states, positions, velocities, present)
 
 
+@jax.jit(static_argnames=("config", "batched"))
+def _posterior(params, vehicle, normaliser, episode, *, config, batched):
+    def one(e):
+        return episode_posterior(params, config, vehicle, normaliser, e)
+
+    return jax.vmap(one)(episode) if batched else one(episode)
+
+
+@jax.jit(static_argnames=("config", "n_batch"))
+def _sample(
+    key, params, vehicle, normaliser, initial_state, initial_mode, positions, velocities, present, *, config, n_batch
+):
+    def one(k, x0, q0, p, v, m):
+        return sample_rollout(k, params, config, vehicle, normaliser, x0, q0, p, v, m)
+
+    for _ in range(n_batch):
+        one = jax.vmap(one)
+    return one(key, initial_state, initial_mode, positions, velocities, present)
+
+
 class HybridModel:
     """A hybrid driver-intent model: guard + mode dynamics + initial mode distribution.
 
@@ -160,12 +180,8 @@ class HybridModel:
 
     def posterior(self, episode: Episode):
         """Filter, smoother and Viterbi for one episode, or a batch (leading axis)."""
-        fn = jax.jit(lambda p, n, e: episode_posterior(p, self.config, self.vehicle, n, e))
-        if episode.states.ndim == 3:
-            return jax.jit(
-                jax.vmap(lambda e: episode_posterior(self.params, self.config, self.vehicle, self.normaliser, e))
-            )(episode)
-        return fn(self.params, self.normaliser, episode)
+        batched = episode.states.ndim == 3
+        return _posterior(self.params, self.vehicle, self.normaliser, episode, config=self.config, batched=batched)
 
     def stream(self) -> StreamingPosterior:
         """A streaming posterior that takes one frame at a time."""
@@ -173,19 +189,19 @@ class HybridModel:
 
     def sample(self, key, initial_state, initial_mode, positions, velocities, present):
         """Roll out the model (``hybrid.sampling.sample_rollout``); batch with leading axes on all arguments."""
-        fn = lambda k, x0, q0, p, v, m: sample_rollout(  # noqa: E731
-            k, self.params, self.config, self.vehicle, self.normaliser, x0, q0, p, v, m
-        )
         initial_state = jnp.asarray(initial_state)
-        for _ in range(initial_state.ndim - 1):
-            fn = jax.vmap(fn)
-        return jax.jit(fn)(
+        return _sample(
             key,
+            self.params,
+            self.vehicle,
+            self.normaliser,
             initial_state,
             jnp.asarray(initial_mode, jnp.int32),
             jnp.asarray(positions),
             jnp.asarray(velocities),
             jnp.asarray(present, bool),
+            config=self.config,
+            n_batch=initial_state.ndim - 1,
         )
 
     def save(self, path):

@@ -7,7 +7,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
-from sklearn.model_selection import GroupKFold, cross_val_score
+from sklearn.model_selection import GroupKFold, cross_validate
 
 from hybrid.classifier import TemporalIntentClassifier, frame_table
 from hybrid.features import STANDARD, FeatureSpec
@@ -107,14 +107,15 @@ def test_temporal_classifier_in_cross_validation(data):
     model, states, modes, pos, vel, present = data
     X = np.concatenate([frame_table(e, states[e], pos[e], vel[e], present[e]) for e in range(6)])
     y = np.array(model.graph.names)[modes.ravel()]
-    clf = TemporalIntentClassifier(n_steps=150, batch_size=4)
+    clf = TemporalIntentClassifier(n_steps=150, batch_size=4, polish_steps=0)
     assert clf.get_params()["posterior"] == "filtered"
-    scores = cross_val_score(clf, X, y, groups=X[:, 0], cv=GroupKFold(n_splits=3))
-    assert np.all(scores > 0.9), scores
-    fitted = clf.fit(X, y)
+    result = cross_validate(clf, X, y, groups=X[:, 0], cv=GroupKFold(n_splits=3), return_estimator=True)
+    assert np.all(result["test_score"] > 0.9), result["test_score"]
+    fitted = result["estimator"][0]
     proba = fitted.predict_proba(X)
     np.testing.assert_allclose(proba.sum(axis=1), 1.0, rtol=1e-9)
     assert set(fitted.predict(X)) <= set(model.graph.names)
+    assert np.mean(fitted.predict(X) == y) > 0.9
     with pytest.raises(ValueError, match="frame table"):
         fitted.predict(X[:, :10])
     with pytest.raises(ValueError, match="contiguously"):
