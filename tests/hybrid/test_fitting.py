@@ -88,7 +88,7 @@ def guard_contrast_standard_errors(model, episodes):
     f = g0.weights.shape[-1]
 
     def with_vector(v):
-        bias, weights = g0.bias, g0.weights
+        bias, weights = g0.bias.astype(v.dtype), g0.weights.astype(v.dtype)
         for n, (i, j) in enumerate(edges):
             block = v[n * (f + 1) : (n + 1) * (f + 1)]
             bias, weights = bias.at[i, j].set(block[0]), weights.at[i, j].set(block[1:])

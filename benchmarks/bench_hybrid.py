@@ -1,0 +1,193 @@
+"""Benchmark of the hybrid model, float32, one run: static guard fit against scikit-learn, the joint supervised fit,
+and posterior throughput.
+
+* Guard fit: the study's static multinomial logistic classifier on 10^6 frames x 29 features, 3 modes, against
+  scikit-learn ``LogisticRegression(lbfgs)`` with the same C on the same standardised features [ratio <= 1.0].
+* Joint supervised fit (guard + mode dynamics) on 10^6 labelled steps [target < 60 s].
+* Posterior (filter + smoother + Viterbi) over 1000 episodes x 3600 steps [target >= 10 M steps/s], on one
+  XLA device and sharded over all host devices.
+
+    python benchmarks/bench_hybrid.py [--quick]
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import sys
+import time
+
+os.environ["XLA_FLAGS"] = (
+    os.environ.get("XLA_FLAGS", "") + f" --xla_force_host_platform_device_count={os.cpu_count() or 1}"
+).strip()
+
+import jax
+import numpy as np
+
+HERE = os.path.dirname(os.path.abspath(__file__))
+sys.path.insert(0, HERE)
+sys.path.insert(0, os.path.dirname(HERE))
+
+from common import append_results, machine_description, markdown_table, time_call, write_json  # noqa: E402
+
+from hybrid.model import HybridModel  # noqa: E402
+from hybrid.static_classifier import fit_static  # noqa: E402
+from tests.hybrid.scenarios import simulate_episodes, true_model  # noqa: E402
+
+
+def block(tree):
+    return jax.tree_util.tree_map(lambda a: a.block_until_ready(), tree)
+
+
+def bench_static(features, labels, c=1.0):
+    from sklearn.linear_model import LogisticRegression
+    from sklearn.metrics import log_loss
+    from sklearn.preprocessing import StandardScaler
+
+    z = StandardScaler().fit_transform(features).astype(np.float32)
+    t0 = time.perf_counter()
+    sk = LogisticRegression(C=c, max_iter=1000).fit(z, labels)
+    sk_s = time.perf_counter() - t0
+    sk_loss = log_loss(labels, sk.predict_proba(z))
+    t0 = time.perf_counter()
+    block(fit_static(z, labels, 3, c=c))
+    first = time.perf_counter() - t0
+    run_s = time_call(lambda: block(fit_static(z, labels, 3, c=c)), repeats=3)
+    params, _, iters = fit_static(z, labels, 3, c=c)
+    from hybrid.guards import static_log_probs
+
+    log_p = np.asarray(static_log_probs(params, z), np.float64)
+    ours_loss = log_loss(labels, np.exp(log_p - np.logaddexp.reduce(log_p, axis=1, keepdims=True)))
+    return {
+        "n": len(labels),
+        "sklearn_s": sk_s,
+        "sklearn_log_loss": sk_loss,
+        "ours_s": run_s,
+        "ours_compile_s": max(first - run_s, 0.0),
+        "ours_log_loss": ours_loss,
+        "iterations": int(iters),
+    }
+
+
+def bench_joint(batch, n_steps, polish):
+    model = HybridModel()
+    options = dict(objective="supervised", n_steps=n_steps, batch_size=16, l2=1e-4, polish_steps=polish)
+    t0 = time.perf_counter()
+    model.fit(batch, **options)
+    first = time.perf_counter() - t0
+    model = HybridModel()
+    t0 = time.perf_counter()
+    model.fit(batch, **options)
+    second = time.perf_counter() - t0
+    return model, {
+        "steps": int(np.asarray(batch.weights).sum()),
+        "adam_steps": n_steps,
+        "polish_steps": polish,
+        "first_fit_s": first,
+        "fit_s": second,
+        "compile_s": max(first - second, 0.0),
+        "final_loss": model.history.train_loss[-1],
+    }
+
+
+def bench_posterior(model, batch):
+    from jax.sharding import Mesh, NamedSharding, PartitionSpec
+
+    n_steps = int(np.prod(batch.weights.shape))
+    out = {}
+    devices = jax.devices()
+    t0 = time.perf_counter()
+    block(model.posterior(batch))
+    first = time.perf_counter() - t0
+    one = time_call(lambda: block(model.posterior(batch)), repeats=3)
+    out["one_device"] = {"s": one, "rate": n_steps / one, "compile_s": max(first - one, 0.0)}
+    if len(devices) > 1 and batch.states.shape[0] % len(devices) == 0:
+        mesh = Mesh(np.array(devices), ("episodes",))
+        sharded = jax.device_put(batch, NamedSharding(mesh, PartitionSpec("episodes")))
+        block(model.posterior(sharded))
+        s = time_call(lambda: block(model.posterior(sharded)), repeats=3)
+        out["sharded"] = {"s": s, "rate": n_steps / s, "devices": len(devices)}
+    return out
+
+
+def main():
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--quick", action="store_true", help="a tenth of the sizes, for a smoke run")
+    ap.add_argument("--no-results", action="store_true", help="do not append to RESULTS.md")
+    args = ap.parse_args()
+    scale = 10 if args.quick else 1
+    truth = true_model()
+
+    n_fit_episodes, n_frames = 1112 // scale, 900  # ~10^6 steps
+    t0 = time.perf_counter()
+    states, modes, pos, vel, present = simulate_episodes(truth, n_fit_episodes, n_frames, seed=1)
+    model = HybridModel()
+    batch = model.episodes(states, pos, vel, present, labels=modes)
+    data_s = time.perf_counter() - t0
+    features = np.asarray(batch.features).reshape(-1, batch.features.shape[-1])
+    static = bench_static(features, modes.reshape(-1))
+    fitted, joint = bench_joint(batch, n_steps=300, polish=30)
+    del batch, features
+
+    n_post, t_post = 1000 // scale, 3600
+    states, modes, pos, vel, present = simulate_episodes(truth, n_post, t_post, seed=2)
+    post_batch = fitted.episodes(states, pos, vel, present)
+    del states, pos, vel, present
+    posterior = bench_posterior(fitted, post_batch)
+    accuracy = None
+
+    rows = [
+        [
+            "static guard fit, 10^6 x 29 (ours L-BFGS vs scikit-learn lbfgs)",
+            f"{static['ours_s']:.2f} s (compile {static['ours_compile_s']:.1f} s), "
+            f"log-loss {static['ours_log_loss']:.5f}",
+            f"{static['sklearn_s']:.2f} s, log-loss {static['sklearn_log_loss']:.5f}",
+            f"{static['ours_s'] / static['sklearn_s']:.2f}x (target <= 1.0)",
+        ],
+        [
+            f"joint supervised fit, {joint['steps']:,} steps "
+            f"({joint['adam_steps']} Adam + {joint['polish_steps']} L-BFGS)",
+            f"{joint['fit_s']:.1f} s (+ {joint['compile_s']:.0f} s compile on the first fit)",
+            "-",
+            "target < 60 s",
+        ],
+        [
+            f"posterior, {n_post} x {t_post} steps, one device",
+            f"{posterior['one_device']['rate'] / 1e6:.2f} M steps/s",
+            "-",
+            "target >= 10 M steps/s",
+        ],
+    ]
+    if "sharded" in posterior:
+        rows.append(
+            [
+                f"posterior, sharded over {posterior['sharded']['devices']} host devices",
+                f"{posterior['sharded']['rate'] / 1e6:.2f} M steps/s",
+                "-",
+                "target >= 10 M steps/s",
+            ]
+        )
+    table = markdown_table(["what", "hybrid-intent", "peer", "ratio / target"], rows)
+    notes = (
+        f"Data: episodes sampled from the test suite's ground-truth driver (three neighbours, 60 Hz); "
+        f"simulating and packaging the fit data took {data_s:.0f} s. The posterior includes the mode-dynamics "
+        f"likelihood (one closed-loop RK4 step per mode and frame), the guard, the forward-backward smoother "
+        f"and Viterbi."
+    )
+    payload = {
+        "machine": machine_description(),
+        "static": static,
+        "joint": joint,
+        "posterior": posterior,
+        "quick": args.quick,
+        "accuracy": accuracy,
+    }
+    print(table)
+    print(notes)
+    write_json("bench_hybrid", payload)
+    if not args.no_results:
+        append_results("Hybrid model: guard fit, joint fit, posterior", payload["machine"], table, notes)
+
+
+if __name__ == "__main__":
+    main()
