@@ -41,14 +41,20 @@ def block(tree):
 
 def bench_static(features, labels, c=1.0):
     from sklearn.linear_model import LogisticRegression
-    from sklearn.metrics import log_loss
     from sklearn.preprocessing import StandardScaler
+
+    def log_loss(y, log_probs):
+        # mean negative log-likelihood in float64 without clipping (sklearn's log_loss clips float32 input at
+        # float32 eps, which would favour whichever model returns float32)
+        log_probs = np.asarray(log_probs, np.float64)
+        log_probs = log_probs - np.logaddexp.reduce(log_probs, axis=1, keepdims=True)
+        return float(-np.mean(log_probs[np.arange(len(y)), y]))
 
     z = StandardScaler().fit_transform(features).astype(np.float32)
     t0 = time.perf_counter()
     sk = LogisticRegression(C=c, max_iter=1000).fit(z, labels)
     sk_s = time.perf_counter() - t0
-    sk_loss = log_loss(labels, sk.predict_proba(z))
+    sk_loss = log_loss(labels, sk.predict_log_proba(z.astype(np.float64)))
     t0 = time.perf_counter()
     block(fit_static(z, labels, 3, c=c))
     first = time.perf_counter() - t0
@@ -56,8 +62,7 @@ def bench_static(features, labels, c=1.0):
     params, _, iters = fit_static(z, labels, 3, c=c)
     from hybrid.guards import static_log_probs
 
-    log_p = np.asarray(static_log_probs(params, z), np.float64)
-    ours_loss = log_loss(labels, np.exp(log_p - np.logaddexp.reduce(log_p, axis=1, keepdims=True)))
+    ours_loss = log_loss(labels, static_log_probs(params, z))
     return {
         "n": len(labels),
         "sklearn_s": sk_s,
