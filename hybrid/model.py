@@ -109,6 +109,14 @@ class HybridModel:
         weights = np.ones(t - 1, np.float32) if weights is None else np.asarray(weights, np.float32)
         return Episode(jnp.asarray(ego_states, jnp.float32), raw, contexts, jnp.asarray(labels), jnp.asarray(weights))
 
+    def episode_from_tracks(self, ego_states, tracks, labels=None) -> Episode:
+        """``episode`` from Kalman tracks of the neighbours (``estimation.track_identities``: ``[T, M, D]`` means
+        whose first four entries are ``[px, py, vx, vy]``, and ``valid [T, M]``) instead of their true states."""
+        means = np.asarray(tracks.means)
+        if means.ndim != 3 or means.shape[-1] < 4:
+            raise ValueError(f"tracks.means must have shape [T, M, D >= 4], got {list(means.shape)}")
+        return self.episode(ego_states, means[..., :2], means[..., 2:4], np.asarray(tracks.valid), labels)
+
     def episodes(self, ego_states, positions, velocities, present, labels=None) -> Episode:
         """Package a batch of equal-length episodes at once: ``[E, T, 8]``, ``[E, T, M, 2]`` x2, ``[E, T, M]``,
         ``[E, T]`` -> an ``Episode`` with a leading ``E`` axis (vectorised; for many episodes)."""

@@ -10,7 +10,8 @@ from hybrid.joint import episode_terms
 from hybrid.model import HybridModel
 from tests.hybrid.scenarios import simulate_episodes, true_model
 
-N_EPISODES, N_FRAMES = 72, 900  # 64 700 labelled steps
+N_EPISODES, N_FRAMES = 130, 900  # 116 870 labelled steps, 107 880 of them for training
+N_TRAIN = 120
 KEY_WEIGHTS = (((0, 1), "lead_TTC"), ((1, 2), "other_behind_dx"), ((2, 0), "ego_heading"))
 
 
@@ -18,11 +19,9 @@ KEY_WEIGHTS = (((0, 1), "lead_TTC"), ((1, 2), "other_behind_dx"), ((2, 0), "ego_
 def dataset():
     truth = true_model()
     states, modes, pos, vel, present = simulate_episodes(truth, N_EPISODES, N_FRAMES, seed=11)
-    model = HybridModel()
-    eps = [model.episode(states[e], pos[e], vel[e], present[e], labels=modes[e]) for e in range(N_EPISODES)]
-    batch = jax.tree_util.tree_map(lambda *a: jnp.stack(a), *eps)
-    train = jax.tree_util.tree_map(lambda a: a[:60], batch)
-    validation = jax.tree_util.tree_map(lambda a: a[60:], batch)
+    batch = HybridModel().episodes(states, pos, vel, present, labels=modes)
+    train = jax.tree_util.tree_map(lambda a: a[:N_TRAIN], batch)
+    validation = jax.tree_util.tree_map(lambda a: a[N_TRAIN:], batch)
     return truth, train, validation, modes
 
 
@@ -170,12 +169,12 @@ def test_latent_fit_recovers_the_dynamics_and_the_modes_from_unlabelled_data(dat
         validation.features
     )
     target = jax.vmap(lambda z: transition_log_matrices(truth.params.guard, z, allowed))(validation.features)
-    visited = modes[60:]
+    visited = modes[N_TRAIN:]
     rows_fit = np.take_along_axis(np.exp(np.asarray(fitted)), visited[..., None, None], axis=2)[..., 0, :]
     rows_true = np.take_along_axis(np.exp(np.asarray(target)), visited[..., None, None], axis=2)[..., 0, :]
     assert 0.5 * np.abs(rows_fit - rows_true).sum(-1).mean() < 0.02
     # and the smoothed posterior finds the true modes of held-out episodes
     post = model.posterior(validation)
-    true_modes = modes[60:, :-1]
+    true_modes = modes[N_TRAIN:, :-1]
     accuracy = float(np.mean(np.asarray(post.smoothed).argmax(-1) == true_modes))
     assert accuracy > 0.95

@@ -103,6 +103,41 @@ def test_bad_episodes_and_labels(data):
         HybridModel().fit(batch_of(model, states[:1], modes[:1], pos[:1], vel[:1], present[:1]), objective="em")
 
 
+def test_posterior_from_kalman_tracks_of_noisy_misdetected_neighbours(data):
+    """Sensor (noise, 50 m range, 10 % misses) -> Kalman tracks -> features -> posterior, against true modes."""
+    from estimation import (
+        LinearGaussianSSM,
+        TrackerParams,
+        constant_velocity,
+        measure,
+        position_velocity_sensor,
+        track_identities,
+    )
+
+    model, states, modes, pos, vel, present = data
+    sensor = position_velocity_sensor(0.3, 0.2, miss_probability=0.1)
+    truth = np.concatenate([pos[0], vel[0]], axis=-1)  # [T, M, 4]
+    keys = jax.random.split(jax.random.PRNGKey(3), truth.shape[0])
+    measured = jax.vmap(lambda k, s, o: measure(k, sensor, s, origin=o))(keys, truth, states[0, :, :2])
+    motion = constant_velocity(1 / 60, 1.0)
+    ssm = LinearGaussianSSM(
+        jnp.zeros(4),
+        jnp.diag(jnp.array([100.0, 100.0, 100.0, 100.0])),
+        motion.transition_matrix,
+        motion.transition_cov,
+        sensor.emission_matrix,
+        sensor.noise_cov,
+    )
+    tracks = track_identities(TrackerParams(ssm, 6), measured.values)
+    assert float(jnp.mean(measured.detected)) < 0.95  # some misses and out-of-range steps
+    ep = model.episode_from_tracks(states[0], tracks)
+    post = model.posterior(ep)
+    accuracy = np.mean(np.asarray(post.smoothed).argmax(-1) == modes[0, :-1])
+    assert accuracy > 0.9
+    with pytest.raises(ValueError, match=r"tracks.means must have shape \[T, M, D >= 4\]"):
+        model.episode_from_tracks(states[0], tracks._replace(means=tracks.means[..., :2]))
+
+
 def test_temporal_classifier_in_cross_validation(data):
     model, states, modes, pos, vel, present = data
     X = np.concatenate([frame_table(e, states[e], pos[e], vel[e], present[e]) for e in range(6)])
