@@ -139,7 +139,6 @@ def main():
     post_batch = fitted.episodes(states, pos, vel, present)
     del states, pos, vel, present
     posterior = bench_posterior(fitted, post_batch)
-    accuracy = None
 
     rows = [
         [
@@ -185,7 +184,6 @@ def main():
         "joint": joint,
         "posterior": posterior,
         "quick": args.quick,
-        "accuracy": accuracy,
     }
     print(table)
     print(notes)

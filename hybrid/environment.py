@@ -17,6 +17,9 @@ from dynamics.state import PY, world_observation
 
 from .features import FeatureSpec, lane_geometry, slot_neighbours
 
+ONE_SIDED_GAP_MARGIN = 15.0
+"""With a car on one side only, the chosen gap lies this far behind the car ahead / ahead of the car behind [m]."""
+
 
 def environment(ego_state, positions, velocities, present, road: Road = Road(), spec: FeatureSpec = FeatureSpec()):
     """``DrivingContext`` (scalar fields) at one instant for ONE ego car; see the module docstring."""
@@ -29,7 +32,7 @@ def environment(ego_state, positions, velocities, present, road: Road = Road(), 
     gap_offset = jnp.where(
         both,
         0.5 * (slots.dx[1] + slots.dx[2]),
-        jnp.where(slots.found[1], slots.dx[1] - 15.0, slots.dx[2] + 15.0),
+        jnp.where(slots.found[1], slots.dx[1] - ONE_SIDED_GAP_MARGIN, slots.dx[2] + ONE_SIDED_GAP_MARGIN),
     )
     n_found = jnp.maximum(slots.found[1].astype(ego_speed.dtype) + slots.found[2], 1.0)
     gap_speed = ego_speed + (slots.dvx[1] * slots.found[1] + slots.dvx[2] * slots.found[2]) / n_found

@@ -12,6 +12,7 @@ from sklearn.model_selection import GroupKFold, cross_validate
 from hybrid.classifier import TemporalIntentClassifier, frame_table
 from hybrid.features import STANDARD, FeatureSpec
 from hybrid.model import HybridModel
+from hybrid.model_io import load_model
 from tests.hybrid.scenarios import simulate_episodes, true_model
 
 
@@ -44,10 +45,8 @@ def test_save_and_load_round_trip(tmp_path, data):
 def test_corrupt_and_mismatched_files_get_clear_errors(tmp_path, data):
     model = data[0]
     path = model.save(tmp_path / "m.npz")
+    assert load_model(path, expected_spec=FeatureSpec()).config.spec == FeatureSpec()
     with pytest.raises(ValueError, match="was fitted with features"):
-        HybridModel.load(path).__class__  # loads fine
-        from hybrid.model_io import load_model
-
         load_model(path, expected_spec=FeatureSpec(kind=STANDARD))
     truncated = tmp_path / "truncated.npz"
     truncated.write_bytes(path.read_bytes()[:2000])
