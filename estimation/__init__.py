@@ -35,8 +35,9 @@ from estimation.sensors import (
     measure,
     position_sensor,
     position_velocity_sensor,
+    sample_measurements,
 )
-from estimation.tracks import TrackerParams, Tracks, track, track_identities
+from estimation.tracks import TrackerParams, Tracks, initial_track_carry, track, track_identities, track_step
 
 __all__ = [
     "HMMFilterResult",
@@ -63,13 +64,16 @@ __all__ = [
     "hmm_sample",
     "hmm_smoother",
     "hmm_viterbi",
+    "initial_track_carry",
     "imm_filter",
     "kalman_filter",
     "measure",
     "position_sensor",
     "position_velocity_sensor",
     "rts_smoother",
+    "sample_measurements",
     "to_filterpy",
     "track",
     "track_identities",
+    "track_step",
 ]

@@ -108,8 +108,8 @@ def validate_sensor(sensor: SensorModel, state_dim: int | None = None) -> Sensor
     return SensorModel(h, r, p, rng, miss)
 
 
-@jax.jit
-def _measure(key, sensor: SensorModel, states, exists, origin) -> Measurements:
+def sample_measurements(key, sensor: SensorModel, states, exists, origin) -> Measurements:
+    """``measure`` without the checks, for use inside ``jit``/``scan`` (same shapes; ``exists`` boolean)."""
     noise_key, miss_key = jax.random.split(key)
     m = sensor.emission_matrix.shape[0]
     chol = jnp.linalg.cholesky(sensor.noise_cov)
@@ -120,6 +120,9 @@ def _measure(key, sensor: SensorModel, states, exists, origin) -> Measurements:
     hit = jax.random.uniform(miss_key, states.shape[:-1], dtype=states.dtype) >= sensor.miss_probability
     detected = exists & in_range & hit
     return Measurements(jnp.where(detected[..., None], values, jnp.nan), detected)
+
+
+_measure = jax.jit(sample_measurements)
 
 
 def measure(key: jax.Array, sensor: SensorModel, states, exists=None, origin=None) -> Measurements:

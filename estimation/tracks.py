@@ -49,31 +49,41 @@ class Tracks(NamedTuple):
     started: jax.Array
 
 
-@jax.jit
-def _track(params: TrackerParams, measurements, observed) -> Tracks:
+def track_step(params: TrackerParams, carry, measurement, observed):
+    """One step of one identity's track: ``carry = (mean [D], cov [D, D], active [], misses [])``.
+
+    ``measurement [M]`` may hold NaN where ``observed [M]`` is False. Returns ``(new carry, Tracks`` fields of
+    this step``)``. Pure and unchecked: the building block of ``track`` for use inside a larger ``scan``.
+    """
     model = params.model
     prior_mean, prior_cov = model.initial_mean, model.initial_cov
+    mean, cov, active, misses = carry
+    detected = jnp.any(observed)
+    predicted_mean, predicted_cov = predict(mean, cov, model.transition_matrix, model.transition_cov)
+    start_mean = jnp.where(active, predicted_mean, prior_mean)
+    start_cov = jnp.where(active, predicted_cov, prior_cov)
+    new_mean, new_cov, _, _, _ = masked_update(start_mean, start_cov, model.emission_matrix,
+                                               model.emission_cov, measurement, observed)
+    new_misses = jnp.where(detected, 0, jnp.where(active, misses + 1, 0)).astype(jnp.int32)
+    new_active = detected | (active & (new_misses <= params.max_misses))
+    new_mean = jnp.where(new_active, new_mean, prior_mean)
+    new_cov = jnp.where(new_active, new_cov, prior_cov)
+    started = detected & ~active
+    return (new_mean, new_cov, new_active, new_misses), (new_mean, new_cov, new_active, new_misses, started)
 
+
+def initial_track_carry(params: TrackerParams):
+    """The ``track_step`` carry before any detection."""
+    model = params.model
+    return (model.initial_mean, model.initial_cov, jnp.zeros((), bool), jnp.zeros((), jnp.int32))
+
+
+@jax.jit
+def _track(params: TrackerParams, measurements, observed) -> Tracks:
     def step(carry, inputs):
-        mean, cov, active, misses = carry
-        measurement, is_observed = inputs
-        detected = jnp.any(is_observed)
-        predicted_mean, predicted_cov = predict(mean, cov, model.transition_matrix,
-                                                model.transition_cov)
-        start_mean = jnp.where(active, predicted_mean, prior_mean)
-        start_cov = jnp.where(active, predicted_cov, prior_cov)
-        new_mean, new_cov, _, _, _ = masked_update(start_mean, start_cov, model.emission_matrix,
-                                                   model.emission_cov, measurement, is_observed)
-        new_misses = jnp.where(detected, 0, jnp.where(active, misses + 1, 0)).astype(jnp.int32)
-        new_active = detected | (active & (new_misses <= params.max_misses))
-        new_mean = jnp.where(new_active, new_mean, prior_mean)
-        new_cov = jnp.where(new_active, new_cov, prior_cov)
-        started = detected & ~active
-        outputs = (new_mean, new_cov, new_active, new_misses, started)
-        return (new_mean, new_cov, new_active, new_misses), outputs
+        return track_step(params, carry, *inputs)
 
-    carry = (prior_mean, prior_cov, jnp.zeros((), bool), jnp.zeros((), jnp.int32))
-    _, outputs = jax.lax.scan(step, carry, (measurements, observed))
+    _, outputs = jax.lax.scan(step, initial_track_carry(params), (measurements, observed))
     return Tracks(*outputs)
 
 
