@@ -11,6 +11,11 @@ UNKNOWN = -1
 """Mode or label value of a frame whose mode is not known (the datasets' convention)."""
 
 
+def show(value) -> str:
+    """``repr`` of a value, numpy scalars shown as plain Python ones."""
+    return repr(value.item() if isinstance(value, np.generic) else value)
+
+
 def as_vector(values, name: str, *, length: int | None = None, allow_nan: bool = False) -> np.ndarray:
     """``values`` as a float64 vector, or a ``ValueError`` naming ``name``."""
     try:
@@ -100,7 +105,7 @@ class EpisodeLayout(NamedTuple):
         codes = pd.Index(self.ids).get_indexer(ids)
         if np.any(codes < 0):
             i = int(np.flatnonzero(codes < 0)[0])
-            raise ValueError(f"{name}[{i}] = {ids[i]!r} is not an episode of the frames")
+            raise ValueError(f"{name}[{i}] = {show(ids[i])} is not an episode of the frames")
         return codes.astype(np.int64)
 
 
@@ -118,12 +123,12 @@ def episode_layout(episode, time: np.ndarray) -> EpisodeLayout:
         code, ids = pd.factorize(episode, sort=False)
         if np.any(code < 0):
             i = int(np.flatnonzero(code < 0)[0])
-            raise ValueError(f"episode must not be missing (NaN/None), got {episode[i]!r} at index {i}")
+            raise ValueError(f"episode must not be missing (NaN/None), got {show(episode[i])} at index {i}")
         code = code.astype(np.int64)
         if np.any(np.diff(code) < 0):
             i = int(np.flatnonzero(np.diff(code) < 0)[0]) + 1
             raise ValueError(
-                f"episode must be contiguous (all frames of an episode together); episode {episode[i]!r} "
+                f"episode must be contiguous (all frames of an episode together); episode {show(episode[i])} "
                 f"reappears at index {i}"
             )
         ids = np.asarray(ids)

@@ -44,8 +44,9 @@ def _samples(offset, label, where, n_modes) -> tuple[np.ndarray, np.ndarray]:
     if where is not None:
         mask = np.asarray(where)
         if mask.dtype != np.bool_ or mask.shape != offset.shape:
-            raise ValueError(f"where must be a bool array of shape {list(offset.shape)}, got {mask.dtype} "
-                             f"{list(mask.shape)}")
+            raise ValueError(
+                f"where must be a bool array of shape {list(offset.shape)}, got {mask.dtype} {list(mask.shape)}"
+            )
         keep &= mask
     return offset[keep], label[keep]
 
@@ -67,8 +68,14 @@ def lateral_offset_ks(offset, label, *, first: int = KEEP, second: int = PREPARE
     if a.size == 0 or b.size == 0:
         raise ValueError(f"offset needs frames of both modes {first} and {second}; got {a.size} and {b.size}")
     result = ks_2samp(a, b)
-    return KSResult(float(result.statistic), float(result.pvalue), int(a.size), int(b.size),
-                    float(np.median(a)), float(np.median(b)))
+    return KSResult(
+        float(result.statistic),
+        float(result.pvalue),
+        int(a.size),
+        int(b.size),
+        float(np.median(a)),
+        float(np.median(b)),
+    )
 
 
 def lateral_offset_densities(offset, label, *, bins=None, where=None, mode_names=MODE_NAMES) -> pd.DataFrame:

@@ -40,7 +40,7 @@ def _checked(probabilities, labels) -> tuple[np.ndarray, np.ndarray]:
     sums = p.sum(axis=1)
     if np.any(np.abs(sums - 1.0) > SUM_TOLERANCE):
         i = int(np.flatnonzero(np.abs(sums - 1.0) > SUM_TOLERANCE)[0])
-        raise ValueError(f"each row of probabilities must sum to 1, row {i} sums to {sums[i]}")
+        raise ValueError(f"each row of probabilities must sum to 1, row {i} sums to {sums[i]:.6g}")
     y = as_modes(labels, "labels", n_modes=p.shape[1], length=p.shape[0])
     return p, y
 

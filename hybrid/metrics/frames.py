@@ -35,13 +35,13 @@ def _scores(y_true: np.ndarray, y_pred: np.ndarray) -> dict:
     with warnings.catch_warnings():
         # A group without some mode (a scenario with no lane change) is normal here, not worth a warning.
         warnings.filterwarnings("ignore", message="y_pred contains classes not in y_true")
-        balanced = balanced_accuracy_score(y_true, y_pred)
-    return {
-        "n_frames": int(y_true.size),
-        "accuracy": float(accuracy_score(y_true, y_pred)),
-        "balanced_accuracy": float(balanced),
-        "macro_f1": float(f1_score(y_true, y_pred, average="macro", zero_division=0)),
-    }
+        warnings.filterwarnings("ignore", message="A single label was found")
+        return {
+            "n_frames": int(y_true.size),
+            "accuracy": float(accuracy_score(y_true, y_pred)),
+            "balanced_accuracy": float(balanced_accuracy_score(y_true, y_pred)),
+            "macro_f1": float(f1_score(y_true, y_pred, average="macro", zero_division=0)),
+        }
 
 
 def frame_scores(y_true, y_pred, *, mode_names=MODE_NAMES) -> dict:
@@ -75,9 +75,7 @@ def confusion_table(y_true, y_pred, *, normalize: str | None = "true", mode_name
     if normalize not in ("true", "pred", "all", None):
         raise ValueError(f"normalize must be 'true', 'pred', 'all' or None, got {normalize!r}")
     y_true, y_pred, known = _checked(y_true, y_pred, mode_names)
-    matrix = confusion_matrix(
-        y_true[known], y_pred[known], labels=np.arange(len(mode_names)), normalize=normalize
-    )
+    matrix = confusion_matrix(y_true[known], y_pred[known], labels=np.arange(len(mode_names)), normalize=normalize)
     return pd.DataFrame(
         matrix,
         index=pd.Index(list(mode_names), name="true"),

@@ -116,9 +116,7 @@ def detect_lane_changes(
     start_time = np.full(f.exit_row.shape[0], np.nan)
     start_time[detected] = f.time[run_start[latest[detected]]]
     anticipation = np.minimum(f.exit_time - start_time, max_horizon)
-    return pd.DataFrame(
-        {"detected": detected, "alert_start_time": start_time, "anticipation_time": anticipation}
-    )
+    return pd.DataFrame({"detected": detected, "alert_start_time": start_time, "anticipation_time": anticipation})
 
 
 class FalseAlarms(NamedTuple):
@@ -190,9 +188,7 @@ def false_alarms(
     nxt = np.minimum(following, max(exit_row.shape[0] - 1, 0))
     justified = np.zeros(first.shape[0], dtype=bool)
     if exit_row.size:
-        justified = (
-            has_next & (exit_code[nxt] == f.layout.code[first]) & (exit_t[nxt] <= f.time[last] + max_horizon)
-        )
+        justified = has_next & (exit_code[nxt] == f.layout.code[first]) & (exit_t[nxt] <= f.time[last] + max_horizon)
     false = (true_mode[first] == KEEP) & ~justified
 
     keep_hours = float(np.sum(frame_durations(f.time, f.layout)[true_mode == KEEP]) / 3600.0)

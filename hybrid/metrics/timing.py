@@ -40,6 +40,7 @@ from ._checks import (
     event_codes,
     run_first_of_frame,
     runs,
+    show,
 )
 from .lane_changes import lane_changes
 
@@ -309,8 +310,10 @@ def _driver_per_frame(driver, layout, n: int) -> np.ndarray:
     differs = codes != codes[layout.start_of_frame]
     if np.any(differs):
         i = int(np.flatnonzero(differs)[0])
-        raise ValueError(f"driver must be constant within an episode; row {i} has {drivers[i]!r}, "
-                         f"its episode began with {drivers[layout.start_of_frame[i]]!r}")
+        raise ValueError(
+            f"driver must be constant within an episode; row {i} has {show(drivers[i])}, "
+            f"its episode began with {show(drivers[layout.start_of_frame[i]])}"
+        )
     return drivers
 
 
