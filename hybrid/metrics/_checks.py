@@ -135,7 +135,7 @@ def episode_layout(episode, time: np.ndarray) -> EpisodeLayout:
     new = np.ones(n, dtype=bool)
     new[1:] = code[1:] != code[:-1]
     start = np.flatnonzero(new)
-    stop = np.append(start[1:], n)
+    stop = np.append(start[1:], n) if n else start.copy()
     same = ~new[1:]
     steps = np.diff(time)
     bad = same & ~(steps > 0)

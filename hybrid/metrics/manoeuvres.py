@@ -102,16 +102,16 @@ def detect_lane_changes(
     first, _ = runs(alert, f.layout)
     run_start = run_first_of_frame(alert, first)
 
-    rows = np.arange(f.time.shape[0])
-    last_alert = np.maximum.accumulate(np.where(alert, rows, -1)) if rows.size else rows
-    last_alert = np.where(last_alert >= f.layout.start_of_frame, last_alert, -1) if rows.size else rows
+    # Row of the latest alert frame at or before each frame, within its episode (-1: none yet).
+    last_alert = np.maximum.accumulate(np.where(alert, np.arange(alert.shape[0]), -1))
+    last_alert = np.where(last_alert >= f.layout.start_of_frame, last_alert, -1)
 
     window_low = np.empty_like(f.exit_row)
     for e, (c, t) in enumerate(zip(f.exit_code, f.exit_time, strict=True)):
         lo, hi = f.layout.start[c], f.layout.stop[c]
         window_low[e] = lo + np.searchsorted(f.time[lo:hi], t - tolerance, side="left")
     window_low = np.minimum(window_low, f.exit_row)
-    latest = last_alert[f.exit_row] if f.exit_row.size else f.exit_row
+    latest = last_alert[f.exit_row]
     detected = latest >= window_low
     start_time = np.full(f.exit_row.shape[0], np.nan)
     start_time[detected] = f.time[run_start[latest[detected]]]

@@ -188,3 +188,12 @@ def test_bad_input():
         horizon_recall(T, _alert(), [EXIT], bin_edges=[1.0, 0.5])
     with pytest.raises(ValueError, match="tolerance must be a finite number >= 0"):
         detect_lane_changes(T, _alert(), [EXIT], tolerance=-0.1)
+
+
+def test_no_frames_and_no_lane_changes():
+    empty = np.zeros(0)
+    assert len(detect_lane_changes(empty, empty.astype(int), [])) == 0
+    alarms = false_alarms(empty, empty.astype(int), empty.astype(int), [])
+    assert alarms.count == 0 and np.isnan(alarms.per_hour)
+    curve = horizon_recall(T, _alert((1.0, 2.0)), [])
+    assert curve["n_frames"].sum() == 0 and curve["recall"].isna().all()
