@@ -209,3 +209,23 @@ def simulate_traffic(initial: TrafficState, params: TrafficParams, n_steps: int,
 
     _, traj = jax.lax.scan(body, initial, jnp.arange(n_steps))
     return jax.tree_util.tree_map(lambda a, b: jnp.concatenate([a[None], b]), initial, traj)
+
+
+def scripted_speed_rate(profile: ScriptedSpeed, t):
+    """Time derivative [m/s^2] of ``scripted_speed`` at ``t`` (the ramp's slope inside it, else 0)."""
+    inside = (t >= profile.start) & (t < profile.start + profile.ramp)
+    return jnp.where(inside, (profile.final - profile.initial) / profile.ramp, 0.0)
+
+
+def scripted_following_acceleration(
+    speed, t, profile: ScriptedSpeed, lead_speed, gap, idm: IDMParams = IDMParams(), tracking_gain: float = 1.0
+):
+    """Follow a scripted speed profile, but brake for the car ahead as IDM would.
+
+    ``min(v_ref'(t) + k (v_ref(t) - v),  a (1 - (s*/s)^2))``: the first term tracks the profile (``k`` =
+    ``tracking_gain`` [1/s]), the second is IDM with an unlimited desired speed, i.e. only its interaction
+    with the leader (``gap`` inf: no leader). Scripted neighbours so never drive into whoever is ahead.
+    """
+    tracking = scripted_speed_rate(profile, t) + tracking_gain * (scripted_speed(profile, t) - speed)
+    interaction = idm_acceleration(speed, lead_speed, gap, idm._replace(desired_speed=1e6))
+    return jnp.minimum(tracking, interaction)

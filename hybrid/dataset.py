@@ -2,13 +2,13 @@
 
 A ``Dataset`` holds
 
-* ``frames``: one row per frame, episodes contiguous and in time order. Columns (``FRAME_UNITS`` has the units):
+* ``frames``: one row per frame, episodes contiguous and in time order. Columns (``frame_units`` has the units):
   ``episode, frame, time``; the ego state ``ego_px ... ego_p`` (the eight components of ``dynamics.state``) and
   control ``ego_delta, ego_a_x``; for each neighbour slot ``i < n_neighbours``: truth ``nb{i}_present, nb{i}_x,
-  nb{i}_y, nb{i}_vx, nb{i}_vy``, sensor measurements ``nb{i}_measured, nb{i}_meas_x, nb{i}_meas_y`` and Kalman
-  tracks ``nb{i}_tracked, nb{i}_track_x, nb{i}_track_y, nb{i}_track_vx, nb{i}_track_vy``; the true mode
-  ``mode``, the driver's own label ``label``, ``driver`` and ``session``. Positions are in the road frame (x along
-  the road, y to the left of the right edge), velocities are world-frame.
+  nb{i}_y, nb{i}_vx, nb{i}_vy``, sensor measurements ``nb{i}_measured, nb{i}_meas_x, nb{i}_meas_y, nb{i}_meas_vx,
+  nb{i}_meas_vy`` and Kalman tracks ``nb{i}_tracked, nb{i}_track_x, nb{i}_track_y, nb{i}_track_vx,
+  nb{i}_track_vy``; the true mode ``mode``, the driver's own label ``label``, ``driver`` and ``session``.
+  Positions are in the road frame (x along the road, y to the left of the right edge), velocities world-frame.
 * ``episodes``: one row per episode: ``episode, driver, session, n_frames`` and whatever else the source records
   (scenario parameters, collisions, ...).
 * ``meta``: ``dt`` [s], ``n_neighbours``, ``road`` (``n_lanes``, ``lane_width``), ``source`` and free-form
@@ -41,6 +41,8 @@ _NEIGHBOUR_QUANTITIES = (
     ("measured", "-", np.bool_),
     ("meas_x", "m", np.float32),
     ("meas_y", "m", np.float32),
+    ("meas_vx", "m/s", np.float32),
+    ("meas_vy", "m/s", np.float32),
     ("tracked", "-", np.bool_),
     ("track_x", "m", np.float32),
     ("track_y", "m", np.float32),

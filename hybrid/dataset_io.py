@@ -1,0 +1,249 @@
+"""Datasets on disk: a folder of Parquet chunks and a JSON manifest, written atomically chunk by chunk.
+
+Layout of ``root/``::
+
+    manifest.json                     schema, units, dt, road, config, seed, and one entry per chunk
+    frames/chunk-00000.parquet        per-frame columns of the chunk's episodes
+    episodes/chunk-00000.parquet      the chunk's episode table
+
+Each chunk file is written to a temporary name and renamed, and the manifest is rewritten (atomically) after
+every chunk, so an interrupted run leaves only whole chunks that the manifest lists; ``DatasetWriter`` resumes
+from them. Loading checks the manifest's schema and version, every file's SHA-256 and row count, and the
+columns, and names what is wrong. The chunks are plain Parquet: ``pandas.read_parquet("root/frames")`` or
+``polars.read_parquet("root/frames/*.parquet")`` read them without this package.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import os
+import tempfile
+from pathlib import Path
+
+import numpy as np
+import pyarrow as pa
+import pyarrow.parquet as pq
+
+from .dataset import Dataset, concatenate, frame_units
+
+SCHEMA = "hybrid-intent/dataset"
+SCHEMA_VERSION = 1
+MANIFEST = "manifest.json"
+
+
+def _sha256(path: Path) -> str:
+    digest = hashlib.sha256()
+    with open(path, "rb") as f:
+        for block in iter(lambda: f.read(1 << 20), b""):
+            digest.update(block)
+    return digest.hexdigest()
+
+
+def _atomic_write_bytes(path: Path, write) -> None:
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=".tmp-", suffix=path.suffix)
+    os.close(fd)
+    try:
+        write(tmp)
+        os.replace(tmp, path)
+    finally:
+        if os.path.exists(tmp):
+            os.remove(tmp)
+
+
+def _write_table(columns: dict, path: Path) -> None:
+    table = pa.table({k: np.asarray(v) for k, v in columns.items()})
+    _atomic_write_bytes(path, lambda tmp: pq.write_table(table, tmp, compression="zstd"))
+
+
+def _write_manifest(root: Path, manifest: dict) -> None:
+    text = json.dumps(manifest, indent=1, sort_keys=False, default=_json_default)
+    _atomic_write_bytes(root / MANIFEST, lambda tmp: Path(tmp).write_text(text))
+
+
+def _json_default(value):
+    if isinstance(value, np.generic):
+        return value.item()
+    if isinstance(value, np.ndarray):
+        return value.tolist()
+    raise TypeError(f"cannot store {type(value).__name__} in a manifest")
+
+
+def _chunk_name(index: int) -> str:
+    return f"chunk-{index:05d}.parquet"
+
+
+class DatasetWriter:
+    """Write a dataset chunk by chunk into ``root`` (see the module docstring).
+
+    Args:
+        root: the dataset folder (created if needed).
+        meta: ``Dataset.meta`` of the chunks (``dt``, ``n_neighbours``, ``road``, ``source`` ...).
+        config: configuration that made the data (JSON-serialisable); a resumed run must pass the same.
+        seed: the seed of the run.
+        n_chunks: how many chunks the complete dataset has.
+        resume: continue a folder that already holds chunks of the same config and seed; if False, such a
+            folder is an error rather than being overwritten.
+    """
+
+    def __init__(self, root, meta: dict, config: dict, seed: int, n_chunks: int, resume: bool = True):
+        self.root = Path(root)
+        meta = {**meta}
+        manifest_path = self.root / MANIFEST
+        fresh = {
+            "schema": SCHEMA,
+            "schema_version": SCHEMA_VERSION,
+            "dt": float(meta["dt"]),
+            "n_neighbours": int(meta.get("n_neighbours", 0)),
+            "road": meta.get("road"),
+            "source": meta.get("source"),
+            "units": frame_units(int(meta.get("n_neighbours", 0))),
+            "config": json.loads(json.dumps(config, default=_json_default)),
+            "seed": int(seed),
+            "n_chunks": int(n_chunks),
+            "complete": False,
+            "chunks": [],
+        }
+        if manifest_path.exists():
+            existing = read_manifest(self.root)
+            if not resume:
+                raise FileExistsError(f"{self.root} already holds a dataset; pass resume=True or choose another folder")
+            for key in ("config", "seed", "dt", "n_neighbours", "road", "n_chunks"):
+                if existing[key] != fresh[key]:
+                    raise ValueError(
+                        f"{manifest_path}: cannot resume, its {key} ({existing[key]!r}) differs from this run's "
+                        f"({fresh[key]!r})"
+                    )
+            self.manifest = existing
+            self.manifest["chunks"] = [c for c in existing["chunks"] if self._chunk_ok(c)]
+        else:
+            self.manifest = fresh
+        self.meta = meta
+
+    def _chunk_ok(self, entry: dict) -> bool:
+        for kind in ("frames", "episodes"):
+            path = self.root / entry[kind]
+            if not path.exists() or _sha256(path) != entry["sha256"][kind]:
+                return False
+        return True
+
+    @property
+    def done(self) -> set:
+        """Indices of the chunks already written."""
+        return {c["index"] for c in self.manifest["chunks"]}
+
+    def write_chunk(self, index: int, dataset: Dataset) -> None:
+        """Write chunk ``index`` (atomically) and record it in the manifest."""
+        if not 0 <= index < self.manifest["n_chunks"]:
+            raise ValueError(f"chunk index must lie in 0..{self.manifest['n_chunks'] - 1}, got {index}")
+        for key in ("dt", "n_neighbours"):
+            if dataset.meta[key] != self.manifest[key]:
+                raise ValueError(f"chunk {index}: meta[{key!r}] {dataset.meta[key]!r} differs from the manifest's")
+        frames_path = self.root / "frames" / _chunk_name(index)
+        episodes_path = self.root / "episodes" / _chunk_name(index)
+        _write_table(dataset.frames, frames_path)
+        _write_table(dataset.episodes, episodes_path)
+        entry = {
+            "index": int(index),
+            "frames": str(frames_path.relative_to(self.root)),
+            "episodes": str(episodes_path.relative_to(self.root)),
+            "n_frames": dataset.n_frames,
+            "n_episodes": dataset.n_episodes,
+            "sha256": {"frames": _sha256(frames_path), "episodes": _sha256(episodes_path)},
+        }
+        chunks = [c for c in self.manifest["chunks"] if c["index"] != index] + [entry]
+        self.manifest["chunks"] = sorted(chunks, key=lambda c: c["index"])
+        self.manifest["complete"] = len(self.manifest["chunks"]) == self.manifest["n_chunks"]
+        _write_manifest(self.root, self.manifest)
+
+    def add_summary(self, summary: dict) -> None:
+        """Store a run summary (JSON-serialisable) in the manifest."""
+        self.manifest["summary"] = json.loads(json.dumps(summary, default=_json_default))
+        _write_manifest(self.root, self.manifest)
+
+
+def read_manifest(root) -> dict:
+    """The manifest of the dataset in ``root``, checked for schema and version."""
+    path = Path(root) / MANIFEST
+    if not path.exists():
+        raise FileNotFoundError(f"{path} not found: {root} is not a dataset folder (no manifest)")
+    try:
+        manifest = json.loads(path.read_text())
+    except json.JSONDecodeError as err:
+        raise ValueError(f"{path} is not valid JSON ({err})") from None
+    if manifest.get("schema") != SCHEMA:
+        raise ValueError(f"{path}: schema is {manifest.get('schema')!r}, expected {SCHEMA!r}")
+    if manifest.get("schema_version") != SCHEMA_VERSION:
+        raise ValueError(
+            f"{path}: schema_version {manifest.get('schema_version')!r} is not the version this package reads "
+            f"({SCHEMA_VERSION})"
+        )
+    for key in ("dt", "n_neighbours", "chunks", "n_chunks", "units"):
+        if key not in manifest:
+            raise ValueError(f"{path} lacks the field {key!r}")
+    return manifest
+
+
+def _read_chunk_table(root: Path, entry: dict, kind: str, expected_rows: int) -> dict:
+    path = root / entry[kind]
+    if not path.exists():
+        raise FileNotFoundError(f"chunk {entry['index']}: {path} is listed in the manifest but missing")
+    digest = _sha256(path)
+    if digest != entry["sha256"][kind]:
+        raise ValueError(
+            f"chunk {entry['index']}: {path} fails its checksum (SHA-256 {digest[:12]}..., manifest says "
+            f"{entry['sha256'][kind][:12]}...): the file is truncated or was changed"
+        )
+    try:
+        table = pq.read_table(path)
+    except (pa.ArrowInvalid, OSError) as err:
+        raise ValueError(f"chunk {entry['index']}: {path} is not a readable Parquet file ({err})") from None
+    if table.num_rows != expected_rows:
+        raise ValueError(
+            f"chunk {entry['index']}: {path} holds {table.num_rows} rows, the manifest says {expected_rows}"
+        )
+    return {name: table.column(name).to_numpy() for name in table.column_names}
+
+
+def load_dataset(root, require_complete: bool = True, chunks=None) -> Dataset:
+    """Load the dataset in ``root``, checking the manifest, checksums, row counts and columns.
+
+    Args:
+        require_complete: raise if the manifest lists fewer chunks than the run planned.
+        chunks: optional iterable of chunk indices to load (default all).
+    """
+    root = Path(root)
+    manifest = read_manifest(root)
+    entries = manifest["chunks"]
+    if require_complete and len(entries) != manifest["n_chunks"]:
+        missing = sorted(set(range(manifest["n_chunks"])) - {c["index"] for c in entries})
+        raise ValueError(
+            f"{root}: {len(entries)} of {manifest['n_chunks']} chunks written (missing {missing[:10]}); resume the "
+            f"run or pass require_complete=False"
+        )
+    if chunks is not None:
+        wanted = set(chunks)
+        entries = [c for c in entries if c["index"] in wanted]
+    if not entries:
+        raise ValueError(f"{root}: no chunks to load")
+    meta = {
+        "dt": manifest["dt"],
+        "n_neighbours": manifest["n_neighbours"],
+        "road": manifest["road"],
+        "source": manifest.get("source"),
+        "config": manifest.get("config"),
+        "seed": manifest.get("seed"),
+    }
+    parts = []
+    for entry in entries:
+        frames = _read_chunk_table(root, entry, "frames", entry["n_frames"])
+        episodes = _read_chunk_table(root, entry, "episodes", entry["n_episodes"])
+        unknown = set(frames) - set(manifest["units"])
+        if unknown:
+            raise ValueError(f"chunk {entry['index']}: frame columns {sorted(unknown)} are not in the manifest's units")
+        try:
+            parts.append(Dataset(frames, episodes, meta))
+        except (ValueError, TypeError) as err:
+            raise ValueError(f"chunk {entry['index']} of {root}: {err}") from None
+    return parts[0] if len(parts) == 1 else concatenate(parts)

@@ -1,0 +1,240 @@
+"""Synthetic driver datasets: a session plan, simulation in chunks, and streaming to disk with resume.
+
+The study's data were five drivers, two one-hour sessions each, at 60 Hz. ``session_plan`` lays out episodes the
+same way (``episode = (driver * sessions + session) * episodes_per_session + i``); ``simulate_dataset`` runs a
+plan in memory and ``generate_dataset`` streams it to a folder of Parquet chunks (``hybrid.dataset_io``), one
+chunk in memory at a time, skipping the chunks an interrupted run already wrote. Episode ``e`` depends only on the
+seed and ``e``, so chunking, resuming and the device count leave the data unchanged.
+"""
+
+from __future__ import annotations
+
+import time
+from typing import NamedTuple
+
+import jax
+import numpy as np
+
+from dynamics.params import VehicleParams
+from dynamics.state import PSI, PY
+
+from .dataset import EGO_CONTROL_COLUMNS, EGO_STATE_COLUMNS, Dataset, concatenate, neighbour_column
+from .dataset_io import DatasetWriter, load_dataset
+from .drivers import DEFAULT_POPULATION, DriverTraits, stack_drivers
+from .labelling import MAX_TRANSITIONS
+from .scenarios import MAX_NEIGHBOURS, scenario_columns
+from .simulator import SimulatorConfig, simulate_batch
+
+
+class SessionPlan(NamedTuple):
+    """Which episode is driven by whom: ``[E]`` arrays ``episode``, ``driver``, ``session``."""
+
+    episode: np.ndarray
+    driver: np.ndarray
+    session: np.ndarray
+
+
+def session_plan(n_drivers: int, sessions_per_driver: int = 2, session_hours: float = 1.0,
+                 episode_seconds: float = 60.0) -> SessionPlan:
+    """Episodes of ``episode_seconds`` filling ``sessions_per_driver`` sessions of ``session_hours`` per driver."""
+    for name, value in (("n_drivers", n_drivers), ("sessions_per_driver", sessions_per_driver)):
+        if int(value) != value or value < 1:
+            raise ValueError(f"{name} must be a positive integer, got {value!r}")
+    if not (session_hours > 0 and episode_seconds > 0):
+        raise ValueError(f"session_hours and episode_seconds must be > 0, got {session_hours!r}, {episode_seconds!r}")
+    per_session = max(1, round(session_hours * 3600.0 / episode_seconds))
+    n = n_drivers * sessions_per_driver * per_session
+    episode = np.arange(n, dtype=np.int64)
+    driver = (episode // (sessions_per_driver * per_session)).astype(np.int32)
+    session = ((episode // per_session) % sessions_per_driver).astype(np.int32)
+    return SessionPlan(episode, driver, session)
+
+
+def records_to_dataset(plan: SessionPlan, scenarios, records, config: SimulatorConfig, drivers: tuple) -> Dataset:
+    """Flatten simulator output (``[E, T, ...]`` arrays) into a ``Dataset``."""
+    e, t = records.modes.shape
+    dt = config.dt
+    frames = {
+        "episode": np.repeat(plan.episode, t),
+        "frame": np.tile(np.arange(t, dtype=np.int32), e),
+        "time": np.tile(np.arange(t) * dt, e),
+    }
+    for i, name in enumerate(EGO_STATE_COLUMNS):
+        frames[name] = records.states[..., i].reshape(-1)
+    for i, name in enumerate(EGO_CONTROL_COLUMNS):
+        frames[name] = records.controls[..., i].reshape(-1)
+    for m in range(MAX_NEIGHBOURS):
+        def put(quantity, values, m=m):
+            frames[neighbour_column(m, quantity)] = np.asarray(values).reshape(-1)
+
+        put("present", records.neighbour_present[..., m])
+        put("x", records.neighbour_positions[..., m, 0])
+        put("y", records.neighbour_positions[..., m, 1])
+        put("vx", records.neighbour_velocities[..., m, 0])
+        put("vy", records.neighbour_velocities[..., m, 1])
+        put("measured", records.measured[..., m])
+        for j, q in enumerate(("meas_x", "meas_y", "meas_vx", "meas_vy")):
+            put(q, records.measurements[..., m, j])
+        put("tracked", records.tracked[..., m])
+        for j, q in enumerate(("track_x", "track_y", "track_vx", "track_vy")):
+            put(q, records.track_means[..., m, j])
+    frames["mode"] = records.modes.reshape(-1)
+    frames["label"] = records.labels.reshape(-1)
+    frames["driver"] = np.repeat(plan.driver, t)
+    frames["session"] = np.repeat(plan.session, t)
+
+    lane = np.floor(records.states[..., PY] / config.road.lane_width)
+    collision_any = records.collision.any(axis=1)
+    off_road_any = records.off_road.any(axis=1)
+    episodes = {
+        "episode": plan.episode,
+        "driver": plan.driver,
+        "session": plan.session,
+        "n_frames": np.full(e, t, np.int64),
+        "collision": collision_any,
+        "collision_time": np.where(collision_any, records.collision.argmax(axis=1) * dt, np.nan),
+        "off_road": off_road_any,
+        "off_road_time": np.where(off_road_any, records.off_road.argmax(axis=1) * dt, np.nan),
+        "n_lane_changes": (np.diff(lane, axis=1) != 0).sum(axis=1).astype(np.int32),
+        "n_mode_transitions": np.asarray(records.label_events.count, np.int32),
+        "labels_truncated": np.asarray(records.label_events.count) > MAX_TRANSITIONS,
+        "max_abs_heading": np.abs(records.states[..., PSI]).max(axis=1),
+        **scenario_columns(scenarios),
+    }
+    meta = {
+        "dt": dt,
+        "n_neighbours": MAX_NEIGHBOURS,
+        "road": config.road,
+        "source": "simulated",
+        "drivers": [d._asdict() for d in drivers],
+    }
+    return Dataset(frames, episodes, meta)
+
+
+def _chunks(plan: SessionPlan, episodes_per_chunk: int):
+    for start in range(0, len(plan.episode), episodes_per_chunk):
+        sl = slice(start, start + episodes_per_chunk)
+        yield start // episodes_per_chunk, SessionPlan(plan.episode[sl], plan.driver[sl], plan.session[sl])
+
+
+def _check_plan_drivers(plan: SessionPlan, drivers: tuple) -> None:
+    if not drivers or not all(isinstance(d, DriverTraits) for d in drivers):
+        raise TypeError("drivers must be a non-empty tuple of DriverTraits")
+    if len(plan.driver) and plan.driver.max() >= len(drivers):
+        raise ValueError(f"the plan uses driver {plan.driver.max()}, but only {len(drivers)} drivers are given")
+
+
+def simulate_dataset(seed: int, plan: SessionPlan, drivers: tuple = DEFAULT_POPULATION,
+                     config: SimulatorConfig = SimulatorConfig(), vehicle: VehicleParams | None = None,
+                     episodes_per_chunk: int = 256, devices=None, progress: bool = False) -> Dataset:
+    """Simulate every episode of ``plan`` in memory (chunks of ``episodes_per_chunk`` at a time)."""
+    _check_plan_drivers(plan, drivers)
+    population = stack_drivers(drivers, vehicle, config.spec, config.dt)
+    key = jax.random.key(seed)
+    parts = []
+    chunks = list(_chunks(plan, episodes_per_chunk))
+    for _, part in _progress(chunks, progress, "simulating"):
+        scenarios, records = simulate_batch(key, part.episode, part.driver, population, config, vehicle, devices)
+        parts.append(records_to_dataset(part, scenarios, records, config, drivers))
+    return parts[0] if len(parts) == 1 else concatenate(parts)
+
+
+def _progress(items, enabled: bool, description: str):
+    if not enabled:
+        return items
+    from tqdm.auto import tqdm
+
+    return tqdm(items, desc=description, unit="chunk")
+
+
+def summarise(dataset: Dataset, seconds: float | None = None) -> dict:
+    """Episodes, hours, lane changes per driver, collisions and road departures of a simulated dataset."""
+    ep = dataset.episodes
+    per_driver = {}
+    for d in np.unique(ep["driver"]):
+        sel = ep["driver"] == d
+        per_driver[int(d)] = {
+            "episodes": int(sel.sum()),
+            "lane_changes": int(ep["n_lane_changes"][sel].sum()),
+            "collisions": int(ep["collision"][sel].sum()),
+        }
+    n = dataset.n_episodes
+    summary = {
+        "episodes": n,
+        "frames": dataset.n_frames,
+        "hours": dataset.n_frames * dataset.dt / 3600.0,
+        "lane_changes": int(ep["n_lane_changes"].sum()),
+        "collision_free_fraction": float(1.0 - ep["collision"].mean()) if n else float("nan"),
+        "episodes_with_collision": int(ep["collision"].sum()),
+        "episodes_off_road": int(ep["off_road"].sum()),
+        "per_driver": per_driver,
+    }
+    if seconds is not None:
+        summary["seconds"] = seconds
+    return summary
+
+
+def generate_dataset(root, seed: int, plan: SessionPlan, drivers: tuple = DEFAULT_POPULATION,
+                     config: SimulatorConfig = SimulatorConfig(), vehicle: VehicleParams | None = None,
+                     episodes_per_chunk: int = 256, devices=None, progress: bool = True, resume: bool = True) -> dict:
+    """Stream ``plan`` to ``root`` as Parquet chunks; returns the run summary (also stored in the manifest).
+
+    Chunks already in ``root`` from an interrupted run with the same seed and configuration are kept and
+    skipped. Memory holds one chunk at a time.
+    """
+    _check_plan_drivers(plan, drivers)
+    started = time.perf_counter()
+    run_config = {
+        "simulator": config.to_json(),
+        "drivers": [d._asdict() for d in drivers],
+        "episodes_per_chunk": int(episodes_per_chunk),
+        "plan": {"n_episodes": len(plan.episode), "drivers": int(plan.driver.max()) + 1 if len(plan.driver) else 0,
+                 "sessions": int(plan.session.max()) + 1 if len(plan.session) else 0},
+    }
+    chunks = list(_chunks(plan, episodes_per_chunk))
+    meta = {"dt": config.dt, "n_neighbours": MAX_NEIGHBOURS,
+            "road": {"n_lanes": config.road.n_lanes, "lane_width": config.road.lane_width}, "source": "simulated"}
+    writer = DatasetWriter(root, meta, run_config, seed, len(chunks), resume=resume)
+    population = stack_drivers(drivers, vehicle, config.spec, config.dt)
+    key = jax.random.key(seed)
+    todo = [(i, part) for i, part in chunks if i not in writer.done]
+    for index, part in _progress(todo, progress, "simulating"):
+        scenarios, records = simulate_batch(key, part.episode, part.driver, population, config, vehicle, devices)
+        writer.write_chunk(index, records_to_dataset(part, scenarios, records, config, drivers))
+    summary = summarise_folder(root)
+    summary["seconds"] = time.perf_counter() - started
+    summary["chunks_resumed"] = len(chunks) - len(todo)
+    writer.add_summary(summary)
+    return summary
+
+
+def summarise_folder(root) -> dict:
+    """``summarise`` of a dataset folder, reading only the episode tables."""
+    import pandas as pd
+
+    from .dataset_io import read_manifest
+
+    manifest = read_manifest(root)
+    tables = [pd.read_parquet(f"{root}/{c['episodes']}") for c in manifest["chunks"]]
+    episodes = pd.concat(tables, ignore_index=True) if tables else pd.DataFrame()
+    n_frames = int(sum(c["n_frames"] for c in manifest["chunks"]))
+    per_driver = {
+        int(d): {"episodes": len(g), "lane_changes": int(g["n_lane_changes"].sum()),
+                 "collisions": int(g["collision"].sum())}
+        for d, g in episodes.groupby("driver")
+    } if len(episodes) else {}
+    n = len(episodes)
+    return {
+        "episodes": n,
+        "frames": n_frames,
+        "hours": n_frames * manifest["dt"] / 3600.0,
+        "lane_changes": int(episodes["n_lane_changes"].sum()) if n else 0,
+        "collision_free_fraction": float(1.0 - episodes["collision"].mean()) if n else float("nan"),
+        "episodes_with_collision": int(episodes["collision"].sum()) if n else 0,
+        "episodes_off_road": int(episodes["off_road"].sum()) if n else 0,
+        "per_driver": per_driver,
+    }
+
+
+__all__ = ["SessionPlan", "generate_dataset", "load_dataset", "records_to_dataset", "session_plan",
+           "simulate_dataset", "summarise", "summarise_folder"]
