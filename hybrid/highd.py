@@ -1,0 +1,493 @@
+"""Importer of highD recordings (``XX_tracks.csv``, ``XX_tracksMeta.csv``, ``XX_recordingMeta.csv``).
+
+``read_highd(path)`` reads one recording or a folder of them into a ``hybrid.dataset.Dataset`` with one episode
+per track (the ego is that vehicle). Conversion to the toolkit's road frame (x along the direction of travel,
+y to the left, lane 0 the rightmost lane):
+
+* Centre: ``x_c = x + width / 2``, ``y_c = y + height / 2`` (the file gives the upper-left corner of the
+  bounding box; ``width`` is the vehicle length along x, ``height`` its width).
+* Direction of travel: drivingDirection 2 (lower carriageway, moving +x): ``px = x_c``, ``py = m_last - y_c``
+  with ``m_last`` the lowest lower lane marking (the right edge), ``vx = xVelocity``, ``vy = -yVelocity``.
+  drivingDirection 1 (upper carriageway, moving -x): ``px = -x_c`` (so positions are negative but increase along
+  the motion), ``py = y_c - m_first`` with ``m_first`` the highest upper marking (its right edge),
+  ``vx = -xVelocity``, ``vy = yVelocity``. Accelerations and ``precedingXVelocity`` flip like velocities.
+* Lanes: from the centre's ``py`` against the markings of its carriageway (lane 0 between the first two
+  markings from the right edge). The file's ``laneId`` is kept in ``source_lane_id``; where its mapping
+  (drivingDirection 1: ``laneId - 2``; 2: ``n_upper_markings + n_lower_markings - laneId``) disagrees with the
+  lane from the markings, the row is counted in ``import_summary["lane_id_disagreements"]``.
+* Road: ``Road(n_lanes, lane_width)`` with y measured from the right edge of the rightmost lane; when the lanes
+  of the carriageways read differ in width, ``lane_width`` is the mean width of all their lanes (the exact
+  markings are in ``meta["carriageways"]`` and each episode's ``n_lanes`` and ``lane_width`` columns). All
+  carriageways read must have the same number of lanes (``driving_direction`` or ``recordings`` select some).
+* Sentinels: neighbour ids 0 are empty slots, ``dhw``, ``thw``, ``ttc`` equal to 0 (and
+  ``precedingXVelocity`` without a preceding vehicle) become NaN.
+* Time: ``time = frame / frameRate`` [s] (the file's frame number, kept in ``source_frame``); ``dt =
+  1 / frameRate`` from recordingMeta (25 Hz in highD; another rate is an error unless ``expected_frame_rate``
+  says so).
+* Neighbours: the slots of ``hybrid.recorded.NEIGHBOUR_SLOTS`` are the file's ``precedingId, followingId,
+  leftPrecedingId, leftAlongsideId, leftFollowingId, rightPrecedingId, rightAlongsideId, rightFollowingId``.
+  highD's left and right are in the direction of travel, so after the flip "left" still means toward the higher
+  lane index. Positions and velocities are those recorded for the neighbour at the same frame (centre, road
+  frame); the tracked columns are the same (``hybrid.recorded``).
+
+Ids: ``episode = recording_id * 1_000_000 + track id``; ``driver`` and ``session`` are the recording id.
+Tracks shorter than ``min_duration`` are left out (counted); they still appear as neighbours of others. Frame
+and episode columns beyond ``hybrid.dataset``'s: see ``hybrid.recorded`` and, for highD, ``dhw`` [m], ``thw``
+[s], ``ttc`` [s], ``preceding_vx`` [m/s], ``front_sight_distance``, ``back_sight_distance`` [m]; episode
+columns ``recording_id, track_id, driving_direction, vehicle_class, length, width`` [m] (tracksMeta's ``width``
+and ``height``), ``start_time`` [s], ``n_lanes``, ``lane_width`` [m], ``recorded_lane_changes``.
+"""
+
+from __future__ import annotations
+
+import math
+import os
+import re
+from pathlib import Path
+
+import numpy as np
+
+from hybrid.dataset import Dataset
+from hybrid.recorded import (
+    NEIGHBOUR_SLOTS,
+    Column,
+    LabelRule,
+    LaneChanges,
+    concatenate_columns,
+    detect_lane_changes,
+    ego_kinematics,
+    episode_lane_change_columns,
+    episode_starts,
+    lane_change_summary,
+    lane_of,
+    min_frames,
+    neighbour_columns,
+    read_table,
+    road_from_boundaries,
+    select_rows,
+)
+
+NEIGHBOUR_ID_COLUMNS = (
+    "precedingId",
+    "followingId",
+    "leftPrecedingId",
+    "leftAlongsideId",
+    "leftFollowingId",
+    "rightPrecedingId",
+    "rightAlongsideId",
+    "rightFollowingId",
+)
+"""highD's neighbour columns, in the slot order ``NEIGHBOUR_SLOTS``."""
+
+TRACKS_COLUMNS = (
+    Column("frame", "int"),
+    Column("id", "int"),
+    Column("x", "float", unit="m"),
+    Column("y", "float", unit="m"),
+    Column("width", "float", unit="m"),
+    Column("height", "float", unit="m"),
+    Column("xVelocity", "float", unit="m/s"),
+    Column("yVelocity", "float", unit="m/s"),
+    Column("xAcceleration", "float", unit="m/s^2"),
+    Column("yAcceleration", "float", unit="m/s^2"),
+    Column("frontSightDistance", "float", unit="m"),
+    Column("backSightDistance", "float", unit="m"),
+    Column("dhw", "float", unit="m"),
+    Column("thw", "float", unit="s"),
+    Column("ttc", "float", unit="s"),
+    Column("precedingXVelocity", "float", unit="m/s"),
+    *(Column(name, "int") for name in NEIGHBOUR_ID_COLUMNS),
+    Column("laneId", "int"),
+)
+TRACKS_META_COLUMNS = (
+    Column("id", "int"),
+    Column("width", "float", unit="m"),
+    Column("height", "float", unit="m"),
+    Column("initialFrame", "int"),
+    Column("finalFrame", "int"),
+    Column("numFrames", "int"),
+    Column("class", "str"),
+    Column("drivingDirection", "int"),
+    Column("numLaneChanges", "int", required=False),
+)
+RECORDING_META_COLUMNS = (
+    Column("id", "int"),
+    Column("frameRate", "float", unit="Hz"),
+    Column("locationId", "int", required=False),
+    Column("upperLaneMarkings", "str"),
+    Column("lowerLaneMarkings", "str"),
+)
+EPISODE_ID_FACTOR = 1_000_000
+_FILE_PATTERN = re.compile(r"^(\d+)_(tracks|tracksMeta|recordingMeta)\.csv$")
+
+
+def recording_files(path, recordings=None) -> list[tuple[str, Path, Path, Path]]:
+    """``(prefix, tracks, tracksMeta, recordingMeta)`` paths of the recordings at ``path``.
+
+    Args:
+        path: a folder (every ``XX_tracks.csv`` in it), one of a recording's three files, or the prefix
+            ``folder/XX``.
+        recordings: with a folder, only these recording numbers (ints, e.g. ``[1, 2]``).
+
+    Raises:
+        FileNotFoundError: no recording there, or one of its three files is missing.
+    """
+    path = Path(path)
+    if path.is_dir():
+        found = {}
+        for child in sorted(path.iterdir()):
+            match = _FILE_PATTERN.match(child.name)
+            if match and match.group(2) == "tracks":
+                found[int(match.group(1))] = path / match.group(1)
+        if recordings is not None:
+            wanted = [int(r) for r in recordings]
+            absent = [r for r in wanted if r not in found]
+            if absent:
+                raise FileNotFoundError(f"no XX_tracks.csv for recording(s) {absent} in {path}")
+            found = {r: found[r] for r in wanted}
+        if not found:
+            raise FileNotFoundError(f"no highD recording (XX_tracks.csv) in {path}")
+        prefixes = list(found.values())
+    else:
+        match = _FILE_PATTERN.match(path.name)
+        if match:
+            prefixes = [path.parent / match.group(1)]
+        elif path.suffix == "" and path.parent.is_dir():
+            prefixes = [path]
+        else:
+            raise FileNotFoundError(f"not a highD recording file, prefix or folder: {path}")
+    out = []
+    for prefix in prefixes:
+        files = tuple(prefix.parent / f"{prefix.name}_{kind}.csv" for kind in ("tracks", "tracksMeta",
+                                                                                "recordingMeta"))
+        for f, kind in zip(files, ("tracks", "tracksMeta", "recordingMeta"), strict=True):
+            if not f.is_file():
+                raise FileNotFoundError(f"highD {kind} file not found: {f}")
+        out.append((prefix.name, *files))
+    return out
+
+
+def _markings(path, text, column: str) -> np.ndarray:
+    try:
+        values = np.array([float(v) for v in str(text).strip().strip(";").split(";")])
+    except ValueError:
+        values = np.zeros(0)
+    if len(values) < 2 or not np.all(np.isfinite(values)) or np.any(np.diff(values) <= 0):
+        raise ValueError(
+            f"{path}, column {column!r}: {text!r} is not a list of at least two increasing lane-marking "
+            "positions separated by ';' [m]"
+        )
+    return values
+
+
+def _fail(path, row, column, message) -> ValueError:
+    return ValueError(f"{os.fspath(path)}, row {row} (line {row + 2}), column {column!r}: {message}")
+
+
+def _read_recording(files, directions, expected_frame_rate, min_duration, rule, heading_min_speed):
+    _, tracks_path, meta_path, recording_path = files
+    recording = read_table(recording_path, RECORDING_META_COLUMNS, what="highD recordingMeta")
+    if len(recording) != 1:
+        raise ValueError(f"{recording_path}: expected one data row, found {len(recording)}")
+    recording_id = int(recording["id"].iloc[0])
+    frame_rate = float(recording["frameRate"].iloc[0])
+    if not (math.isfinite(frame_rate) and frame_rate > 0):
+        raise _fail(recording_path, 0, "frameRate", f"{frame_rate!r} is not a positive frame rate [Hz]")
+    if expected_frame_rate is not None and abs(frame_rate - expected_frame_rate) > 1e-9 * expected_frame_rate:
+        raise _fail(
+            recording_path, 0, "frameRate",
+            f"{frame_rate:g} Hz, expected {expected_frame_rate:g} Hz (highD records at 25 Hz; pass "
+            "expected_frame_rate=None to accept another rate)",
+        )
+    if not 0 <= recording_id < 2**31:
+        raise _fail(recording_path, 0, "id", f"{recording_id} is not a recording id in [0, 2^31)")
+    upper = _markings(recording_path, recording["upperLaneMarkings"].iloc[0], "upperLaneMarkings")
+    lower = _markings(recording_path, recording["lowerLaneMarkings"].iloc[0], "lowerLaneMarkings")
+    boundaries = {1: upper - upper[0], 2: lower[-1] - lower[::-1]}
+
+    meta = read_table(meta_path, TRACKS_META_COLUMNS, what="highD tracksMeta")
+    meta_id = meta["id"].to_numpy()
+    order = np.argsort(meta_id, kind="stable")
+    meta = meta.iloc[order].reset_index(drop=True)
+    meta_row = order  # row in the file, for messages
+    meta_id = meta_id[order]
+    repeated = np.flatnonzero(np.diff(meta_id) == 0)
+    if len(repeated):
+        raise _fail(meta_path, int(meta_row[repeated[0] + 1]), "id", f"track id {meta_id[repeated[0]]} repeats")
+    if meta_id[0] < 0 or meta_id[-1] >= EPISODE_ID_FACTOR:
+        bad = 0 if meta_id[0] < 0 else len(meta_id) - 1
+        raise _fail(meta_path, int(meta_row[bad]), "id", f"{meta_id[bad]} is not a track id in [0, 10^6)")
+    direction = meta["drivingDirection"].to_numpy()
+    bad = np.flatnonzero(~np.isin(direction, (1, 2)))
+    if len(bad):
+        raise _fail(meta_path, int(meta_row[bad[0]]), "drivingDirection", f"{direction[bad[0]]} is not 1 or 2")
+    initial, final = meta["initialFrame"].to_numpy(), meta["finalFrame"].to_numpy()
+    count = meta["numFrames"].to_numpy()
+    bad = np.flatnonzero(count != final - initial + 1)
+    if len(bad):
+        b = bad[0]
+        raise _fail(meta_path, int(meta_row[b]), "numFrames",
+                    f"{count[b]} frames, expected finalFrame - initialFrame + 1 = {final[b] - initial[b] + 1}")
+    for name in ("width", "height"):
+        values = meta[name].to_numpy()
+        bad = np.flatnonzero(~(values > 0))
+        if len(bad):
+            raise _fail(meta_path, int(meta_row[bad[0]]), name, f"{values[bad[0]]!r} is not a positive size [m]")
+
+    tracks = read_table(tracks_path, TRACKS_COLUMNS, what="highD tracks")
+    track_id = tracks["id"].to_numpy()
+    frame = tracks["frame"].to_numpy()
+    source_row = np.arange(len(tracks))
+    key_sorted = np.all((np.diff(track_id) > 0) | ((np.diff(track_id) == 0) & (np.diff(frame) > 0)))
+    if not key_sorted:
+        source_row = np.lexsort((frame, track_id))
+        tracks = tracks.iloc[source_row].reset_index(drop=True)
+        track_id, frame = track_id[source_row], frame[source_row]
+    position = np.searchsorted(meta_id, track_id)
+    known = (position < len(meta_id)) & (meta_id[np.minimum(position, len(meta_id) - 1)] == track_id)
+    if not known.all():
+        r = int(np.flatnonzero(~known)[0])
+        raise _fail(tracks_path, int(source_row[r]), "id", f"track {track_id[r]} is not in {meta_path.name}")
+    starts = episode_starts(track_id)
+    if len(starts) != len(meta_id):
+        absent = np.setdiff1d(meta_id, track_id[starts])[0]
+        raise _fail(meta_path, int(meta_row[np.searchsorted(meta_id, absent)]), "id",
+                    f"track {absent} has no rows in {tracks_path.name}")
+    counts = np.diff(np.r_[starts, len(track_id)])
+    bad = np.flatnonzero(counts != count)
+    if len(bad):
+        b = bad[0]
+        raise _fail(tracks_path, int(source_row[starts[b]]), "frame",
+                    f"track {meta_id[b]} has {counts[b]} rows, {meta_path.name} says numFrames = {count[b]}")
+    expected_frame = np.repeat(initial, counts) + (np.arange(len(frame)) - np.repeat(starts, counts))
+    bad = np.flatnonzero(frame != expected_frame)
+    if len(bad):
+        r = bad[0]
+        raise _fail(tracks_path, int(source_row[r]), "frame",
+                    f"track {track_id[r]} has frame {frame[r]}, expected {expected_frame[r]} (frames from "
+                    f"initialFrame {initial[position[r]]} without gaps or repeats)")
+
+    rows_read, tracks_read = len(track_id), len(meta_id)
+    row_direction = np.repeat(direction, counts)
+    included_track = np.isin(direction, directions)
+    included = np.repeat(included_track, counts)
+    summary = {
+        "rows_read": rows_read,
+        "tracks_read": tracks_read,
+        "rows_other_direction": int(np.sum(~included)),
+        "tracks_other_direction": int(np.sum(~included_track)),
+    }
+    if not included.all():
+        tracks = tracks.iloc[np.flatnonzero(included)].reset_index(drop=True)
+        meta = meta.iloc[np.flatnonzero(included_track)].reset_index(drop=True)
+        track_id, frame, row_direction = track_id[included], frame[included], row_direction[included]
+        meta_id, direction, initial, final, count = (
+            a[included_track] for a in (meta_id, direction, initial, final, count))
+        counts = count
+        starts = np.r_[0, np.cumsum(counts)[:-1]].astype(np.int64) if len(counts) else np.zeros(0, np.int64)
+    n = len(track_id)
+    dt = 1.0 / frame_rate
+    time = frame / frame_rate
+
+    col = {name: tracks[name].to_numpy() for name in tracks.columns}
+    up = row_direction == 1
+    flip = np.where(up, -1.0, 1.0)
+    x_centre = col["x"] + 0.5 * col["width"]
+    y_centre = col["y"] + 0.5 * col["height"]
+    px = flip * x_centre
+    py = np.where(up, y_centre - upper[0], lower[-1] - y_centre)
+    vx, vy = flip * col["xVelocity"], -flip * col["yVelocity"]
+    ax, ay = flip * col["xAcceleration"], -flip * col["yAcceleration"]
+    lane = np.where(up, lane_of(py, boundaries[1]), lane_of(py, boundaries[2]))
+    right_edge_width = np.where(up, boundaries[1][-1], boundaries[2][-1])
+    source_lane = np.where(up, col["laneId"] - 2, len(upper) + len(lower) - col["laneId"])
+    summary["rows_off_carriageway"] = int(np.sum((py < 0) | (py > right_edge_width)))
+    summary["lane_id_disagreements"] = int(np.sum(source_lane != lane))
+
+    first_row_of_track = starts
+    neighbour_rows = np.full((n, len(NEIGHBOUR_ID_COLUMNS)), -1, np.int64)
+    unresolved = 0
+    for slot, name in enumerate(NEIGHBOUR_ID_COLUMNS):
+        other = col[name]
+        negative = np.flatnonzero(other < 0)
+        if len(negative):
+            r = negative[0]
+            raise _fail(tracks_path, int(source_row[np.flatnonzero(included)[r]]), name,
+                        f"{other[r]} is not a track id (0 = none)")
+        wanted = other > 0
+        pos = np.minimum(np.searchsorted(meta_id, other), max(len(meta_id) - 1, 0))
+        found = wanted & (meta_id[pos] == other) & (frame >= initial[pos]) & (frame <= final[pos])
+        neighbour_rows[:, slot] = np.where(found, first_row_of_track[pos] + frame - initial[pos], -1)
+        unresolved += int(np.sum(wanted & ~found))
+    summary["unresolved_neighbour_references"] = unresolved
+
+    kin = ego_kinematics(vx, vy, starts, dt, heading_min_speed)
+    boundary_table = np.full((2, max(len(upper), len(lower))), np.nan)
+    boundary_table[0, : len(upper)] = boundaries[1]
+    boundary_table[1, : len(lower)] = boundaries[2]
+    changes, labels = detect_lane_changes(
+        time, py, vy, lane, 0.5 * col["height"], boundary_table, row_direction - 1, starts, rule
+    )
+
+    def sentinel(values, absent):
+        return np.where(absent, np.nan, values).astype(np.float32)
+
+    episode_of_row = recording_id * EPISODE_ID_FACTOR + track_id
+    frames = {
+        "episode": episode_of_row,
+        "frame": (np.arange(n) - np.repeat(starts, counts)).astype(np.int32),
+        "time": time,
+        "source_frame": frame,
+        "ego_px": px,
+        "ego_py": py,
+        "ego_psi": kin.psi,
+        "ego_vx": kin.vx,
+        "ego_vy": kin.vy,
+        "ego_r": kin.r,
+        "ego_accel_x": ax.astype(np.float32),
+        "ego_accel_y": ay.astype(np.float32),
+        "ego_lane": lane.astype(np.int8),
+        "source_lane_id": col["laneId"].astype(np.int16),
+        "mode": labels.mode,
+        "label": labels.mode,
+        "driver": np.full(n, recording_id, np.int32),
+        "session": np.full(n, recording_id, np.int32),
+        "lane_change_id": labels.lane_change_id,
+        "lane_change_direction": labels.lane_change_direction,
+        "lane_exit_time": labels.lane_exit_time,
+        "lane_crossing_time": labels.lane_crossing_time,
+        "dhw": sentinel(col["dhw"], col["dhw"] == 0),
+        "thw": sentinel(col["thw"], col["thw"] == 0),
+        "ttc": sentinel(col["ttc"], col["ttc"] == 0),
+        "preceding_vx": sentinel(flip * col["precedingXVelocity"], col["precedingId"] == 0),
+        "front_sight_distance": col["frontSightDistance"].astype(np.float32),
+        "back_sight_distance": col["backSightDistance"].astype(np.float32),
+        **neighbour_columns(neighbour_rows, px, py, vx, vy, track_id),
+    }
+
+    shortest = min_frames(min_duration, frame_rate)
+    kept_track = count >= shortest
+    keep = np.repeat(kept_track, counts)
+    widths = {d: np.diff(b) for d, b in boundaries.items()}
+    lane_changes_all = episode_lane_change_columns(changes, starts, n)
+    episodes = {
+        "episode": recording_id * EPISODE_ID_FACTOR + meta_id,
+        "driver": np.full(len(meta_id), recording_id, np.int32),
+        "session": np.full(len(meta_id), recording_id, np.int32),
+        "n_frames": count.astype(np.int64),
+        "recording_id": np.full(len(meta_id), recording_id, np.int32),
+        "track_id": meta_id,
+        "driving_direction": direction.astype(np.int8),
+        "vehicle_class": meta["class"].astype(str).to_numpy(dtype=str),
+        "length": meta["width"].to_numpy(),
+        "width": meta["height"].to_numpy(),
+        "start_time": initial / frame_rate,
+        "n_lanes": np.where(direction == 1, len(upper) - 1, len(lower) - 1).astype(np.int32),
+        "lane_width": np.where(direction == 1, widths[1].mean(), widths[2].mean()),
+        "recorded_lane_changes": (meta["numLaneChanges"].to_numpy() if "numLaneChanges" in meta
+                                  else np.full(len(meta_id), -1)),
+        **lane_changes_all,
+    }
+    kept_changes = LaneChanges(*(f[keep[changes.row]] for f in changes))
+    summary.update(
+        {
+            "tracks_too_short": int(np.sum(~kept_track)),
+            "rows_too_short": int(np.sum(~keep)),
+            "min_frames": shortest,
+            "episodes": int(np.sum(kept_track)),
+            "rows_kept": int(np.sum(keep)),
+            **lane_change_summary(kept_changes),
+        }
+    )
+    carriageways = [
+        {"recording_id": recording_id, "driving_direction": d, "markings": boundaries[d].tolist(),
+         "lane_widths": widths[d].tolist()}
+        for d in directions
+    ]
+    files_read = [os.fspath(f) for f in (tracks_path, meta_path, recording_path)]
+    return {
+        "frames": select_rows(frames, keep),
+        "episodes": {k: v[kept_track] for k, v in episodes.items()},
+        "summary": summary,
+        "frame_rate": frame_rate,
+        "carriageways": carriageways,
+        "files": files_read,
+        "recording_id": recording_id,
+    }
+
+
+def read_highd(
+    path,
+    recordings=None,
+    *,
+    driving_direction: int | None = None,
+    expected_frame_rate: float | None = 25.0,
+    min_duration: float = 1.0,
+    label_rule: LabelRule | None = None,
+    heading_min_speed: float = 1.0,
+) -> Dataset:
+    """Read highD recordings into a ``Dataset`` (conversion rules in the module docstring).
+
+    Args:
+        path: a folder of recordings, one of a recording's three files, or its prefix ``folder/XX``.
+        recordings: with a folder, the recording numbers to read (default all).
+        driving_direction: 1 (upper carriageway) or 2 (lower) to read one; default both.
+        expected_frame_rate: recordingMeta's ``frameRate`` must equal this [Hz]; ``None`` accepts any (all
+            recordings read must still share one rate).
+        min_duration: tracks shorter than this are left out of the episodes (counted) [s].
+        label_rule: how lane changes are labelled (``hybrid.recorded.LabelRule``).
+        heading_min_speed: below this speed the heading is held [m/s].
+
+    Returns:
+        The dataset; ``meta["import_summary"]`` counts what was read and what was left out, and why.
+
+    Raises:
+        FileNotFoundError: a file is missing.
+        ValueError: a file is empty, lacks a column, has a cell of the wrong type, an unexpected frame rate,
+            inconsistent tracks, or the carriageways read have different numbers of lanes.
+    """
+    if driving_direction not in (None, 1, 2):
+        raise ValueError(f"driving_direction must be None, 1 or 2, got {driving_direction!r}")
+    rule = (LabelRule() if label_rule is None else label_rule).check()
+    if not (isinstance(heading_min_speed, int | float) and heading_min_speed >= 0):
+        raise ValueError(f"heading_min_speed must be a number >= 0 [m/s], got {heading_min_speed!r}")
+    directions = (1, 2) if driving_direction is None else (driving_direction,)
+    parts = [
+        _read_recording(files, directions, expected_frame_rate, min_duration, rule, heading_min_speed)
+        for files in recording_files(path, recordings)
+    ]
+    rates = {p["frame_rate"] for p in parts}
+    if len(rates) > 1:
+        listing = {p["recording_id"]: p["frame_rate"] for p in parts}
+        raise ValueError(f"the recordings read have different frame rates {listing} [Hz]; read them apart")
+    carriageways = [c for p in parts for c in p["carriageways"]]
+    lane_counts = {(c["recording_id"], c["driving_direction"]): len(c["lane_widths"]) for c in carriageways}
+    if len(set(lane_counts.values())) > 1:
+        raise ValueError(
+            "the carriageways read have different numbers of lanes {(recording, drivingDirection): lanes} = "
+            f"{lane_counts}; a Dataset has one road, so read them apart (driving_direction=, recordings=)"
+        )
+    road = road_from_boundaries([np.asarray(c["markings"]) for c in carriageways])
+    frames = concatenate_columns([p["frames"] for p in parts])
+    episodes = {k: np.concatenate([p["episodes"][k] for p in parts]) for k in parts[0]["episodes"]}
+    summary = {"recordings": [p["recording_id"] for p in parts]}
+    for key, value in parts[0]["summary"].items():
+        summary[key] = value if key == "min_frames" else sum(p["summary"][key] for p in parts)
+    summary["per_recording"] = {p["recording_id"]: p["summary"] for p in parts}
+    files = [f for p in parts for f in p["files"]]
+    frame_rate = parts[0]["frame_rate"]
+    meta = {
+        "dt": 1.0 / frame_rate,
+        "frame_rate": frame_rate,
+        "n_neighbours": len(NEIGHBOUR_SLOTS),
+        "road": {"n_lanes": road.n_lanes, "lane_width": road.lane_width},
+        "source": "highD",
+        "files": files,
+        "neighbour_slots": list(NEIGHBOUR_SLOTS),
+        "neighbour_tracks": "recorded: nb*_tracked/track_* are the recorded positions (the truth columns)",
+        "label_rule": rule._asdict(),
+        "labels": "mode = label = KEEP/CHANGE derived from the recorded lane changes (hybrid.recorded)",
+        "carriageways": carriageways,
+        "import_summary": summary,
+    }
+    return Dataset(frames, episodes, meta)
