@@ -181,7 +181,7 @@ def read_table(
         try:
             names = list(pd.read_csv(path, nrows=0).columns)
         except pd.errors.EmptyDataError:
-            raise ValueError(f"{path} is empty; expected a {what} file with a header row") from None
+            raise ValueError(f"{path} is empty; expected a header row and rows of {what} data") from None
         rename = {}  # canonical name -> name in the file
         for name in names:
             key = _normalised(str(name))
@@ -216,14 +216,14 @@ def read_table(
         rename = {}
         present = list(columns)
         names = [c.name for c in columns]
-        dtype = {c.name: _NUMPY_DTYPES[c.kind] for c in columns}
+        dtype = {c.name: _NUMPY_DTYPES[c.kind] for c in columns if c.kind != "int"}
         common = dict(sep=r"\s+", header=None, names=names, index_col=False, engine="c")
         read = dict(common, dtype=dtype)
         text_read = dict(common, dtype=str, keep_default_na=False)
     try:
         frame = pd.read_csv(path, **read)
     except pd.errors.EmptyDataError:
-        raise ValueError(f"{path} is empty; expected a {what} file") from None
+        raise ValueError(f"{path} is empty; expected rows of {what} data") from None
     except pd.errors.ParserError as err:
         raise ValueError(
             f"{path}: cannot split the {what} file into {len(present)} columns ({err}); expected the columns "
@@ -235,7 +235,9 @@ def read_table(
     if header:
         frame = frame.rename(columns={v: k for k, v in rename.items()})
     if len(frame) == 0:
-        raise ValueError(f"{path} has no data rows; expected a {what} file with at least one row")
+        if not header:
+            raise ValueError(f"{path} is empty; expected rows of {what} data")
+        raise ValueError(f"{path} has no data rows; expected at least one row of {what} data")
     for col in present:
         if col.kind == "int":
             frame[col.name] = _as_integers(path, frame[col.name], col, header, text_read, rename)

@@ -1,0 +1,495 @@
+"""Importer of NGSIM US-101 and I-80 vehicle trajectories.
+
+``read_ngsim(paths)`` reads the native text files (whitespace-separated, no header, the 18 columns of
+``NATIVE_COLUMNS`` in that order) or the CSV export (a header row; columns matched by name, case-insensitively,
+with ``Space_Hdwy``/``Time_Hdwy`` for ``Space_Headway``/``Time_Headway``; extra columns such as ``O_Zone`` or
+``Movement`` are ignored; ``Location`` selects the freeway) into a ``hybrid.dataset.Dataset`` with one episode
+per vehicle track. Conversion to the toolkit's road frame (x along the direction of travel, y to the left of
+the right edge, lane 0 the rightmost lane):
+
+* Units: feet to metres (``hybrid.recorded.FEET``).
+* Centre: ``Local_Y`` is the front centre along the road, so ``px = (Local_Y - v_Length / 2) * FEET``;
+  ``Local_X`` is measured from the left edge, so ``py = n_lanes * lane_width - Local_X * FEET`` (the lateral
+  coordinate of the front centre is taken as the centre's: the heading is small).
+* Lanes: ``Lane_ID`` 1 is the leftmost, so ``lane = n_lanes - Lane_ID``. Only the mainline lanes
+  ``1 ... n_lanes`` are kept (US-101: 5; I-80: 6). Rows in the auxiliary lane, ramps or the shoulder (US-101
+  6, 7, 8; I-80 7, 9) are left out and counted by lane id in ``import_summary["rows_by_excluded_lane_id"]``;
+  a vehicle that leaves the mainline and comes back gives two episodes (an episode ends where it enters an
+  excluded lane, and its motion toward that lane is not labelled).
+* Road: ``Road(n_lanes, lane_width)`` with ``lane_width`` a parameter (default 12 ft, the design width of both
+  sites); the lane markings are taken at multiples of it from the right edge.
+* Time: ``time = (Global_Time - first Global_Time of the file) / 1000`` [s]; ``dt = frame_period_ms / 1000``
+  (10 Hz). Consecutive rows of a vehicle must be ``frame_period_ms`` apart per ``Frame_ID`` step, or the file
+  is an error (naming the row); a jump of more than ``reuse_gap_s`` seconds starts a new track (ids are reused
+  across periods, "REPEATS ARE NOT ASSOCIATED"), and a gap of missing frames splits a track into runs.
+* Ids: ``episode = (session * 1_000_000 + Vehicle_ID) * 1_000 + run``, with ``session`` the file's index in
+  ``paths`` and ``run`` the track's index among the vehicle's runs in that file; ``driver`` is the session too
+  (NGSIM does not identify drivers; splits by driver are splits by file).
+* Smoothing: positions come from video and differentiation amplifies their noise, so by default each track's
+  ``px`` and ``py`` are smoothed with a Savitzky-Golay filter (``scipy.signal.savgol_filter``, window
+  ``smoothing_window`` seconds rounded to an odd number of frames, polynomial order 2, ``mode="interp"``) or,
+  with ``smoothing="moving_average"``, a centred moving average (``scipy.ndimage.uniform_filter1d``, edges
+  repeated). The smoothed positions are stored; velocities (road frame) and accelerations are their central
+  differences, and heading, body velocities and yaw rate follow (``hybrid.recorded``). ``smoothing=None`` keeps
+  the raw positions. The recorded ``v_Vel`` and ``v_Acc`` are kept in ``recorded_speed``, ``recorded_accel``.
+* Neighbours: NGSIM records none in adjacent lanes, so all eight slots of ``hybrid.recorded.NEIGHBOUR_SLOTS``
+  are computed from lanes and smoothed positions at each instant (``hybrid.recorded.neighbours_from_positions``)
+  among the mainline rows of the same file, short tracks included. The tracked columns are the same values.
+* Sentinels: ``Space_Headway`` and ``Time_Headway`` 0 (no leader) and ``Time_Headway`` 9999.99 (own speed
+  zero) become NaN in ``dhw`` [m] and ``thw`` [s].
+
+Extra episode columns: ``vehicle_id, run, vehicle_class`` (``Motorcycle``, ``Car``, ``Truck``), ``length``,
+``width`` [m], ``start_time`` [s], ``location``; lane-change columns as in ``hybrid.recorded``.
+"""
+
+from __future__ import annotations
+
+import math
+import os
+import re
+from collections.abc import Sequence
+from pathlib import Path
+
+import numpy as np
+
+from hybrid.dataset import Dataset
+from hybrid.recorded import (
+    FEET,
+    NEIGHBOUR_SLOTS,
+    Column,
+    LabelRule,
+    LaneChanges,
+    concatenate_columns,
+    detect_lane_changes,
+    ego_kinematics,
+    episode_gradient,
+    episode_lane_change_columns,
+    lane_change_summary,
+    min_frames,
+    neighbour_columns,
+    neighbours_from_positions,
+    read_table,
+    row_location,
+    select_rows,
+)
+
+NATIVE_COLUMNS = (
+    Column("Vehicle_ID", "int"),
+    Column("Frame_ID", "int"),
+    Column("Total_Frames", "int"),
+    Column("Global_Time", "int", unit="ms"),
+    Column("Local_X", "float", unit="ft"),
+    Column("Local_Y", "float", unit="ft"),
+    Column("Global_X", "float", unit="ft"),
+    Column("Global_Y", "float", unit="ft"),
+    Column("v_Length", "float", unit="ft"),
+    Column("v_Width", "float", unit="ft"),
+    Column("v_Class", "int"),
+    Column("v_Vel", "float", unit="ft/s"),
+    Column("v_Acc", "float", unit="ft/s^2"),
+    Column("Lane_ID", "int"),
+    Column("Preceding", "int"),
+    Column("Following", "int"),
+    Column("Space_Headway", "float", unit="ft"),
+    Column("Time_Headway", "float", unit="s"),
+)
+"""The 18 columns of the native text files, in their order."""
+
+_CSV_REQUIRED = {"Vehicle_ID", "Frame_ID", "Global_Time", "Local_X", "Local_Y", "v_Length", "v_Width", "Lane_ID"}
+CSV_COLUMNS = (
+    *(c._replace(required=c.name in _CSV_REQUIRED) for c in NATIVE_COLUMNS),
+    Column("Location", "str", required=False),
+)
+"""Columns read from a CSV export (by name; those not in ``_CSV_REQUIRED`` may be absent)."""
+
+CSV_ALIASES = {"space_hdwy": "Space_Headway", "time_hdwy": "Time_Headway", "preceeding": "Preceding"}
+"""Other spellings of CSV column names (lower case) and the column they stand for."""
+
+MAINLINE_LANES = {"us-101": 5, "i-80": 6}
+"""Number of mainline lanes per site (``Lane_ID`` 1 ... n)."""
+
+VEHICLE_CLASSES = {1: "Motorcycle", 2: "Car", 3: "Truck"}
+EPISODE_VEHICLE_FACTOR = 1_000
+EPISODE_SESSION_FACTOR = 1_000_000
+TIME_HEADWAY_STANDSTILL = 9999.0
+
+
+def _site(name) -> str:
+    key = re.sub(r"[^a-z0-9]", "", str(name).lower())
+    return {"us101": "us-101", "i80": "i-80"}.get(key, str(name).strip().lower())
+
+
+def _is_csv(path) -> bool:
+    """A CSV export (comma-separated, with a header row) rather than native text (whitespace, no header)."""
+    with open(path, errors="replace") as fh:
+        for line in fh:
+            if line.strip():
+                return "," in line
+    return False
+
+
+def _files(paths) -> list[Path]:
+    if isinstance(paths, str | os.PathLike):
+        paths = [paths]
+    out = []
+    for p in paths:
+        p = Path(p)
+        if p.is_dir():
+            found = sorted(c for c in p.iterdir() if c.suffix.lower() in (".txt", ".csv") and c.is_file())
+            if not found:
+                raise FileNotFoundError(f"no NGSIM .txt or .csv file in {p}")
+            out.extend(found)
+        elif not p.is_file():
+            raise FileNotFoundError(f"NGSIM trajectory file not found: {p}")
+        else:
+            out.append(p)
+    if not out:
+        raise ValueError("paths is empty: give at least one NGSIM file or folder")
+    return out
+
+
+def _smooth(values, starts, counts, method, window, polyorder):
+    if method is None or window < 3:
+        return values
+    from scipy.ndimage import uniform_filter1d
+    from scipy.signal import savgol_filter
+
+    out = values.copy()
+    for start, count in zip(starts, counts, strict=True):
+        seg = values[start : start + count]
+        w = min(window, count if count % 2 else count - 1)
+        if method == "savgol":
+            if w > polyorder:
+                out[start : start + count] = savgol_filter(seg, w, polyorder, mode="interp")
+        elif w >= 3:
+            out[start : start + count] = uniform_filter1d(seg, w, mode="nearest")
+    return out
+
+
+def _read_file(path, session, options):
+    header = _is_csv(path) if options["file_format"] == "auto" else options["file_format"] == "csv"
+    if header:
+        table = read_table(path, CSV_COLUMNS, what="NGSIM trajectory (CSV)", aliases=CSV_ALIASES)
+    else:
+        table = read_table(path, NATIVE_COLUMNS, what="NGSIM trajectory (native text)", header=False)
+    summary = {"rows_read": len(table)}
+    location = options["location"]
+    if "Location" in table:
+        sites = np.array([_site(v) for v in table["Location"].astype(str).to_numpy()])
+        present = sorted(set(sites.tolist()))
+        if location is None:
+            if len(present) > 1:
+                raise ValueError(f"{path}: holds several locations {present}; pass location= to choose one")
+            location = present[0]
+        elif location not in present:
+            raise ValueError(f"{path}: column 'Location' has {present}, not the location {location!r} asked for")
+        keep = sites == location
+        summary["rows_other_location"] = int(np.sum(~keep))
+        table = table[keep]
+    else:
+        summary["rows_other_location"] = 0
+    n_lanes = options["n_lanes"]
+    if n_lanes is None:
+        if location not in MAINLINE_LANES:
+            raise ValueError(
+                f"{path}: cannot tell the number of mainline lanes: location is {location!r}; pass location= "
+                f"(one of {sorted(MAINLINE_LANES)}) or n_lanes="
+            )
+        n_lanes = MAINLINE_LANES[location]
+
+    file_row = table.index.to_numpy()
+    vehicle = table["Vehicle_ID"].to_numpy()
+    clock = table["Global_Time"].to_numpy()
+    order = np.lexsort((clock, vehicle))
+    file_row, vehicle, clock = file_row[order], vehicle[order], clock[order]
+    col = {name: table[name].to_numpy()[order] for name in table.columns if name != "Location"}
+    frame_id = col["Frame_ID"]
+
+    bad = np.flatnonzero((vehicle < 0) | (vehicle >= EPISODE_SESSION_FACTOR))
+    if len(bad):
+        r = bad[0]
+        raise ValueError(f"{row_location(path, file_row[r], header)}, column 'Vehicle_ID': {vehicle[r]} is not an "
+                         "id in [0, 10^6)")
+    for name in ("v_Length", "v_Width"):
+        bad = np.flatnonzero(~(col[name] > 0))
+        if len(bad):
+            r = bad[0]
+            raise ValueError(f"{row_location(path, file_row[r], header)}, column {name!r}: {col[name][r]!r} is not a "
+                             "positive size [ft]")
+
+    same_vehicle = vehicle[1:] == vehicle[:-1]
+    repeat = np.flatnonzero(same_vehicle & (clock[1:] == clock[:-1]))
+    drop = np.zeros(len(vehicle), bool)
+    for r in repeat:
+        differing = [n for n, v in col.items() if not (v[r] == v[r + 1] or (v[r] != v[r] and v[r + 1] != v[r + 1]))]
+        if differing:
+            raise ValueError(
+                f"{row_location(path, file_row[r + 1], header)}: vehicle {vehicle[r]} appears twice at Global_Time "
+                f"{clock[r]} (also row {file_row[r]}) with different {differing}; expected one row per vehicle and "
+                "instant"
+            )
+        drop[r + 1] = True
+    summary["duplicate_rows_dropped"] = int(drop.sum())
+    if drop.any():
+        keep = ~drop
+        file_row, vehicle, clock, frame_id = file_row[keep], vehicle[keep], clock[keep], frame_id[keep]
+        col = {n: v[keep] for n, v in col.items()}
+        same_vehicle = vehicle[1:] == vehicle[:-1]
+
+    period = options["frame_period_ms"]
+    step_ms = np.diff(clock)
+    step_frames = np.diff(frame_id)
+    near = same_vehicle & (step_ms <= options["reuse_gap_s"] * 1000)
+    bad = np.flatnonzero(near & (step_ms != period * step_frames))
+    if len(bad):
+        r = bad[0]
+        raise ValueError(
+            f"{row_location(path, file_row[r + 1], header)}, column 'Global_Time': vehicle {vehicle[r]} is "
+            f"{step_ms[r]} ms after row {file_row[r]} while Frame_ID advances {step_frames[r]}; expected "
+            f"{period} ms per frame ({1000 / period:g} Hz; pass frame_period_ms= for another rate)"
+        )
+
+    lane_id = col["Lane_ID"]
+    mainline = (lane_id >= 1) & (lane_id <= n_lanes)
+    excluded_ids, excluded_counts = np.unique(lane_id[~mainline], return_counts=True)
+    summary["rows_excluded_lanes"] = int(np.sum(~mainline))
+    summary["rows_by_excluded_lane_id"] = {int(i): int(c) for i, c in zip(excluded_ids, excluded_counts,
+                                                                          strict=True)}
+    summary["vehicles_with_excluded_rows"] = len(np.unique(vehicle[~mainline]))
+    file_row, vehicle, clock = file_row[mainline], vehicle[mainline], clock[mainline]
+    col = {n: v[mainline] for n, v in col.items()}
+    n = len(vehicle)
+    if n == 0:
+        raise ValueError(f"{path}: no rows in the mainline lanes Lane_ID 1 ... {n_lanes}")
+
+    new_run = np.r_[True, (vehicle[1:] != vehicle[:-1]) | (np.diff(clock) != period)]
+    run_number = np.cumsum(new_run) - 1
+    new_vehicle = np.r_[True, vehicle[1:] != vehicle[:-1]]
+    run = run_number - np.maximum.accumulate(np.where(new_vehicle, run_number, 0))
+    if run.max() >= EPISODE_VEHICLE_FACTOR:
+        r = int(np.argmax(run))
+        raise ValueError(f"{row_location(path, file_row[r], header)}: vehicle {vehicle[r]} has more than "
+                         f"{EPISODE_VEHICLE_FACTOR} separate tracks in this file")
+    starts = np.flatnonzero(new_run).astype(np.int64)
+    counts = np.diff(np.r_[starts, n])
+    summary["vehicles"] = len(np.unique(vehicle))
+    summary["tracks"] = len(starts)
+    summary["vehicles_split_into_runs"] = int(np.sum(run[starts] == 1))
+
+    dt = period / 1000.0
+    lane_width = options["lane_width"]
+    length = col["v_Length"] * FEET
+    width = col["v_Width"] * FEET
+    raw_x = col["Local_Y"] * FEET - 0.5 * length
+    raw_y = n_lanes * lane_width - col["Local_X"] * FEET
+    window = options["window_frames"]
+    px = _smooth(raw_x, starts, counts, options["smoothing"], window, options["polyorder"])
+    py = _smooth(raw_y, starts, counts, options["smoothing"], window, options["polyorder"])
+    vx, vy = episode_gradient(px, starts, dt), episode_gradient(py, starts, dt)
+    ax, ay = episode_gradient(vx, starts, dt), episode_gradient(vy, starts, dt)
+    kin = ego_kinematics(vx, vy, starts, dt, options["heading_min_speed"])
+    lane = n_lanes - lane_id[mainline]
+    time = (clock - clock.min()) / 1000.0
+
+    instant = (clock - clock.min()) // period
+    neighbour_rows = neighbours_from_positions(instant, lane, px, length, n_lanes)
+    boundaries = (np.arange(n_lanes + 1) * lane_width)[None, :]
+    changes, labels = detect_lane_changes(
+        time, py, vy, lane, 0.5 * width, boundaries, np.zeros(n, np.int64), starts, options["label_rule"]
+    )
+    episode_of_row = (session * EPISODE_SESSION_FACTOR + vehicle) * EPISODE_VEHICLE_FACTOR + run
+
+    def optional(name, scale=1.0):
+        return (col[name] * scale).astype(np.float32) if name in col else np.full(n, np.nan, np.float32)
+
+    dhw = optional("Space_Headway", FEET)
+    thw = optional("Time_Headway")
+    frames = {
+        "episode": episode_of_row,
+        "frame": (np.arange(n) - np.repeat(starts, counts)).astype(np.int32),
+        "time": time,
+        "source_frame": col["Frame_ID"],
+        "ego_px": px,
+        "ego_py": py,
+        "ego_psi": kin.psi,
+        "ego_vx": kin.vx,
+        "ego_vy": kin.vy,
+        "ego_r": kin.r,
+        "ego_accel_x": ax.astype(np.float32),
+        "ego_accel_y": ay.astype(np.float32),
+        "ego_lane": lane.astype(np.int8),
+        "source_lane_id": lane_id[mainline].astype(np.int16),
+        "mode": labels.mode,
+        "label": labels.mode,
+        "driver": np.full(n, session, np.int32),
+        "session": np.full(n, session, np.int32),
+        "lane_change_id": labels.lane_change_id,
+        "lane_change_direction": labels.lane_change_direction,
+        "lane_exit_time": labels.lane_exit_time,
+        "lane_crossing_time": labels.lane_crossing_time,
+        "recorded_speed": optional("v_Vel", FEET),
+        "recorded_accel": optional("v_Acc", FEET),
+        "dhw": np.where(dhw > 0, dhw, np.nan).astype(np.float32),
+        "thw": np.where((thw > 0) & (thw < TIME_HEADWAY_STANDSTILL), thw, np.nan).astype(np.float32),
+        **neighbour_columns(neighbour_rows, px, py, vx, vy, vehicle),
+    }
+
+    shortest = min_frames(options["min_duration"], 1000.0 / period)
+    kept_track = counts >= shortest
+    keep = np.repeat(kept_track, counts)
+    classes = col["v_Class"][starts] if "v_Class" in col else np.zeros(len(starts), np.int64)
+    episodes = {
+        "episode": episode_of_row[starts],
+        "driver": np.full(len(starts), session, np.int32),
+        "session": np.full(len(starts), session, np.int32),
+        "n_frames": counts.astype(np.int64),
+        "vehicle_id": vehicle[starts],
+        "run": run[starts].astype(np.int32),
+        "vehicle_class": np.array([VEHICLE_CLASSES.get(int(c), "Unknown") for c in classes], dtype=str),
+        "length": length[starts],
+        "width": width[starts],
+        "start_time": time[starts],
+        "location": np.full(len(starts), "" if location is None else location),
+        **episode_lane_change_columns(changes, starts, n),
+    }
+    kept_changes = LaneChanges(*(f[keep[changes.row]] for f in changes))
+    summary.update(
+        {
+            "tracks_too_short": int(np.sum(~kept_track)),
+            "rows_too_short": int(np.sum(~keep)),
+            "min_frames": shortest,
+            "episodes": int(np.sum(kept_track)),
+            "rows_kept": int(np.sum(keep)),
+            **lane_change_summary(kept_changes),
+        }
+    )
+    return {
+        "frames": select_rows(frames, keep),
+        "episodes": {k: v[kept_track] for k, v in episodes.items()},
+        "summary": summary,
+        "n_lanes": n_lanes,
+        "location": location,
+    }
+
+
+def read_ngsim(
+    paths,
+    *,
+    location: str | None = None,
+    n_lanes: int | None = None,
+    lane_width: float = 12 * FEET,
+    smoothing: str | None = "savgol",
+    smoothing_window: float = 1.0,
+    polyorder: int = 2,
+    frame_period_ms: int = 100,
+    reuse_gap_s: float = 10.0,
+    min_duration: float = 1.0,
+    label_rule: LabelRule | None = None,
+    heading_min_speed: float = 1.0,
+    file_format: str = "auto",
+) -> Dataset:
+    """Read NGSIM US-101 / I-80 trajectory files into a ``Dataset`` (conversion rules in the module docstring).
+
+    Args:
+        paths: a file, a folder (its ``.txt`` and ``.csv`` files, sorted by name) or a sequence of them; the
+            position in this list is the file's ``session``.
+        location: ``"us-101"`` or ``"i-80"`` (any spelling such as ``"US-101"``, ``"i80"``); selects rows of a
+            CSV's ``Location`` column and the number of mainline lanes. Needed for native text files unless
+            ``n_lanes`` is given.
+        n_lanes: number of mainline lanes (``Lane_ID`` 1 ... n_lanes); default from ``location``.
+        lane_width: lane width [m].
+        smoothing: ``"savgol"``, ``"moving_average"`` or ``None``.
+        smoothing_window: smoothing window [s] (rounded to an odd number of frames).
+        polyorder: polynomial order of the Savitzky-Golay filter.
+        frame_period_ms: expected ``Global_Time`` step per ``Frame_ID`` step [ms].
+        reuse_gap_s: a vehicle id seen again after more than this is another vehicle [s].
+        min_duration: tracks shorter than this are left out of the episodes (counted) [s].
+        label_rule: how lane changes are labelled (``hybrid.recorded.LabelRule``).
+        heading_min_speed: below this speed the heading is held [m/s].
+        file_format: ``"auto"`` (commas in the first line mean a CSV export with a header row, else native
+            text), ``"csv"`` or ``"text"``.
+
+    Returns:
+        The dataset; ``meta["import_summary"]`` counts what was read and what was left out, and why.
+
+    Raises:
+        FileNotFoundError: a file is missing.
+        ValueError: a file is empty, lacks a column, has a cell of the wrong type, repeats a vehicle at one
+            instant with other values, or its ``Global_Time`` does not advance ``frame_period_ms`` per frame.
+    """
+    if smoothing not in (None, "savgol", "moving_average"):
+        raise ValueError(f"smoothing must be 'savgol', 'moving_average' or None, got {smoothing!r}")
+    if file_format not in ("auto", "csv", "text"):
+        raise ValueError(f"file_format must be 'auto', 'csv' or 'text', got {file_format!r}")
+    if not (isinstance(frame_period_ms, int) and frame_period_ms > 0):
+        raise ValueError(f"frame_period_ms must be a positive int [ms], got {frame_period_ms!r}")
+    if not (isinstance(lane_width, int | float) and math.isfinite(lane_width) and lane_width > 0):
+        raise ValueError(f"lane_width must be a finite number > 0 [m], got {lane_width!r}")
+    if n_lanes is not None and not (isinstance(n_lanes, int) and n_lanes >= 1):
+        raise ValueError(f"n_lanes must be an int >= 1, got {n_lanes!r}")
+    if not (isinstance(smoothing_window, int | float) and smoothing_window > 0):
+        raise ValueError(f"smoothing_window must be a number of seconds > 0, got {smoothing_window!r}")
+    if not (isinstance(polyorder, int) and polyorder >= 0):
+        raise ValueError(f"polyorder must be an int >= 0, got {polyorder!r}")
+    if not (isinstance(reuse_gap_s, int | float) and reuse_gap_s > 0):
+        raise ValueError(f"reuse_gap_s must be a number of seconds > 0, got {reuse_gap_s!r}")
+    min_frames(min_duration, 1000.0 / frame_period_ms)
+    rule = (LabelRule() if label_rule is None else label_rule).check()
+    window_frames = round(smoothing_window * 1000.0 / frame_period_ms) | 1
+    files = _files(paths)
+    options = {
+        "location": None if location is None else _site(location),
+        "n_lanes": n_lanes,
+        "lane_width": float(lane_width),
+        "smoothing": smoothing,
+        "window_frames": window_frames,
+        "polyorder": polyorder,
+        "frame_period_ms": frame_period_ms,
+        "reuse_gap_s": reuse_gap_s,
+        "min_duration": min_duration,
+        "label_rule": rule,
+        "heading_min_speed": heading_min_speed,
+        "file_format": file_format,
+    }
+    parts = [_read_file(path, session, options) for session, path in enumerate(files)]
+    lanes = {os.fspath(f): p["n_lanes"] for f, p in zip(files, parts, strict=True)}
+    if len(set(lanes.values())) > 1:
+        raise ValueError(f"the files read have different numbers of mainline lanes {lanes}; read them apart")
+    frames = concatenate_columns([p["frames"] for p in parts])
+    episodes = {k: np.concatenate([p["episodes"][k] for p in parts]) for k in parts[0]["episodes"]}
+    summary = _total(parts)
+    summary["per_file"] = {os.fspath(f): p["summary"] for f, p in zip(files, parts, strict=True)}
+    meta = {
+        "dt": frame_period_ms / 1000.0,
+        "frame_rate": 1000.0 / frame_period_ms,
+        "n_neighbours": len(NEIGHBOUR_SLOTS),
+        "road": {"n_lanes": parts[0]["n_lanes"], "lane_width": float(lane_width)},
+        "source": "NGSIM",
+        "location": sorted({str(p["location"]) for p in parts}),
+        "files": [os.fspath(f) for f in files],
+        "neighbour_slots": list(NEIGHBOUR_SLOTS),
+        "neighbour_tracks": "recorded: nb*_tracked/track_* are the recorded positions (the truth columns)",
+        "neighbour_rule": "computed from Lane_ID and smoothed positions (hybrid.recorded.neighbours_from_positions)",
+        "smoothing": {"method": smoothing, "window_s": smoothing_window, "window_frames": window_frames,
+                      "polyorder": polyorder},
+        "label_rule": rule._asdict(),
+        "labels": "mode = label = KEEP/CHANGE derived from the recorded lane changes (hybrid.recorded)",
+        "import_summary": summary,
+    }
+    return Dataset(frames, episodes, meta)
+
+
+def _total(parts: Sequence[dict]) -> dict:
+    total = {}
+    for key, value in parts[0]["summary"].items():
+        if key == "min_frames":
+            total[key] = value
+        elif isinstance(value, dict):
+            merged: dict = {}
+            for p in parts:
+                for k, v in p["summary"][key].items():
+                    merged[k] = merged.get(k, 0) + v
+            total[key] = merged
+        else:
+            total[key] = sum(p["summary"][key] for p in parts)
+    return total
