@@ -362,7 +362,6 @@ def _read_recording(files, directions, expected_frame_rate, min_duration, rule, 
         "preceding_vx": sentinel(flip * col["precedingXVelocity"], col["precedingId"] == 0),
         "front_sight_distance": col["frontSightDistance"].astype(np.float32),
         "back_sight_distance": col["backSightDistance"].astype(np.float32),
-        **neighbour_columns(neighbour_rows, px, py, vx, vy, track_id),
     }
 
     shortest = min_frames(min_duration, frame_rate)
@@ -406,7 +405,7 @@ def _read_recording(files, directions, expected_frame_rate, min_duration, rule, 
     ]
     files_read = [os.fspath(f) for f in (tracks_path, meta_path, recording_path)]
     return {
-        "frames": select_rows(frames, keep),
+        "frames": {**select_rows(frames, keep), **neighbour_columns(neighbour_rows[keep], px, py, vx, vy, track_id)},
         "episodes": {k: v[kept_track] for k, v in episodes.items()},
         "summary": summary,
         "frame_rate": frame_rate,

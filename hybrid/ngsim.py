@@ -331,7 +331,6 @@ def _read_file(path, session, options):
         "recorded_accel": optional("v_Acc", FEET),
         "dhw": np.where(dhw > 0, dhw, np.nan).astype(np.float32),
         "thw": np.where((thw > 0) & (thw < TIME_HEADWAY_STANDSTILL), thw, np.nan).astype(np.float32),
-        **neighbour_columns(neighbour_rows, px, py, vx, vy, vehicle),
     }
 
     shortest = min_frames(options["min_duration"], 1000.0 / period)
@@ -364,7 +363,7 @@ def _read_file(path, session, options):
         }
     )
     return {
-        "frames": select_rows(frames, keep),
+        "frames": {**select_rows(frames, keep), **neighbour_columns(neighbour_rows[keep], px, py, vx, vy, vehicle)},
         "episodes": {k: v[kept_track] for k, v in episodes.items()},
         "summary": summary,
         "n_lanes": n_lanes,

@@ -11,8 +11,10 @@
   motion to settling: the two frames around the crossing, ``k - 1`` and ``k``, plus the run of frames before
   ``k - 1`` and after ``k`` whose lateral speed toward the new lane is at least ``lateral_speed_threshold``.
   Everything else is KEEP; PREPARE never appears (nobody pressed a button), so a mode graph for recorded data
-  needs the KEEP -> CHANGE edge. The segments of successive changes of one episode never overlap (an earlier one
-  ends where the next begins). Two moments are stored per change:
+  needs the KEEP -> CHANGE edge. The segments of successive changes of one episode never overlap: the onset of a
+  change is searched back no further than the frame after the previous crossing, and the earlier segment ends
+  where the next begins (in one continuous double lane change, the frames after the first crossing belong to
+  the second change). Two moments are stored per change:
 
   - the centre-line crossing: the time the vehicle centre crosses the marking between the two lanes (linear
     interpolation between frames ``k - 1`` and ``k``; the time of frame ``k`` if the positions do not bracket
@@ -361,7 +363,8 @@ def ego_kinematics(vx_road, vy_road, starts, dt: float, heading_min_speed: float
 
 def lane_of(y: np.ndarray, boundaries: np.ndarray) -> np.ndarray:
     """Lane ``[N]`` (0 = rightmost) of lateral positions ``y`` [m] given the ``[n_lanes + 1]`` increasing marking
-    positions (0 = the right edge); clipped to ``[0, n_lanes - 1]``."""
+    positions (0 = the right edge); a position on a marking counts in the lane to its left; clipped to
+    ``[0, n_lanes - 1]``."""
     n_lanes = len(boundaries) - 1
     return np.clip(np.searchsorted(boundaries, y, side="right") - 1, 0, n_lanes - 1).astype(np.int64)
 
@@ -468,7 +471,8 @@ def detect_lane_changes(
     marking = boundaries[boundary_set[k - 1], marking_lane] if len(k) else np.zeros(0)
     y0, y1 = y[k - 1], y[k]
     t0, t1 = time[k - 1], time[k]
-    bracketed = (direction * (y0 - marking) < 0) & (direction * (y1 - marking) >= 0)
+    # a position on a marking belongs to the lane to its left (``lane_of``)
+    bracketed = np.where(direction > 0, (y0 < marking) & (y1 >= marking), (y0 >= marking) & (y1 < marking))
     with np.errstate(divide="ignore", invalid="ignore"):
         fraction = np.where(bracketed, (marking - y0) / np.where(bracketed, y1 - y0, 1.0), 1.0)
     crossing_time = t0 + fraction * (t1 - t0)
@@ -478,7 +482,7 @@ def detect_lane_changes(
         lo = previous_k[c] if same_as_previous[c] else episode_first[c]
         d, m = direction[c], marking[c]
         edge = y[lo : k[c] + 1] + d * half_width[lo : k[c] + 1]
-        inside = np.flatnonzero(d * (edge[:-1] - m) < 0)
+        inside = np.flatnonzero(edge[:-1] < m if d > 0 else edge[:-1] >= m)
         if len(inside):
             j = inside[-1]
             e0, e1 = edge[j], edge[j + 1]
@@ -628,18 +632,24 @@ def neighbours_from_positions(
 def neighbour_columns(rows: np.ndarray, x, y, vx, vy, vehicle_id) -> dict:
     """Truth and tracked neighbour columns (module docstring) from ``[N, 8]`` neighbour rows (-1 = empty).
 
-    ``x, y, vx, vy`` ``[N]`` are every row's road-frame centre [m] and velocity [m/s]; ``vehicle_id`` ``[N]`` the
-    source's vehicle ids.
+    ``x, y, vx, vy`` are every row's road-frame centre [m] and velocity [m/s], ``vehicle_id`` the source's
+    vehicle ids, all ``[R]`` over the rows ``rows`` points into.
     """
+    sources = {name: np.asarray(v, np.float32) for name, v in (("x", x), ("y", y), ("vx", vx), ("vy", vy))}
+    vehicle_id = np.asarray(vehicle_id, np.int32)
     columns = {}
     for slot in range(rows.shape[1]):
         r = rows[:, slot]
-        present = r >= 0
-        safe = np.where(present, r, 0)
-        columns[f"nb{slot}_present"] = present
-        columns[f"nb{slot}_id"] = np.where(present, np.asarray(vehicle_id)[safe], -1).astype(np.int64)
-        for name, values in (("x", x), ("y", y), ("vx", vx), ("vy", vy)):
-            columns[f"nb{slot}_{name}"] = np.where(present, np.asarray(values)[safe], np.nan).astype(np.float32)
+        absent = r < 0
+        safe = np.where(absent, 0, r)
+        columns[f"nb{slot}_present"] = ~absent
+        ids = vehicle_id[safe]
+        ids[absent] = -1
+        columns[f"nb{slot}_id"] = ids
+        for name, values in sources.items():
+            gathered = values[safe]
+            gathered[absent] = np.nan
+            columns[f"nb{slot}_{name}"] = gathered
     for slot in range(rows.shape[1]):
         columns[f"nb{slot}_tracked"] = columns[f"nb{slot}_present"]
         for name in ("x", "y", "vx", "vy"):
@@ -649,6 +659,8 @@ def neighbour_columns(rows: np.ndarray, x, y, vx, vy, vehicle_id) -> dict:
 
 def select_rows(columns: Mapping[str, np.ndarray], keep: np.ndarray) -> dict:
     """Rows ``keep`` (bool ``[N]``) of every column, keeping the aliasing of tracked and truth columns."""
+    if keep.all():
+        return dict(columns)
     out = {}
     for name, values in columns.items():
         alias = _truth_alias(name)
@@ -666,6 +678,8 @@ def _truth_alias(name: str) -> str | None:
 
 def concatenate_columns(blocks: Sequence[Mapping[str, np.ndarray]]) -> dict:
     """Join column dicts with the same keys, keeping the aliasing of tracked and truth columns."""
+    if len(blocks) == 1:
+        return dict(blocks[0])
     out = {}
     for name in blocks[0]:
         alias = _truth_alias(name)
