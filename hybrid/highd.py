@@ -17,8 +17,10 @@ y to the left, lane 0 the rightmost lane):
   lane from the markings, the row is counted in ``import_summary["lane_id_disagreements"]``.
 * Road: ``Road(n_lanes, lane_width)`` with y measured from the right edge of the rightmost lane; when the lanes
   of the carriageways read differ in width, ``lane_width`` is the mean width of all their lanes (the exact
-  markings are in ``meta["carriageways"]`` and each episode's ``n_lanes`` and ``lane_width`` columns). All
-  carriageways read must have the same number of lanes (``driving_direction`` or ``recordings`` select some).
+  markings are in ``meta["carriageways"]`` and each episode's ``n_lanes`` and ``lane_width`` columns). With
+  unequal widths, code that finds lanes from ``Road`` (the features) can put a centre within a few centimetres
+  of a marking in the other lane than ``ego_lane`` does. All carriageways read must have the same number of
+  lanes (``driving_direction`` or ``recordings`` select some).
 * Sentinels: neighbour ids 0 are empty slots, ``dhw``, ``thw``, ``ttc`` equal to 0 (and
   ``precedingXVelocity`` without a preceding vehicle) become NaN.
 * Time: ``time = frame / frameRate`` [s] (the file's frame number, kept in ``source_frame``); ``dt =

@@ -15,7 +15,8 @@ the right edge, lane 0 the rightmost lane):
   ``1 ... n_lanes`` are kept (US-101: 5; I-80: 6). Rows in the auxiliary lane, ramps or the shoulder (US-101
   6, 7, 8; I-80 7, 9) are left out and counted by lane id in ``import_summary["rows_by_excluded_lane_id"]``;
   a vehicle that leaves the mainline and comes back gives two episodes (an episode ends where it enters an
-  excluded lane, and its motion toward that lane is not labelled).
+  excluded lane, and its motion toward that lane is not labelled). ``n_lanes=6`` on US-101 keeps its auxiliary
+  lane as lane 0 of a six-lane road.
 * Road: ``Road(n_lanes, lane_width)`` with ``lane_width`` a parameter (default 12 ft, the design width of both
   sites); the lane markings are taken at multiples of it from the right edge.
 * Time: ``time = (Global_Time - first Global_Time of the file) / 1000`` [s]; ``dt = frame_period_ms / 1000``
