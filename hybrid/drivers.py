@@ -58,10 +58,10 @@ class DriverTraits(NamedTuple):
     prepare_rate: float = 1.5
     closing_weight: float = 0.1
     abort_headway: float = 2.2
-    change_rate: float = 0.9
+    change_rate: float = 1.3
     gap_scale: float = 18.0
     behind_speed_weight: float = 0.4
-    safety_weight: float = 3.0
+    safety_weight: float = 2.5
     urgency: float = 1.0
     settle_offset: float = 0.5
     prepare_offset: float = 0.4
@@ -82,14 +82,14 @@ class DriverTraits(NamedTuple):
 
 
 DEFAULT_POPULATION = (
-    DriverTraits("cautious", desired_speed=16.5, follow_headway=0.6, prepare_headway=1.3, change_rate=0.7,
-                 gap_scale=10.0, change_duration=5.6, prepare_press_delay=0.45),
+    DriverTraits("cautious", desired_speed=16.5, follow_headway=0.6, prepare_headway=1.3, change_rate=1.0,
+                 gap_scale=15.0, change_duration=5.6, prepare_press_delay=0.45),
     DriverTraits("average", desired_speed=17.5),
-    DriverTraits("assertive", desired_speed=19.0, follow_headway=0.4, prepare_headway=1.1, change_rate=1.1,
+    DriverTraits("assertive", desired_speed=19.0, follow_headway=0.4, prepare_headway=1.1, change_rate=1.6,
                  gap_scale=14.0, change_duration=4.8, prepare_offset=0.55),
     DriverTraits("wanderer", desired_speed=17.0, steer_noise_std=0.007, accel_noise_std=0.25, prepare_headway=1.2,
                  change_duration=5.4, press_delay_std=0.3),
-    DriverTraits("late presser", desired_speed=18.0, follow_headway=0.45, prepare_headway=1.15, change_rate=1.0,
+    DriverTraits("late presser", desired_speed=18.0, follow_headway=0.45, prepare_headway=1.15, change_rate=1.4,
                  change_press_delay=0.45, prepare_press_delay=0.6, miss_probability=0.06),
 )
 """The default five drivers (``population_table()`` prints them)."""
@@ -160,8 +160,9 @@ def guard_from_traits(traits: DriverTraits, spec: FeatureSpec = FeatureSpec(), d
     weights[PREPARE, CHANGE, col["lead_TTC"]] = -t.urgency
 
     # Mirrored heading < 0 only once the centre line is crossed; the start of a change (offset ~ the PREPARE
-    # drift, heading ~ 0) must stay unlikely: about 1e-4 per step there, even odds ~70 % through the quintic.
-    heading_weight, offset_weight, base = 300.0, 20.0, -11.8
+    # drift, or less if PREPARE was short; heading ~ 0) must stay unlikely: below 1e-4 per step there, even odds
+    # about 70 % through the quintic.
+    heading_weight, offset_weight, base = 400.0, 20.0, -18.0
     bias[CHANGE, KEEP] = base + offset_weight * t.settle_offset
     weights[CHANGE, KEEP, col["ego_heading"]] = -heading_weight
     weights[CHANGE, KEEP, col["ego_lateral_offset"]] = -offset_weight

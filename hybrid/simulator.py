@@ -13,20 +13,19 @@ One step of one episode (``_scene_step`` then a driver update):
 
 This is the frame convention of the hybrid model: the mode recorded at frame k drives the step from k to k+1,
 and the guard at frame k (features z_k) gives the mode of frame k+1. ``lax.scan`` runs over time, ``vmap`` over
-episodes; ``simulate_batch`` shards the episode axis over ``jax.devices()``. Every random draw comes from
+episodes; ``simulate_batch`` splits the episode axis over ``jax.devices()``. Every random draw comes from
 ``fold_in(key, episode_index)``, so results do not depend on the batch size or on the device count.
 ``simulate_model_batch`` rolls out a fitted ``HybridModel`` in the same scenes.
 """
 
 from __future__ import annotations
 
-from functools import partial
+from functools import lru_cache, partial
 from typing import NamedTuple
 
 import jax
 import jax.numpy as jnp
 import numpy as np
-from jax.sharding import Mesh, NamedSharding, PartitionSpec
 
 from dynamics.controllers import CHANGE, KEEP, PREPARE, controller
 from dynamics.discretisation import DT, rk4_step
@@ -120,8 +119,8 @@ def sensing_models(config: SimulatorConfig, dtype=None) -> tuple:
     sensor = position_velocity_sensor(config.position_std, config.velocity_std,
                                       detection_range=config.detection_range,
                                       miss_probability=config.miss_probability)
-    initial_cov = jnp.diag(jnp.asarray([config.position_std, config.position_std,
-                                        config.velocity_std, config.velocity_std]) ** 2 * 4.0)
+    # A vague prior (100 m, 30 m/s): a new track takes its first measurement almost as it is.
+    initial_cov = jnp.diag(jnp.asarray([100.0, 100.0, 30.0, 30.0]) ** 2)
     ssm = LinearGaussianSSM(
         initial_mean=jnp.zeros(4),
         initial_cov=initial_cov,
@@ -349,6 +348,110 @@ def simulate_episode(key, scenario: Scenario, driver: DriverParams, config: Simu
                          scene.measured, scene.track_means, scene.tracked, collision, off_road, events)
 
 
+class _ModelCarry(NamedTuple):
+    mode: jnp.ndarray
+
+
+def simulate_model_episode(key, scenario: Scenario, params, hybrid_config, normaliser, config: SimulatorConfig,
+                           vehicle: VehicleParams, sensing=None) -> EpisodeRecord:
+    """One episode of a fitted hybrid model in a sampled scene (``vmap`` over keys and scenarios).
+
+    The ego moves by the model's closed-loop mode dynamics plus its noise ``Sigma_q`` on the observed
+    components, and its next mode is drawn from the model's guard on the normalised features of the tracks;
+    scene, sensors and tracks are those of ``simulate_episode``. ``labels`` are the modes themselves.
+    """
+    from .mode_dynamics import mode_step
+
+    sensing = sensing_models(config) if sensing is None else sensing
+    dtype = jnp.result_type(float)
+    x0 = _initial_ego(scenario, config.road, dtype)
+    observed = jnp.asarray(hybrid_config.observed)
+    base = jnp.asarray(hybrid_config.graph.base_modes, jnp.int32)
+    allowed = hybrid_config.graph.allowed
+
+    def update(k, c, x, scene):
+        pos, vel, valid = scene.track_means[:, :2], scene.track_means[:, 2:], scene.tracked
+        z = features(x, pos, vel, valid, hybrid_config.road, hybrid_config.spec)
+        ctx = environment(x, pos, vel, valid, hybrid_config.road, hybrid_config.spec)
+        k_noise, k_mode = jax.random.split(k)
+        mean = mode_step(base[c.mode], x, ctx, params.dynamics, vehicle, hybrid_config.road, hybrid_config.dt)
+        std = jnp.exp(params.dynamics.log_noise_std[c.mode])
+        x_next = mean.at[observed].add(std * jax.random.normal(k_noise, std.shape, dtype=x.dtype))
+        logits = guard_log_probs(params.guard, normaliser(z), allowed)[c.mode]
+        return _ModelCarry(jax.random.categorical(k_mode, logits).astype(jnp.int32)), x_next, jnp.zeros(2, x.dtype)
+
+    initial = jax.random.categorical(jax.random.fold_in(key, -1), params.initial_logits).astype(jnp.int32)
+    states, controls, modes, scene, collision, off_road = _rollout(key, scenario, x0, config, vehicle, sensing,
+                                                                   update, _ModelCarry(initial))
+    events = LabelEvents(*(jnp.zeros(0, jnp.int32) for _ in range(4)), jnp.zeros((), jnp.int32))
+    return EpisodeRecord(states, controls, modes, modes, scene.positions, scene.velocities,
+                         jnp.broadcast_to(scenario.present, (*modes.shape, MAX_NEIGHBOURS)), scene.measurements,
+                         scene.measured, scene.track_means, scene.tracked, collision, off_road, events)
+
+
+def _model_episodes(key, episode_indices, params, normaliser, vehicle, sensing, *, hybrid_config, config):
+    def one(index):
+        k = episode_key(key, index)
+        scenario_key, run_key = jax.random.split(k)
+        scenario = sample_scenario(scenario_key, config.scenario, config.road)
+        return scenario, simulate_model_episode(run_key, scenario, params, hybrid_config, normaliser, config,
+                                                vehicle, sensing)
+
+    return jax.vmap(one)(episode_indices)
+
+
+def simulate_model_batch(key, episode_indices, model, config: SimulatorConfig = SimulatorConfig(), devices=None,
+                         per_device_batch: int | None = None):
+    """Roll out a ``HybridModel`` in the scenes of episodes ``episode_indices [E]`` (sharded like
+    ``simulate_batch``). The same key and indices give the same scenes as the population's episodes."""
+    if model.config.dt != config.dt or model.config.road != config.road:
+        raise ValueError(
+            f"the model was made for dt={model.config.dt} and {model.config.road}, the simulator runs "
+            f"dt={config.dt} on {config.road}"
+        )
+    per_device_batch = PER_DEVICE_BATCH if per_device_batch is None else int(per_device_batch)
+    run = _compiled(_model_episodes, hybrid_config=model.config, config=config)
+    args = (key, model.params, model.normaliser, model.vehicle, sensing_models(config))
+    return _gather(_run_blocks(run, np.asarray(episode_indices, np.int32), None, devices, per_device_batch, args))
+
+
+PER_DEVICE_BATCH = 32
+"""Episodes each device simulates per call. Every call gives each device exactly this many, so the compiled
+per-device program, and with it every floating-point result, is the same whatever the device count."""
+
+
+def _run_blocks(run, episode_indices, driver_ids, devices, per_device: int, args: tuple):
+    """Run ``run(key_and_args..., indices[, drivers])`` on blocks of ``per_device`` episodes, one block per device
+    at a time (dispatched asynchronously, so the devices work in parallel); yields ``(output, n_real)``.
+
+    Each device executes the same single-device program on a block of the same shape. (An SPMD-partitioned
+    program over a mesh measured not bitwise equal to the single-device one on a CPU, so the batch is split by
+    hand instead.)
+    """
+    devices = list(jax.devices() if devices is None else devices)
+    pending = []
+    for start in range(0, max(len(episode_indices), 1), per_device):
+        device = devices[(start // per_device) % len(devices)]
+        idx = episode_indices[start:start + per_device]
+        n = len(idx)
+        fill = idx[-1] if n else 0
+        inputs = [np.concatenate([idx, np.full(per_device - n, fill, np.int32)])]
+        if driver_ids is not None:
+            inputs.append(np.concatenate([driver_ids[start:start + per_device], np.zeros(per_device - n, np.int32)]))
+        placed = jax.device_put((args[0], *inputs, *args[1:]), device)
+        pending.append((run(*placed), n))
+        if len(pending) == len(devices):
+            yield from pending
+            pending = []
+    yield from pending
+
+
+def _gather(blocks):
+    """Concatenate host copies of ``(scenario, record)`` blocks, dropping each block's padding."""
+    parts = [jax.tree_util.tree_map(lambda a, n=n: np.asarray(a)[:n], jax.device_get(out)) for out, n in blocks]
+    return jax.tree_util.tree_map(lambda *a: np.concatenate(a), *parts)
+
+
 def episode_key(key, episode_index):
     """The key of episode ``episode_index``: everything random about it derives from this."""
     return jax.random.fold_in(key, episode_index)
@@ -362,27 +465,28 @@ def _episode_from_index(key, episode_index, driver_id, population, config, vehic
     return scenario, record
 
 
-@partial(jax.jit, static_argnames=("config",))
-def _simulate_indices(key, episode_indices, driver_ids, population, config, vehicle, sensing):
+def _population_episodes(key, episode_indices, driver_ids, population, vehicle, sensing, *, config):
     return jax.vmap(_episode_from_index, in_axes=(None, 0, 0, None, None, None, None))(
         key, episode_indices, driver_ids, population, config, vehicle, sensing
     )
 
 
-def episode_mesh(devices=None) -> Mesh:
-    """A one-axis mesh (``"episodes"``) over ``devices`` (default ``jax.devices()``)."""
-    devices = jax.devices() if devices is None else devices
-    return Mesh(np.asarray(devices), ("episodes",))
+@lru_cache(maxsize=16)
+def _compiled(function, **static):
+    return jax.jit(partial(function, **static))
 
 
 def simulate_batch(key, episode_indices, driver_ids, population: DriverParams,
-                   config: SimulatorConfig = SimulatorConfig(), vehicle: VehicleParams | None = None, devices=None):
+                   config: SimulatorConfig = SimulatorConfig(), vehicle: VehicleParams | None = None, devices=None,
+                   per_device_batch: int | None = None):
     """Simulate episodes ``episode_indices [E]`` driven by ``driver_ids [E]`` (rows of the stacked population).
 
-    The episode axis is sharded over ``devices`` (padded to a multiple of their number; padding is dropped).
+    The episode axis is split over ``devices`` (default ``jax.devices()``) in blocks of ``per_device_batch``
+    (default ``PER_DEVICE_BATCH``) episodes, padded (padding is dropped), all devices working at once.
     Returns ``(Scenario, EpisodeRecord)`` with a leading ``[E]`` axis, as numpy arrays on the host.
     """
     vehicle = VehicleParams() if vehicle is None else vehicle
+    per_device_batch = PER_DEVICE_BATCH if per_device_batch is None else int(per_device_batch)
     episode_indices = np.asarray(episode_indices, np.int32)
     driver_ids = np.asarray(driver_ids, np.int32)
     if episode_indices.ndim != 1 or driver_ids.shape != episode_indices.shape:
@@ -393,15 +497,6 @@ def simulate_batch(key, episode_indices, driver_ids, population: DriverParams,
     n_drivers = int(np.shape(population.kind)[0])
     if driver_ids.size and (driver_ids.min() < 0 or driver_ids.max() >= n_drivers):
         raise ValueError(f"driver_ids must lie in 0..{n_drivers - 1} (the population's drivers)")
-    mesh = episode_mesh(devices)
-    n_dev = mesh.devices.size
-    n = len(episode_indices)
-    padded = -(-max(n, 1) // n_dev) * n_dev
-    pad = padded - n
-    idx = np.concatenate([episode_indices, np.full(pad, episode_indices[-1] if n else 0, np.int32)])
-    drv = np.concatenate([driver_ids, np.zeros(pad, np.int32)])
-    sharding = NamedSharding(mesh, PartitionSpec("episodes"))
-    idx, drv = jax.device_put(idx, sharding), jax.device_put(drv, sharding)
-    scenario, record = _simulate_indices(key, idx, drv, population, config, vehicle, sensing_models(config))
-    scenario, record = jax.device_get((scenario, record))
-    return jax.tree_util.tree_map(lambda a: a[:n], (scenario, record))
+    run = _compiled(_population_episodes, config=config)
+    args = (key, population, vehicle, sensing_models(config))
+    return _gather(_run_blocks(run, episode_indices, driver_ids, devices, per_device_batch, args))
