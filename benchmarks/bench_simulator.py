@@ -1,0 +1,132 @@
+"""Batch simulator throughput: the full step (ego + 3 neighbours + sensors + Kalman tracks + features + guard +
+controller + vehicle), float32, 60-s episodes at 60 Hz; beside it highway-env's ``highway-fast-v0``; and the memory
+of streaming a dataset to disk.
+
+Run: ``python benchmarks/bench_simulator.py [--episodes 256] [--stream-episodes 512]``. The sharded figure runs in
+a subprocess with ``--xla_force_host_platform_device_count`` set to the core count.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import resource
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+
+from benchmarks.common import append_results, machine_description, markdown_table, write_json
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+def measure_simulator(n_episodes: int) -> dict:
+    import jax
+    import numpy as np
+
+    from hybrid.drivers import DEFAULT_POPULATION, stack_drivers
+    from hybrid.simulator import PER_DEVICE_BATCH, SimulatorConfig, simulate_batch
+
+    config = SimulatorConfig()
+    population = stack_drivers(DEFAULT_POPULATION)
+    n_dev = len(jax.devices())
+    n_episodes = max(n_episodes, n_dev * PER_DEVICE_BATCH)
+    idx = np.arange(n_episodes)
+    drivers = idx % 5
+    t0 = time.perf_counter()
+    simulate_batch(jax.random.key(0), idx[: n_dev * PER_DEVICE_BATCH], drivers[: n_dev * PER_DEVICE_BATCH],
+                   population, config)
+    first = time.perf_counter() - t0
+    t0 = time.perf_counter()
+    simulate_batch(jax.random.key(1), idx, drivers, population, config)
+    run = time.perf_counter() - t0
+    steps = n_episodes * config.n_steps
+    return {"devices": n_dev, "episodes": n_episodes, "episode_steps": steps, "seconds": run,
+            "first_call_seconds": first, "episode_steps_per_s": steps / run}
+
+
+def measure_highway_env(seconds: float = 10.0) -> dict | None:
+    try:
+        import gymnasium as gym
+        import highway_env  # noqa: F401
+    except ImportError as err:
+        return {"error": f"highway-env not importable: {err}"}
+    env = gym.make("highway-fast-v0")
+    env.reset(seed=0)
+    unwrapped = env.unwrapped
+    policy_hz = unwrapped.config["policy_frequency"]
+    sim_hz = unwrapped.config["simulation_frequency"]
+    steps = vehicle_steps = 0
+    t0 = time.perf_counter()
+    while time.perf_counter() - t0 < seconds:
+        _, _, done, truncated, _ = env.step(env.action_space.sample())
+        steps += 1
+        vehicle_steps += len(unwrapped.road.vehicles) * (sim_hz // policy_hz)
+        if done or truncated:
+            env.reset()
+    elapsed = time.perf_counter() - t0
+    return {"env_steps_per_s": steps / elapsed, "vehicle_steps_per_s": vehicle_steps / elapsed,
+            "simulation_hz": sim_hz, "policy_hz": policy_hz}
+
+
+def measure_stream(n_episodes: int) -> dict:
+    from hybrid.generate import generate_dataset, session_plan
+
+    plan = session_plan(5, 1, n_episodes / 5 / 60)
+    with tempfile.TemporaryDirectory() as tmp:
+        t0 = time.perf_counter()
+        summary = generate_dataset(Path(tmp) / "d", 0, plan, episodes_per_chunk=128, progress=False)
+        seconds = time.perf_counter() - t0
+        size = sum(p.stat().st_size for p in Path(tmp).rglob("*.parquet"))
+    peak = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
+    return {"episodes": summary["episodes"], "frames": summary["frames"], "seconds": seconds,
+            "peak_rss_mib": peak, "parquet_mib": size / 2**20, "collision_free": summary["collision_free_fraction"]}
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser()
+    parser.add_argument("--episodes", type=int, default=256)
+    parser.add_argument("--stream-episodes", type=int, default=512)
+    parser.add_argument("--worker", action="store_true", help=argparse.SUPPRESS)
+    args = parser.parse_args()
+    if args.worker:
+        print(json.dumps(measure_simulator(args.episodes)))
+        return
+    cores = os.cpu_count() or 1
+    runs = {}
+    for n in (1, cores):
+        env = {**os.environ, "XLA_FLAGS": f"--xla_force_host_platform_device_count={n}", "PYTHONPATH": str(ROOT)}
+        out = subprocess.run([sys.executable, __file__, "--worker", "--episodes", str(args.episodes)], env=env,
+                             capture_output=True, text=True, check=True)
+        runs[n] = json.loads(out.stdout.strip().splitlines()[-1])
+    highway = measure_highway_env()
+    stream = measure_stream(args.stream_episodes)
+    machine = machine_description()
+    payload = {"machine": machine, "simulator": runs, "highway_env": highway, "stream": stream,
+               "targets": {"sharded_episode_steps_per_s": 5e6, "ratio_to_highway_env": 1e4, "stream_peak_gb": 2}}
+    write_json("bench_simulator", payload)
+    rows = [[f"simulator, {n} device(s), {r['episodes']} episodes x 60 s", f"{r['episode_steps_per_s'] / 1e6:.3f} M",
+             f"{r['first_call_seconds']:.1f} s"] for n, r in runs.items()]
+    if highway and "vehicle_steps_per_s" in highway:
+        best = max(r["episode_steps_per_s"] for r in runs.values())
+        rows.append(["highway-env highway-fast-v0 (vehicle-steps/s)", f"{highway['vehicle_steps_per_s'] / 1e6:.4f} M",
+                     f"ratio {best * 4 / highway['vehicle_steps_per_s']:.0f}x per vehicle-step (4 vehicles/episode)"])
+    else:
+        rows.append(["highway-env", "not measured", str(highway.get("error") if highway else "")])
+    stream_rate = stream["frames"] / stream["seconds"] / 1e6
+    rows.append([f"stream {stream['episodes']} episodes to Parquet", f"{stream_rate:.3f} M",
+                 f"peak RSS {stream['peak_rss_mib']:.0f} MiB, {stream['parquet_mib']:.0f} MiB on disk"])
+    table = markdown_table(["what", "episode-steps/s", "notes"], rows)
+    append_results("Batch simulator", machine, table,
+                   "Targets: >= 5 M episode-steps/s sharded, >= 10 000x highway-env per vehicle-step, streaming 1e8 "
+                   "episode-steps under 2 GB peak memory.")
+    print(table)
+
+
+if __name__ == "__main__":
+    main()
