@@ -7,5 +7,11 @@
 * ``fitting``, ``posterior``, ``sampling``, ``model``, ``model_io``: fits, posteriors, rollouts, the ``HybridModel``
   object and its files.
 * ``classifier``: scikit-learn compatible classifiers.
+* ``scenarios``, ``drivers``, ``labelling``, ``simulator``: sampled traffic scenes, the synthetic driver population
+  (logistic and rule drivers), button labelling, the batch simulator with sensors and tracks in the loop.
+* ``dataset``, ``dataset_io``, ``generate``, ``timing_table``: datasets, their Parquet chunks and manifest, streamed
+  generation with resume, the study's Table I of a dataset.
+* ``highd``, ``ngsim``, ``recorded``: importers of recorded traffic.
+* ``metrics``: per-frame, per-manoeuvre, calibration and driver-behaviour metrics.
 * ``scheduled_drive``, ``plots``, ``cli``: the closed-loop drive, figures and the command line.
 """
