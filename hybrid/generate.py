@@ -147,31 +147,29 @@ def _progress(items, enabled: bool, description: str):
     return tqdm(items, desc=description, unit="chunk")
 
 
-def summarise(dataset: Dataset, seconds: float | None = None) -> dict:
-    """Episodes, hours, lane changes per driver, collisions and road departures of a simulated dataset."""
-    ep = dataset.episodes
-    per_driver = {}
-    for d in np.unique(ep["driver"]):
-        sel = ep["driver"] == d
-        per_driver[int(d)] = {
-            "episodes": int(sel.sum()),
-            "lane_changes": int(ep["n_lane_changes"][sel].sum()),
-            "collisions": int(ep["collision"][sel].sum()),
-        }
-    n = dataset.n_episodes
-    summary = {
+def _summary(episodes, n_frames: int, dt: float) -> dict:
+    """The run summary from an episode table (a pandas ``DataFrame``)."""
+    n = len(episodes)
+    per_driver = {
+        int(d): {"episodes": len(g), "lane_changes": int(g["n_lane_changes"].sum()),
+                 "collisions": int(g["collision"].sum())}
+        for d, g in episodes.groupby("driver")
+    } if n else {}
+    return {
         "episodes": n,
-        "frames": dataset.n_frames,
-        "hours": dataset.n_frames * dataset.dt / 3600.0,
-        "lane_changes": int(ep["n_lane_changes"].sum()),
-        "collision_free_fraction": float(1.0 - ep["collision"].mean()) if n else float("nan"),
-        "episodes_with_collision": int(ep["collision"].sum()),
-        "episodes_off_road": int(ep["off_road"].sum()),
+        "frames": int(n_frames),
+        "hours": n_frames * dt / 3600.0,
+        "lane_changes": int(episodes["n_lane_changes"].sum()) if n else 0,
+        "collision_free_fraction": float(1.0 - episodes["collision"].mean()) if n else float("nan"),
+        "episodes_with_collision": int(episodes["collision"].sum()) if n else 0,
+        "episodes_off_road": int(episodes["off_road"].sum()) if n else 0,
         "per_driver": per_driver,
     }
-    if seconds is not None:
-        summary["seconds"] = seconds
-    return summary
+
+
+def summarise(dataset: Dataset) -> dict:
+    """Episodes, hours, lane changes per driver, collisions and road departures of a simulated dataset."""
+    return _summary(dataset.episodes_frame(), dataset.n_frames, dataset.dt)
 
 
 def generate_dataset(root, seed: int, plan: SessionPlan, drivers: tuple = DEFAULT_POPULATION,
@@ -217,23 +215,7 @@ def summarise_folder(root) -> dict:
     manifest = read_manifest(root)
     tables = [pd.read_parquet(f"{root}/{c['episodes']}") for c in manifest["chunks"]]
     episodes = pd.concat(tables, ignore_index=True) if tables else pd.DataFrame()
-    n_frames = int(sum(c["n_frames"] for c in manifest["chunks"]))
-    per_driver = {
-        int(d): {"episodes": len(g), "lane_changes": int(g["n_lane_changes"].sum()),
-                 "collisions": int(g["collision"].sum())}
-        for d, g in episodes.groupby("driver")
-    } if len(episodes) else {}
-    n = len(episodes)
-    return {
-        "episodes": n,
-        "frames": n_frames,
-        "hours": n_frames * manifest["dt"] / 3600.0,
-        "lane_changes": int(episodes["n_lane_changes"].sum()) if n else 0,
-        "collision_free_fraction": float(1.0 - episodes["collision"].mean()) if n else float("nan"),
-        "episodes_with_collision": int(episodes["collision"].sum()) if n else 0,
-        "episodes_off_road": int(episodes["off_road"].sum()) if n else 0,
-        "per_driver": per_driver,
-    }
+    return _summary(episodes, sum(c["n_frames"] for c in manifest["chunks"]), manifest["dt"])
 
 
 __all__ = ["SessionPlan", "generate_dataset", "load_dataset", "records_to_dataset", "session_plan",

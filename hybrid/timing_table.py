@@ -10,34 +10,14 @@ give NaN there. ``table_one`` aggregates as the study did: mean and SD of the pe
 
 from __future__ import annotations
 
-from functools import partial
-
-import jax
 import numpy as np
 
 from dynamics.params import VehicleParams
 
 from .dataset import Dataset
-from .features import FeatureSpec, features
+from .features import FeatureSpec
 from .metrics import driver_means, lane_change_timing, table_one
-
-
-@partial(jax.jit, static_argnames=("road", "spec"))
-def _frame_features(states, positions, velocities, present, road, spec):
-    return jax.vmap(features, in_axes=(0, 0, 0, 0, None, None))(states, positions, velocities, present, road, spec)
-
-
-def frame_features(dataset: Dataset, source: str = "tracks", spec: FeatureSpec = FeatureSpec(),
-                   batch: int = 1 << 18) -> np.ndarray:
-    """``[N, F]`` raw features of every frame (features are instantaneous, so frames are independent)."""
-    states = np.nan_to_num(dataset.ego_states(), nan=0.0).astype(np.float32)
-    positions, velocities, present = dataset.neighbours(source)
-    out = []
-    for start in range(0, dataset.n_frames, batch):
-        sl = slice(start, start + batch)
-        out.append(np.asarray(_frame_features(states[sl], positions[sl], velocities[sl], present[sl],
-                                              dataset.road, spec)))
-    return np.concatenate(out) if out else np.zeros((0, spec.size), np.float32)
+from .recorded import dataset_features
 
 
 def timing_rows(dataset: Dataset, source: str = "truth", spec: FeatureSpec = FeatureSpec(),
@@ -46,7 +26,7 @@ def timing_rows(dataset: Dataset, source: str = "truth", spec: FeatureSpec = Fea
     vehicle = VehicleParams() if vehicle is None else vehicle
     if spec.kind != "paper":
         raise ValueError("the study's TTC and THW are paper features; pass a FeatureSpec of kind 'paper'")
-    z = frame_features(dataset, source, spec)
+    z = dataset_features(dataset, spec, source)
     names = spec.names
     lead_present = z[:, names.index("lead_present")] > 0.5
     ttc = np.where(lead_present, z[:, names.index("lead_TTC")], np.nan)

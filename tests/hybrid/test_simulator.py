@@ -26,8 +26,9 @@ from hybrid.drivers import (
 from hybrid.generate import session_plan, simulate_dataset, summarise
 from hybrid.labelling import MAX_DELAY, MIN_DELAY, LabellingParams, human_labels
 from hybrid.metrics import lane_changes
+from hybrid.recorded import dataset_features
 from hybrid.simulator import SimulatorConfig, simulate_batch
-from hybrid.timing_table import frame_features, study_table
+from hybrid.timing_table import study_table
 
 ROOT = Path(__file__).resolve().parents[2]
 CHUNK = 50
@@ -210,7 +211,7 @@ def test_gap_acceptance_drivers_prepare_only_after_their_reaction_time():
     drivers = OUT_OF_FAMILY_POPULATION
     data = simulate_dataset(5, session_plan(len(drivers), 1, 10 / 60), drivers=drivers, episodes_per_chunk=CHUNK)
     assert all(d.kind == GAP_ACCEPTANCE for d in drivers)
-    z = frame_features(data, "tracks")
+    z = dataset_features(data, source="tracks")
     headway = z[:, SimulatorConfig().spec.names.index("lead_TTC")]
     f = data.frames
     bounds = data.episode_bounds
