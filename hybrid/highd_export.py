@@ -1,0 +1,510 @@
+"""Export of a dataset in highD's format (``XX_tracks.csv``, ``XX_tracksMeta.csv``, ``XX_recordingMeta.csv``), so
+that tools made for highD read the toolkit's data; ``hybrid.highd.read_highd`` reads it back.
+
+``write_highd(dataset, folder, recording_id)`` writes one recording in which every vehicle of every episode is a
+highD track: the ego, and each neighbour slot over each run of frames in which it is present (``nb{i}_present``,
+the truth columns; a slot that disappears and comes back gets a new track). Layout and conventions:
+
+* Episodes are scenes of their own (their x coordinates overlap), so they get **disjoint frame ranges** of one
+  recording: episode ``e`` occupies frames ``first_frame[e] ... first_frame[e] + n_frames[e] - 1``, episodes one
+  after the other in dataset order from frame 1 (highD counts frames from 1), ``gap_frames`` empty frames
+  between two episodes. No vehicle of one episode shares a frame with a vehicle of another, so a highD tool that
+  compares the vehicles of one frame (neighbours, visualisation) sees one scene at a time. ``frameRate`` is the
+  dataset's own rate ``1 / dt`` (60 Hz for simulated data; pass ``expected_frame_rate=None`` to ``read_highd``);
+  ``time = frame / frameRate`` on import, so an episode's times come back shifted by ``first_frame / frameRate``
+  (the episode column ``start_time`` of the import).
+* Image frame: the vehicles drive on one carriageway, ``driving_direction`` 2 (default: the lower one, moving
+  +x) or 1 (the upper one, moving -x). Both carriageways have the dataset's lanes (``upperLaneMarkings``,
+  ``lowerLaneMarkings`` in recordingMeta: ``MARGIN`` m from the image top, then ``n_lanes`` lanes of
+  ``lane_width``, a median of ``MEDIAN`` m, the other carriageway). Road to image, centre ``(px, py)``:
+  direction 2 ``x_c = px + x_shift``, ``y_c = m_last - py`` (``m_last`` the lowest lower marking, the right edge);
+  direction 1 ``x_c = x_shift - px``, ``y_c = m_first + py`` (``m_first`` the highest upper marking). ``x_shift``
+  is the whole number of metres that puts every bounding box at ``x >= 0``; importing gives ``px + px_offset``
+  with ``px_offset = x_shift`` (direction 2) or ``-x_shift`` (direction 1), reported in ``HighDExport``.
+  ``x, y`` are the **upper-left corner** of the axis-aligned bounding box (``x_c - width / 2``, ``y_c - height /
+  2``; highD's ``width`` is the vehicle length along x, ``height`` its width), y points down. Velocities and
+  accelerations are road-frame (``vx cos(psi) - vy sin(psi)``, ``vx sin(psi) + vy cos(psi)`` for the ego, whose
+  columns are body-frame) and flip sign with the axes; accelerations are central differences of the velocities.
+* Lanes: ``laneId`` is highD's numbering (1 above the first upper marking, increasing with y; direction 1
+  ``laneId = lane + 2``, direction 2 ``laneId = n_upper + n_lower - lane`` with lane 0 the right lane in the
+  direction of travel), of the centre as written, with ``hybrid.recorded.lane_of`` (a centre on a marking is in
+  the lane to its left; a centre off the carriageway is in its outermost lane), so the import finds no
+  disagreement between ``laneId`` and the markings.
+* Neighbours: ``precedingId, followingId, left/right Preceding/Alongside/FollowingId`` of every track from the
+  positions of all vehicles of its frame (``hybrid.recorded.neighbours_from_positions``; left = toward the
+  higher lane index, as highD's left in the direction of travel), 0 where none. ``dhw`` is the bumper-to-bumper
+  gap to the preceding vehicle (at least one unit of the last written decimal, so it never reads as the
+  sentinel), ``thw = dhw / |xVelocity|``, ``ttc = dhw / (closing speed)`` while closing in, ``precedingXVelocity``
+  the preceding vehicle's ``xVelocity``; all 0 where undefined (highD's sentinels). tracksMeta's ``minDHW,
+  minTHW, minTTC`` are -1 where undefined; ``numLaneChanges`` counts changes of ``laneId``; ``class`` is
+  ``vehicle_class``. ``frontSightDistance`` and ``backSightDistance`` are measured to the ends of the section
+  ``[0, section_length]`` that holds every box.
+* Precision: every float is written with ``decimals`` decimals (2 by default, as highD's files), positions
+  rounded after the box size, so the centres, velocities and sizes an import reads are within half a unit of
+  the last decimal (5 mm, 5 mm/s at 2 decimals) of the dataset's values, plus the float32 rounding of its
+  columns (about 1e-4 m at 1 km). Lane markings are written exactly (shortest round-trip repr).
+* What does not come back: highD records the velocity, not the heading, so an import's heading is the direction
+  of motion and its body-frame velocity is the speed with zero side slip (``hybrid.recorded.ego_kinematics``);
+  the road-frame velocity round-trips. Modes and labels are not part of highD (an import derives KEEP/CHANGE from
+  the lane changes). The sidecar ``XX_hybridIntent.json`` (schema ``SCHEMA``, version ``SCHEMA_VERSION``; highD
+  tools ignore it) maps every track id back to its episode and slot and records the layout and the options.
+
+The files are written atomically (temporary files in the folder, then renamed; ``XX_tracks.csv``, by which
+readers find a recording, last).
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import os
+import tempfile
+from pathlib import Path
+from typing import NamedTuple
+
+import numpy as np
+
+from hybrid.dataset import Dataset, neighbour_column
+from hybrid.highd import NEIGHBOUR_ID_COLUMNS
+from hybrid.recorded import episode_gradient, episode_starts, lane_of, neighbours_from_positions
+
+SCHEMA = "hybrid-intent/highd-export"
+SCHEMA_VERSION = 1
+MARGIN = 2.0
+"""Distance from the image top to the first upper lane marking [m]."""
+MEDIAN = 4.0
+"""Distance between the two carriageways [m]."""
+EGO_SLOT = -1
+"""``slot`` of the ego's track in ``HighDExport.tracks``."""
+
+TRACKS_HEADER = (
+    "frame", "id", "x", "y", "width", "height", "xVelocity", "yVelocity", "xAcceleration", "yAcceleration",
+    "frontSightDistance", "backSightDistance", "dhw", "thw", "ttc", "precedingXVelocity", *NEIGHBOUR_ID_COLUMNS,
+    "laneId",
+)
+"""highD's 25 columns of ``XX_tracks.csv``, in its order."""
+TRACKS_META_HEADER = (
+    "id", "width", "height", "initialFrame", "finalFrame", "numFrames", "class", "drivingDirection",
+    "traveledDistance", "minXVelocity", "maxXVelocity", "meanXVelocity", "minDHW", "minTHW", "minTTC",
+    "numLaneChanges",
+)
+"""highD's 16 columns of ``XX_tracksMeta.csv``."""
+RECORDING_META_HEADER = (
+    "id", "frameRate", "locationId", "speedLimit", "month", "weekDay", "startTime", "duration",
+    "totalDrivenDistance", "totalDrivenTime", "numVehicles", "numCars", "numTrucks", "upperLaneMarkings",
+    "lowerLaneMarkings",
+)
+"""highD's 15 columns of ``XX_recordingMeta.csv``."""
+DEFAULT_RECORDING_META = {"locationId": 0, "speedLimit": -1.0, "month": 1, "weekDay": "Mon", "startTime": "00:00"}
+"""recordingMeta fields the dataset does not determine (``locationId`` 0: not one of highD's locations;
+``speedLimit`` -1: none); override them with ``recording_meta``."""
+
+
+class HighDExport(NamedTuple):
+    """What ``write_highd`` wrote.
+
+    Attributes:
+        tracks_path, tracks_meta_path, recording_meta_path, sidecar_path: the files.
+        tracks: one row per track (pandas DataFrame): ``id``, ``episode``, ``slot`` (``EGO_SLOT`` for the ego,
+            else the neighbour slot), ``initial_frame``, ``final_frame``, ``first_row`` (the dataset row of
+            ``initial_frame``).
+        first_frame: ``[E]`` recording frame of each episode's frame 0.
+        frame_rate: ``frameRate`` written [Hz].
+        px_offset: an import's ``ego_px`` and neighbour ``x`` are the dataset's plus this [m].
+        markings: ``(upper, lower)`` lane markings written [m].
+    """
+
+    tracks_path: Path
+    tracks_meta_path: Path
+    recording_meta_path: Path
+    sidecar_path: Path
+    tracks: object
+    first_frame: np.ndarray
+    frame_rate: float
+    px_offset: float
+    markings: tuple
+
+
+def _check_size(value, name) -> tuple[float, float]:
+    try:
+        length, width = (float(v) for v in value)
+    except (TypeError, ValueError):
+        raise ValueError(f"{name} must be (length, width) in metres, got {value!r}") from None
+    if not (math.isfinite(length) and math.isfinite(width) and length > 0 and width > 0):
+        raise ValueError(f"{name} must be a positive finite (length, width) [m], got {value!r}")
+    return length, width
+
+
+def _check_finite(dataset: Dataset, values: np.ndarray, rows: np.ndarray, column: str) -> None:
+    bad = ~np.isfinite(values)
+    if bad.any():
+        row = int(rows[np.flatnonzero(bad)[0]])
+        episode = dataset.frames["episode"][row]
+        raise ValueError(
+            f"frames column {column!r} is {float(values[np.flatnonzero(bad)[0]])} at row {row} (episode {episode}, "
+            f"frame {dataset.frames['frame'][row]}); highD needs finite positions and velocities"
+        )
+
+
+def _vehicle_rows(dataset: Dataset, ego_size, neighbour_size):
+    """Per vehicle-frame arrays (ego and present neighbours), sorted by track then frame."""
+    frames = dataset.frames
+    n = dataset.n_frames
+    psi = np.asarray(frames["ego_psi"], np.float64)
+    vx, vy = np.asarray(frames["ego_vx"], np.float64), np.asarray(frames["ego_vy"], np.float64)
+    rows = np.arange(n)
+    ego = {
+        "px": np.asarray(frames["ego_px"], np.float64),
+        "py": np.asarray(frames["ego_py"], np.float64),
+        "vx": vx * np.cos(psi) - vy * np.sin(psi),
+        "vy": vx * np.sin(psi) + vy * np.cos(psi),
+    }
+    for name, column in (("px", "ego_px"), ("py", "ego_py"), ("vx", "ego_vx"), ("vy", "ego_vy")):
+        _check_finite(dataset, ego[name], rows, column)
+    _check_finite(dataset, psi, rows, "ego_psi")
+
+    episode_index = np.repeat(np.arange(dataset.n_episodes), dataset.episodes["n_frames"])
+    blocks = [dict(ego, row=rows, slot=np.full(n, EGO_SLOT), length=np.full(n, ego_size[0]),
+                   width=np.full(n, ego_size[1]))]
+    for slot in range(dataset.n_neighbours):
+        names = {q: neighbour_column(slot, q) for q in ("present", "x", "y", "vx", "vy")}
+        missing = [c for c in names.values() if c not in frames]
+        if missing:
+            raise ValueError(
+                f"the dataset has {dataset.n_neighbours} neighbour slots but lacks the frame columns {missing}; "
+                "highD tracks need each neighbour's presence, position and velocity"
+            )
+        present = np.asarray(frames[names["present"]], bool)
+        r = np.flatnonzero(present)
+        block = {"row": r, "slot": np.full(len(r), slot), "length": np.full(len(r), neighbour_size[0]),
+                 "width": np.full(len(r), neighbour_size[1])}
+        for q, key in (("x", "px"), ("y", "py"), ("vx", "vx"), ("vy", "vy")):
+            block[key] = np.asarray(frames[names[q]], np.float64)[r]
+            _check_finite(dataset, block[key], r, names[q])
+        blocks.append(block)
+    table = {k: np.concatenate([b[k] for b in blocks]) for k in blocks[0]}
+    # one track per (episode, slot) run of consecutive frames
+    episode = episode_index[table["row"]]
+    order = np.lexsort((table["row"], table["slot"], episode))
+    table = {k: v[order] for k, v in table.items()}
+    episode = episode[order]
+    new_track = np.r_[True, (np.diff(table["row"]) != 1) | (np.diff(table["slot"]) != 0) | (np.diff(episode) != 0)]
+    table["track"] = np.cumsum(new_track) - 1
+    table["episode_index"] = episode
+    return table
+
+
+def _atomic_text(path: Path, text: str) -> Path:
+    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=".tmp-", suffix=path.suffix)
+    with os.fdopen(fd, "w", newline="") as handle:
+        handle.write(text)
+    return Path(tmp)
+
+
+def _fmt(value: float) -> str:
+    return np.format_float_positional(float(value), trim="-")
+
+
+def write_highd(
+    dataset: Dataset,
+    folder,
+    recording_id: int = 1,
+    *,
+    driving_direction: int = 2,
+    decimals: int = 2,
+    ego_size=None,
+    neighbour_size=None,
+    vehicle_class: str = "Car",
+    gap_frames: int = 0,
+    recording_meta: dict | None = None,
+    overwrite: bool = False,
+) -> HighDExport:
+    """Write ``dataset`` as highD recording ``recording_id`` in ``folder`` (layout in the module docstring).
+
+    Args:
+        dataset: a dataset on a straight road (``meta["road"]``) whose vehicles drive forward, episodes sampled
+            every ``dt``; its ego columns and, for each neighbour slot, ``nb{i}_present, nb{i}_x, nb{i}_y,
+            nb{i}_vx, nb{i}_vy`` are used.
+        folder: where the files go (created if needed).
+        recording_id: the recording number ``XX`` (file prefix, two digits at least) and recordingMeta ``id``.
+        driving_direction: 2 (lower carriageway, moving +x) or 1 (upper, moving -x).
+        decimals: decimals of every float written (highD writes 2).
+        ego_size: ego ``(length, width)`` [m]; default the episode columns ``length``, ``width`` if the dataset
+            has them (first episode), else ``dynamics.params.VehicleParams``'s box.
+        neighbour_size: neighbours' ``(length, width)`` [m]; default ``hybrid.simulator.SimulatorConfig``'s.
+        vehicle_class: tracksMeta ``class`` of every track (``"Car"`` or ``"Truck"``).
+        gap_frames: empty frames between two episodes.
+        recording_meta: overrides of ``DEFAULT_RECORDING_META``.
+        overwrite: replace the files of an existing recording ``XX``.
+
+    Returns:
+        ``HighDExport``.
+
+    Raises:
+        TypeError: ``dataset`` is not a ``Dataset``.
+        ValueError: an argument out of range, a missing neighbour column, a non-finite position or velocity,
+            frames not ``dt`` apart, or a vehicle driving backwards.
+        FileExistsError: the recording's files exist and ``overwrite`` is False.
+    """
+    import pandas as pd
+
+    from dynamics.params import VehicleParams
+    from hybrid.simulator import SimulatorConfig
+
+    if not isinstance(dataset, Dataset):
+        raise TypeError(f"dataset must be a hybrid.dataset.Dataset, got {type(dataset).__name__}")
+    if dataset.n_frames == 0:
+        raise ValueError("dataset holds no frames; there is nothing to write")
+    if not (isinstance(recording_id, int | np.integer) and 0 <= recording_id < 2**31):
+        raise ValueError(f"recording_id must be an int in [0, 2^31), got {recording_id!r}")
+    if driving_direction not in (1, 2):
+        raise ValueError(f"driving_direction must be 1 (upper carriageway) or 2 (lower), got {driving_direction!r}")
+    if not (isinstance(decimals, int | np.integer) and 0 <= decimals <= 9):
+        raise ValueError(f"decimals must be an int in 0..9, got {decimals!r}")
+    if not (isinstance(gap_frames, int | np.integer) and gap_frames >= 0):
+        raise ValueError(f"gap_frames must be an int >= 0, got {gap_frames!r}")
+    if vehicle_class not in ("Car", "Truck"):
+        raise ValueError(f"vehicle_class must be 'Car' or 'Truck' (highD's classes), got {vehicle_class!r}")
+    extra = dict(recording_meta or {})
+    unknown = sorted(set(extra) - set(DEFAULT_RECORDING_META))
+    if unknown:
+        raise ValueError(f"recording_meta may set {sorted(DEFAULT_RECORDING_META)}, not {unknown}")
+    fields = {**DEFAULT_RECORDING_META, **extra}
+    road = dataset.road
+    if not (int(road.n_lanes) >= 1 and math.isfinite(road.lane_width) and road.lane_width > 0):
+        raise ValueError(f"the dataset's road must have lanes of positive width, got {dataset.meta['road']!r}")
+    if ego_size is None:
+        if "length" in dataset.episodes and "width" in dataset.episodes:
+            ego_size = (dataset.episodes["length"][0], dataset.episodes["width"][0])
+        else:
+            vehicle = VehicleParams()
+            ego_size = (vehicle.length, vehicle.width)
+    if neighbour_size is None:
+        config = SimulatorConfig()
+        neighbour_size = (config.neighbour_length, config.neighbour_width)
+    ego_size = _check_size(ego_size, "ego_size")
+    neighbour_size = _check_size(neighbour_size, "neighbour_size")
+
+    dt = dataset.dt
+    frame_rate = float(np.round(1.0 / dt, 9))
+    bounds = dataset.episode_bounds
+    starts = bounds[:-1]
+    time = np.asarray(dataset.frames["time"], np.float64)
+    step = np.diff(time)
+    inside = np.ones(len(step), bool)
+    inside[starts[1:] - 1] = False
+    bad = np.flatnonzero(inside & (np.abs(step - dt) > 1e-6 * max(1.0, dt) + 1e-9 * np.abs(time[1:])))
+    if len(bad):
+        r = int(bad[0]) + 1
+        raise ValueError(
+            f"frames column 'time' advances by {step[bad[0]]:.6g} s at row {r} (episode "
+            f"{dataset.frames['episode'][r]}), not by dt = {dt:.6g} s; highD frames are equally spaced"
+        )
+
+    v = _vehicle_rows(dataset, ego_size, neighbour_size)
+    track_starts = episode_starts(v["track"])
+    n_tracks = len(track_starts)
+    counts = np.diff(np.r_[track_starts, len(v["track"])])
+    first_frame = 1 + np.r_[0, np.cumsum(dataset.episodes["n_frames"] + gap_frames)[:-1]].astype(np.int64)
+    local = np.asarray(dataset.frames["frame"], np.int64)
+    frame = first_frame[v["episode_index"]] + local[v["row"]]
+    backwards = np.flatnonzero(v["vx"] < -0.1)
+    if len(backwards):
+        b = backwards[0]
+        r = int(v["row"][b])
+        who = "the ego" if v["slot"][b] == EGO_SLOT else f"neighbour slot {v['slot'][b]}"
+        raise ValueError(
+            f"{who} drives backwards (road-frame vx = {v['vx'][b]:.3g} m/s) at row {r} (episode "
+            f"{dataset.frames['episode'][r]}); a highD carriageway has one direction of travel"
+        )
+
+    # ----- geometry: markings, sizes, positions as written ----------------------------------------------------
+    n_lanes, lane_width = int(road.n_lanes), float(road.lane_width)
+    upper = MARGIN + lane_width * np.arange(n_lanes + 1)
+    lower = upper[-1] + MEDIAN + lane_width * np.arange(n_lanes + 1)
+    # the markings as an importer parses them
+    upper = np.array([float(_fmt(m)) for m in upper])
+    lower = np.array([float(_fmt(m)) for m in lower])
+    scale = 10.0**decimals
+
+    def rounded(values):
+        return np.round(np.asarray(values, np.float64) * scale) / scale + 0.0  # + 0.0: no "-0.00" in the files
+
+    length = rounded(v["length"])
+    width = rounded(v["width"])
+    if np.any(length <= 0) or np.any(width <= 0):
+        raise ValueError(f"vehicle sizes {ego_size}, {neighbour_size} round to 0 at {decimals} decimals")
+    up = driving_direction == 1
+    sign = -1.0 if up else 1.0
+    if up:
+        x_shift = float(math.ceil(np.max(v["px"] + 0.5 * length)))
+        x_centre = x_shift - v["px"]
+        y_centre = upper[0] + v["py"]
+    else:
+        x_shift = float(math.ceil(-np.min(v["px"] - 0.5 * length)))
+        x_centre = v["px"] + x_shift
+        y_centre = lower[-1] - v["py"]
+    x = rounded(x_centre - 0.5 * length)
+    y = rounded(y_centre - 0.5 * width)
+    x_read = x + 0.5 * length
+    y_read = y + 0.5 * width
+    px_read = sign * x_read
+    py_read = (y_read - upper[0]) if up else (lower[-1] - y_read)
+    boundaries = (upper - upper[0]) if up else (lower[-1] - lower[::-1])
+    lane = lane_of(py_read, boundaries)
+    lane_id = lane + 2 if up else len(upper) + len(lower) - lane
+    x_velocity = rounded(sign * v["vx"])
+    y_velocity = rounded(-sign * v["vy"])
+    x_acceleration = rounded(sign * episode_gradient(v["vx"], track_starts, dt))
+    y_acceleration = rounded(-sign * episode_gradient(v["vy"], track_starts, dt))
+    section = float(math.ceil(np.max(x + length)))
+    front_sight = rounded(section - x_read if not up else x_read)
+    back_sight = rounded(x_read if not up else section - x_read)
+
+    # ----- neighbours and headways -------------------------------------------------------------------------------
+    track_id = (v["track"] + 1).astype(np.int64)
+    neighbour_rows = neighbours_from_positions(frame, lane, px_read, length, n_lanes)
+    ids = np.where(neighbour_rows >= 0, track_id[np.maximum(neighbour_rows, 0)], 0)
+    preceding = neighbour_rows[:, 0]
+    has_preceding = preceding >= 0
+    p = np.maximum(preceding, 0)
+    unit = 1.0 / scale
+    gap = (px_read[p] - 0.5 * length[p]) - (px_read + 0.5 * length)
+    dhw = np.where(has_preceding, np.maximum(rounded(gap), unit), 0.0)
+    speed = np.abs(x_velocity)
+    thw = np.where(has_preceding & (speed > 0), dhw / np.where(speed > 0, speed, 1.0), 0.0)
+    closing = speed - np.abs(x_velocity[p])
+    ttc = np.where(has_preceding & (closing > 0), dhw / np.where(closing > 0, closing, 1.0), 0.0)
+    thw, ttc = rounded(thw), rounded(ttc)
+    thw = np.where(has_preceding & (speed > 0), np.maximum(thw, unit), 0.0)
+    ttc = np.where(has_preceding & (closing > 0), np.maximum(ttc, unit), 0.0)
+    preceding_velocity = np.where(has_preceding, x_velocity[p], 0.0)
+
+    tracks = pd.DataFrame(
+        {
+            "frame": frame, "id": track_id, "x": x, "y": y, "width": length, "height": width,
+            "xVelocity": x_velocity, "yVelocity": y_velocity, "xAcceleration": x_acceleration,
+            "yAcceleration": y_acceleration, "frontSightDistance": front_sight, "backSightDistance": back_sight,
+            "dhw": dhw, "thw": thw, "ttc": ttc, "precedingXVelocity": preceding_velocity,
+            **{name: ids[:, i] for i, name in enumerate(NEIGHBOUR_ID_COLUMNS)},
+            "laneId": lane_id,
+        },
+        columns=list(TRACKS_HEADER),
+    )
+
+    # ----- per track ---------------------------------------------------------------------------------------------
+    def per_track(values, how):
+        return np.array([how(values[s : s + c]) for s, c in zip(track_starts, counts, strict=True)])
+
+    def min_or_minus_one(values):
+        values = values[values > 0]
+        return float(values.min()) if len(values) else -1.0
+
+    travelled = per_track(sign * x_read, lambda a: abs(a[-1] - a[0]))
+    lane_changes = per_track(lane_id, lambda a: int(np.sum(a[1:] != a[:-1])))
+    meta = pd.DataFrame(
+        {
+            "id": track_id[track_starts],
+            "width": length[track_starts],
+            "height": width[track_starts],
+            "initialFrame": frame[track_starts],
+            "finalFrame": frame[track_starts + counts - 1],
+            "numFrames": counts,
+            "class": vehicle_class,
+            "drivingDirection": driving_direction,
+            "traveledDistance": rounded(travelled),
+            "minXVelocity": per_track(speed, np.min),
+            "maxXVelocity": per_track(speed, np.max),
+            "meanXVelocity": rounded(per_track(speed, np.mean)),
+            "minDHW": per_track(dhw, min_or_minus_one),
+            "minTHW": per_track(thw, min_or_minus_one),
+            "minTTC": per_track(ttc, min_or_minus_one),
+            "numLaneChanges": lane_changes,
+        },
+        columns=list(TRACKS_META_HEADER),
+    )
+    n_frames_total = int(first_frame[-1] + dataset.episodes["n_frames"][-1] - 1)
+    n_cars = n_tracks if vehicle_class == "Car" else 0
+    recording = pd.DataFrame(
+        {
+            "id": [int(recording_id)],
+            "frameRate": [_fmt(frame_rate)],
+            "locationId": [fields["locationId"]],
+            "speedLimit": [fields["speedLimit"]],
+            "month": [fields["month"]],
+            "weekDay": [fields["weekDay"]],
+            "startTime": [fields["startTime"]],
+            "duration": [round(n_frames_total / frame_rate, decimals)],
+            "totalDrivenDistance": [round(float(travelled.sum()), decimals)],
+            "totalDrivenTime": [round(float(counts.sum() / frame_rate), decimals)],
+            "numVehicles": [n_tracks],
+            "numCars": [n_cars],
+            "numTrucks": [n_tracks - n_cars],
+            "upperLaneMarkings": [";".join(_fmt(m) for m in upper)],
+            "lowerLaneMarkings": [";".join(_fmt(m) for m in lower)],
+        },
+        columns=list(RECORDING_META_HEADER),
+    )
+    px_offset = x_shift if not up else -x_shift
+    track_table = pd.DataFrame(
+        {
+            "id": track_id[track_starts],
+            "episode": dataset.episodes["episode"][v["episode_index"][track_starts]],
+            "slot": v["slot"][track_starts],
+            "initial_frame": frame[track_starts],
+            "final_frame": frame[track_starts + counts - 1],
+            "first_row": v["row"][track_starts],
+        }
+    )
+    sidecar = {
+        "schema": SCHEMA,
+        "schema_version": SCHEMA_VERSION,
+        "recording_id": int(recording_id),
+        "frame_rate": frame_rate,
+        "driving_direction": int(driving_direction),
+        "decimals": int(decimals),
+        "px_offset": px_offset,
+        "gap_frames": int(gap_frames),
+        "ego_size": list(ego_size),
+        "neighbour_size": list(neighbour_size),
+        "upper_lane_markings": upper.tolist(),
+        "lower_lane_markings": lower.tolist(),
+        "episodes": {
+            "episode": dataset.episodes["episode"].tolist(),
+            "first_frame": first_frame.tolist(),
+            "n_frames": dataset.episodes["n_frames"].tolist(),
+        },
+        "tracks": {k: track_table[k].tolist() for k in ("id", "episode", "slot")},
+        "source": {"source": dataset.meta.get("source"), "dt": dt, "road": dataset.meta["road"],
+                   "n_neighbours": dataset.n_neighbours},
+    }
+
+    folder = Path(folder)
+    folder.mkdir(parents=True, exist_ok=True)
+    prefix = f"{int(recording_id):02d}"
+    paths = {kind: folder / f"{prefix}_{kind}" for kind in ("tracksMeta.csv", "recordingMeta.csv",
+                                                             "hybridIntent.json", "tracks.csv")}
+    existing = [str(p) for p in paths.values() if p.exists()]
+    if existing and not overwrite:
+        raise FileExistsError(f"highD recording {prefix} exists in {folder} ({existing}); pass overwrite=True")
+    float_format = f"%.{int(decimals)}f"
+    texts = {
+        "tracksMeta.csv": meta.to_csv(index=False, float_format=float_format, lineterminator="\n"),
+        "recordingMeta.csv": recording.to_csv(index=False, float_format=float_format, lineterminator="\n"),
+        "hybridIntent.json": json.dumps(sidecar, indent=1) + "\n",
+        "tracks.csv": tracks.to_csv(index=False, float_format=float_format, lineterminator="\n"),
+    }
+    temporary = {}
+    try:
+        for kind, text in texts.items():
+            temporary[kind] = _atomic_text(paths[kind], text)
+        for kind in texts:  # tracks.csv last: readers find a recording by it
+            os.replace(temporary.pop(kind), paths[kind])
+    finally:
+        for tmp in temporary.values():
+            if tmp.exists():
+                tmp.unlink()
+    return HighDExport(
+        paths["tracks.csv"], paths["tracksMeta.csv"], paths["recordingMeta.csv"], paths["hybridIntent.json"],
+        track_table, first_frame, frame_rate, px_offset, (upper, lower),
+    )

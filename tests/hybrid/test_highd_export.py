@@ -1,0 +1,211 @@
+"""Export to highD's format: a simulated dataset written with ``write_highd`` and read back with ``read_highd`` gives
+the original ego and neighbour positions, velocities, lanes and lane-change moments to the precision of the
+files; the files have highD's columns and conventions; bad input is named."""
+
+import json
+
+import numpy as np
+import pandas as pd
+import pytest
+
+from hybrid.dataset import Dataset
+from hybrid.highd import read_highd
+from hybrid.highd_export import (
+    EGO_SLOT,
+    RECORDING_META_HEADER,
+    TRACKS_HEADER,
+    TRACKS_META_HEADER,
+    write_highd,
+)
+from hybrid.metrics import lane_changes as metric_lane_changes
+from hybrid.recorded import lane_changes
+
+DECIMALS = 2
+POSITION_TOLERANCE = 0.5 * 10.0**-DECIMALS + 2e-4  # half a unit of the last decimal, plus float32 at ~1 km
+ID_FACTOR = 1_000_000
+
+
+@pytest.fixture(scope="module")
+def simulated():
+    from hybrid.generate import session_plan, simulate_dataset
+    from hybrid.scenarios import ScenarioConfig
+    from hybrid.simulator import SimulatorConfig
+
+    config = SimulatorConfig(scenario=ScenarioConfig(duration=20.0))
+    dataset = simulate_dataset(0, session_plan(1, 1, 8 * 20.0 / 3600.0, 20.0), config=config)
+    assert dataset.episodes["n_lane_changes"].sum() >= 2  # lane changes to compare
+    return dataset
+
+
+@pytest.fixture(scope="module", params=[2, 1], ids=["lower carriageway", "upper carriageway"])
+def exported(simulated, tmp_path_factory, request):
+    folder = tmp_path_factory.mktemp(f"highd_direction_{request.param}")
+    export = write_highd(simulated, folder, recording_id=7, driving_direction=request.param)
+    return export, read_highd(folder, expected_frame_rate=None)
+
+
+def road_velocity(frames):
+    psi, vx, vy = (np.asarray(frames[c], np.float64) for c in ("ego_psi", "ego_vx", "ego_vy"))
+    return vx * np.cos(psi) - vy * np.sin(psi), vx * np.sin(psi) + vy * np.cos(psi)
+
+
+def imported_track(imported, track_id):
+    rows = imported.frames["episode"] == 7 * ID_FACTOR + track_id
+    return {k: v[rows] for k, v in imported.frames.items()}
+
+
+def original_vehicle(dataset, episode, slot):
+    rows = dataset.frames["episode"] == episode
+    f = {k: v[rows] for k, v in dataset.frames.items()}
+    if slot == EGO_SLOT:
+        vx, vy = road_velocity(f)
+        return {"x": f["ego_px"], "y": f["ego_py"], "vx": vx, "vy": vy, "time": f["time"]}
+    present = f[f"nb{slot}_present"]
+    return {q: f[f"nb{slot}_{q}"][present] for q in ("x", "y", "vx", "vy")} | {"time": f["time"][present]}
+
+
+def test_files_have_highds_columns_and_conventions(simulated, exported):
+    export, _ = exported
+    tracks = pd.read_csv(export.tracks_path)
+    meta = pd.read_csv(export.tracks_meta_path)
+    recording = pd.read_csv(export.recording_meta_path)
+    assert tuple(tracks.columns) == TRACKS_HEADER and len(TRACKS_HEADER) == 25
+    assert tuple(meta.columns) == TRACKS_META_HEADER and len(TRACKS_META_HEADER) == 16
+    assert tuple(recording.columns) == RECORDING_META_HEADER and len(RECORDING_META_HEADER) == 15
+    assert recording["frameRate"].iloc[0] == 60 and recording["id"].iloc[0] == 7
+    upper = np.fromstring(recording["upperLaneMarkings"].iloc[0], sep=";")
+    lower = np.fromstring(recording["lowerLaneMarkings"].iloc[0], sep=";")
+    np.testing.assert_allclose(np.diff(upper), 3.7) and np.testing.assert_allclose(np.diff(lower), 3.7)
+    assert upper[-1] < lower[0]
+    # every vehicle of the dataset is a track: the ego of each episode and each present neighbour
+    n_neighbours = sum(simulated.frames[f"nb{i}_present"].reshape(simulated.n_episodes, -1).any(1).sum()
+                       for i in range(simulated.n_neighbours))
+    assert len(meta) == simulated.n_episodes + n_neighbours
+    assert meta["id"].tolist() == list(range(1, len(meta) + 1))
+    # episodes in disjoint frame ranges from frame 1
+    assert tracks["frame"].min() == 1
+    spans = meta.groupby(export.tracks.set_index("id").loc[meta["id"], "episode"].to_numpy()).agg(
+        first=("initialFrame", "min"), last=("finalFrame", "max"))
+    assert np.all(spans["first"].to_numpy()[1:] > spans["last"].to_numpy()[:-1])
+    direction = meta["drivingDirection"].unique().tolist()
+    assert len(direction) == 1
+    moving = np.sign(tracks["xVelocity"])
+    assert np.all(moving[tracks["xVelocity"].abs() > 0.1] == (1 if direction == [2] else -1))
+    # upper-left corner inside the image, ids 0 where none, sentinels
+    assert tracks["x"].min() >= 0 and (tracks["y"] > 0).all()
+    for column in ("precedingId", "leftFollowingId", "rightAlongsideId"):
+        assert tracks[column].isin([0, *meta["id"]]).all()
+    none_ahead = tracks["precedingId"] == 0
+    assert none_ahead.any() and (~none_ahead).any()
+    assert (tracks.loc[none_ahead, ["dhw", "thw", "ttc", "precedingXVelocity"]] == 0).all().all()
+    assert (tracks.loc[~none_ahead, ["dhw", "thw"]] > 0).all().all()
+    assert ((meta["minDHW"] == -1) == ~meta["id"].isin(tracks.loc[~none_ahead, "id"])).all()
+    sidecar = json.loads(export.sidecar_path.read_text())
+    assert sidecar["schema"] == "hybrid-intent/highd-export" and sidecar["tracks"]["id"] == meta["id"].tolist()
+    assert not list(export.tracks_path.parent.glob(".tmp-*"))
+
+
+def test_round_trip_gives_the_original_vehicles(simulated, exported):
+    export, imported = exported
+    summary = imported.meta["import_summary"]
+    assert summary["lane_id_disagreements"] == 0 and summary["unresolved_neighbour_references"] == 0
+    assert summary["tracks_too_short"] == 0 and summary["rows_off_carriageway"] == 0
+    assert imported.dt == simulated.dt and imported.road == simulated.road
+    assert imported.n_episodes == len(export.tracks)
+    worst = 0.0
+    for row in export.tracks.itertuples():
+        got = imported_track(imported, row.id)
+        want = original_vehicle(simulated, row.episode, row.slot)
+        start = imported.episodes["start_time"][imported.episodes["track_id"] == row.id][0]
+        np.testing.assert_allclose(got["time"] - start, want["time"], atol=1e-9)
+        vx, vy = road_velocity(got)
+        for name, values in (("x", got["ego_px"] - export.px_offset), ("y", got["ego_py"]), ("vx", vx), ("vy", vy)):
+            error = np.max(np.abs(values - want[name]))
+            assert error <= POSITION_TOLERANCE, (row, name, error)
+            worst = max(worst, error)
+        lane = np.clip(np.floor(want["y"] / simulated.road.lane_width), 0, simulated.road.n_lanes - 1)
+        near_marking = np.abs(want["y"] / simulated.road.lane_width - np.round(want["y"] / 3.7)) * 3.7 < 0.01
+        assert np.all((got["ego_lane"] == lane) | near_marking)
+    assert worst > 1e-4  # the files really are rounded
+
+
+def test_round_trip_keeps_the_neighbours(simulated, exported):
+    export, imported = exported
+    by_id = export.tracks.set_index("id")
+    egos = export.tracks[export.tracks["slot"] == EGO_SLOT]
+    seen = 0
+    for row in egos.itertuples():
+        got = imported_track(imported, row.id)
+        rows = simulated.frames["episode"] == row.episode
+        original = {k: v[rows] for k, v in simulated.frames.items()}
+        for slot in range(8):
+            ids = got[f"nb{slot}_id"]
+            present = ids > 0
+            assert np.array_equal(present, got[f"nb{slot}_present"])
+            if not present.any():
+                continue
+            assert set(by_id.loc[np.unique(ids[present]), "episode"]) == {row.episode}
+            source = by_id.loc[ids[present], "slot"].to_numpy()
+            for q in ("x", "y", "vx", "vy"):
+                want = np.stack([original[f"nb{s}_{q}"] for s in range(simulated.n_neighbours)], 1)
+                want = want[np.flatnonzero(present), source]
+                shift = export.px_offset if q == "x" else 0.0
+                np.testing.assert_allclose(got[f"nb{slot}_{q}"][present] - shift, want, atol=POSITION_TOLERANCE)
+            seen += int(present.sum())
+        # the vehicle straight ahead in the ego's lane is the preceding one
+        lane = got["ego_lane"]
+        for s in range(simulated.n_neighbours):
+            other = original[f"nb{s}_present"]
+            same_lane = other & (np.floor(original[f"nb{s}_y"] / 3.7) == lane) & (
+                original[f"nb{s}_x"] > original["ego_px"] + 5.0)
+            assert np.all(got["nb0_present"][same_lane])
+    assert seen > 0
+
+
+def test_round_trip_keeps_the_lane_changes(simulated, exported):
+    export, imported = exported
+    changes = lane_changes(imported)
+    egos = export.tracks[export.tracks["slot"] == EGO_SLOT]
+    ego_episodes = 7 * ID_FACTOR + egos["id"].to_numpy()
+    mine = np.isin(changes["episode"], ego_episodes)
+    assert mine.sum() == simulated.episodes["n_lane_changes"].sum()
+
+    for row in egos.itertuples():
+        f = simulated.frames
+        rows = f["episode"] == row.episode
+        want = metric_lane_changes(f["time"][rows], f["ego_py"][rows], np.zeros(rows.sum()), simulated.road,
+                                   4.508, 1.61)
+        episode_id = 7 * ID_FACTOR + row.id
+        start = imported.episodes["start_time"][imported.episodes["episode"] == episode_id][0]
+        got = {k: np.asarray(v)[changes["episode"] == episode_id] for k, v in changes.items()}
+        assert len(got["episode"]) == len(want)
+        # moments within the time the centre needs to move by the written precision (measured: < 4 ms)
+        np.testing.assert_allclose(got["lane_crossing_time"] - start, want["crossing_time"], atol=0.01)
+        np.testing.assert_allclose(got["lane_exit_time"] - start, want["exit_time"], atol=0.01)
+        assert np.array_equal(got["direction"], np.sign(want["destination_lane"] - want["origin_lane"]))
+
+
+def test_bad_input_is_named(simulated, tmp_path):
+    write_highd(simulated.select_episodes([0]), tmp_path, 1)
+    with pytest.raises(FileExistsError, match="overwrite=True"):
+        write_highd(simulated.select_episodes([0]), tmp_path, 1)
+    with pytest.raises(TypeError, match=r"hybrid\.dataset\.Dataset"):
+        write_highd(simulated.to_pandas(), tmp_path, 2)
+    with pytest.raises(ValueError, match="driving_direction"):
+        write_highd(simulated, tmp_path, 2, driving_direction=3)
+    one = simulated.select_episodes([0])
+    frames = {k: v for k, v in one.frames.items() if k != "nb1_vy"}
+    with pytest.raises(ValueError, match=r"lacks the frame columns \['nb1_vy'\]"):
+        write_highd(Dataset(frames, one.episodes, one.meta), tmp_path, 2)
+    frames = dict(one.frames, ego_py=one.frames["ego_py"].copy())
+    frames["ego_py"][5] = np.nan
+    with pytest.raises(ValueError, match="'ego_py' is nan at row 5"):
+        write_highd(Dataset(frames, one.episodes, one.meta), tmp_path, 2)
+    frames = dict(one.frames, ego_vx=-one.frames["ego_vx"])
+    with pytest.raises(ValueError, match="the ego drives backwards"):
+        write_highd(Dataset(frames, one.episodes, one.meta), tmp_path, 2)
+    frames = dict(one.frames, time=one.frames["time"] * 2)
+    with pytest.raises(ValueError, match="not by dt"):
+        write_highd(Dataset(frames, one.episodes, one.meta), tmp_path, 2)
+    assert sorted(p.name for p in tmp_path.iterdir()) == [
+        "01_hybridIntent.json", "01_recordingMeta.csv", "01_tracks.csv", "01_tracksMeta.csv"]
