@@ -37,9 +37,23 @@ from estimation.sensors import (
     position_velocity_sensor,
     sample_measurements,
 )
-from estimation.tracks import TrackerParams, Tracks, initial_track_carry, track, track_identities, track_step
+from estimation.tracks import (
+    AxisTrackCarry,
+    AxisTrackerParams,
+    TrackerParams,
+    Tracks,
+    axis_track_step,
+    initial_axis_track_carry,
+    initial_track_carry,
+    split_axes,
+    track,
+    track_identities,
+    track_step,
+)
 
 __all__ = [
+    "AxisTrackCarry",
+    "AxisTrackerParams",
     "HMMFilterResult",
     "HMMOnlineState",
     "HMMSmootherResult",
@@ -54,6 +68,7 @@ __all__ = [
     "TrackerParams",
     "Tracks",
     "ViterbiResult",
+    "axis_track_step",
     "constant_acceleration",
     "constant_velocity",
     "from_filterpy",
@@ -65,6 +80,7 @@ __all__ = [
     "hmm_smoother",
     "hmm_viterbi",
     "imm_filter",
+    "initial_axis_track_carry",
     "initial_track_carry",
     "kalman_filter",
     "measure",
@@ -72,6 +88,7 @@ __all__ = [
     "position_velocity_sensor",
     "rts_smoother",
     "sample_measurements",
+    "split_axes",
     "to_filterpy",
     "track",
     "track_identities",

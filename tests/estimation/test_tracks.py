@@ -14,6 +14,13 @@ from estimation import (
     track,
     track_identities,
 )
+from estimation.tracks import (
+    axis_track_step,
+    initial_axis_track_carry,
+    initial_track_carry,
+    split_axes,
+    track_step,
+)
 
 
 @pytest.fixture(autouse=True, scope="module")
@@ -112,3 +119,51 @@ def test_never_detected_identity_has_no_track():
     result = track(TrackerParams(model, 2), np.full((10, 2), np.nan))
     assert not np.any(result.valid)
     assert np.all(np.isfinite(result.means))
+
+
+def _per_axis_model(rng):
+    """A constant-velocity model measured whole, with per-axis noise that differs between x and y and a
+    within-axis correlated measurement noise: it decouples by axis but is not trivially diagonal."""
+    motion = constant_velocity(1.0 / 60.0, 2.0)
+    r = np.zeros((4, 4))
+    r[np.ix_([0, 2], [0, 2])] = [[0.3, 0.05], [0.05, 0.2]]
+    r[np.ix_([1, 3], [1, 3])] = [[0.1, -0.02], [-0.02, 0.4]]
+    p0 = np.diag([100.0, 80.0, 30.0, 20.0]) ** 2
+    return LinearGaussianSSM(jnp.asarray(rng.normal(size=4)), jnp.asarray(p0), motion.transition_matrix,
+                             motion.transition_cov, jnp.eye(4), jnp.asarray(r))
+
+
+def test_per_axis_closed_form_equals_the_general_kalman_track_step():
+    rng = np.random.default_rng(4)
+    params = TrackerParams(_per_axis_model(rng), jnp.asarray(3, jnp.int32))
+    axis_params = split_axes(params)
+    assert axis_params is not None
+    steps = 300
+    truth = np.cumsum(rng.normal(size=(steps, 4)), axis=0)
+    ys = truth + rng.normal(scale=0.4, size=truth.shape)
+    seen = rng.uniform(size=steps) > 0.3
+    seen[:5] = False
+    seen[100:110] = False  # longer than max_misses: the track ends and restarts
+    general = initial_track_carry(params)
+    axis = initial_axis_track_carry(axis_params)
+    step = jax.jit(track_step)
+    fast = jax.jit(axis_track_step)
+    for t in range(steps):
+        y = jnp.where(seen[t], jnp.asarray(ys[t]), jnp.nan)
+        general, (mean, cov, valid, misses, started) = step(params, general, y, jnp.full(4, bool(seen[t])))
+        axis, axis_started = fast(axis_params, axis, y, jnp.asarray(bool(seen[t])))
+        np.testing.assert_allclose(np.concatenate([axis.position, axis.velocity]), mean, rtol=1e-9, atol=1e-9)
+        for (i, j), value in {(0, 0): axis.cov_pp, (0, 2): axis.cov_pv, (2, 2): axis.cov_vv}.items():
+            np.testing.assert_allclose(value, [cov[i, j], cov[i + 1, j + 1]], rtol=1e-9, atol=1e-12)
+        np.testing.assert_allclose(cov[0, 1], 0.0, atol=1e-12)
+        assert bool(axis.active) == bool(valid) and int(axis.misses) == int(misses)
+        assert bool(axis_started) == bool(started)
+
+
+def test_split_axes_refuses_coupled_or_partly_measured_models():
+    rng = np.random.default_rng(5)
+    model = _per_axis_model(rng)
+    coupled = model._replace(emission_cov=model.emission_cov.at[0, 1].set(0.01).at[1, 0].set(0.01))
+    assert split_axes(TrackerParams(coupled, jnp.asarray(2, jnp.int32))) is None
+    positions_only = _model()
+    assert split_axes(TrackerParams(positions_only, jnp.asarray(2, jnp.int32))) is None
