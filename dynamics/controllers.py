@@ -16,10 +16,8 @@ reference is the steady cornering state at the reference curvature ``kappa = y_r
 
 from __future__ import annotations
 
-from functools import partial
 from typing import NamedTuple
 
-import jax
 import jax.numpy as jnp
 
 from .controller_design import GainSchedule, design_gain_schedule, scheduled_gain
@@ -166,7 +164,22 @@ MODE_CONTROLLERS = (keep_control, prepare_control, change_control)
 def controller(mode, state, context: DrivingContext, params: ControllerParams, vehicle):
     """Control ``[delta, a_x]`` of mode ``mode`` (int, may be traced): KEEP=0, PREPARE=1, CHANGE=2.
 
-    Modes outside ``[0, 2]`` are clamped. Under ``vmap`` every branch is evaluated and one selected.
+    Modes outside ``[0, 2]`` are clamped. The same control as ``MODE_CONTROLLERS[mode]``, computed without a
+    branch per mode: the modes differ only in the lateral reference (the lane centre, or a quintic with the
+    mode's duration and end) and in PREPARE's gap alignment, so the reference is chosen first and the LQR and
+    IDM run once (under ``vmap`` a ``lax.switch`` would evaluate all three controllers).
     """
-    branches = [partial(f, params=params, vehicle=vehicle) for f in MODE_CONTROLLERS]
-    return jax.lax.switch(jnp.clip(mode, 0, len(branches) - 1), branches, state, context)
+    mode = jnp.clip(mode, 0, len(MODE_CONTROLLERS) - 1)
+    preparing = mode == PREPARE
+    duration = jnp.where(preparing, params.prepare_ramp_time, params.change_duration)
+    end = jnp.where(preparing, context.lane_y + _side(context) * params.prepare_offset, context.target_lane_y)
+    y_ref, y_rate, y_acc = quintic_profile(context.time_in_mode, duration, context.mode_start_y, end)
+    keeping = mode == KEEP
+    y_ref = jnp.where(keeping, context.lane_y, y_ref)
+    y_rate = jnp.where(keeping, 0.0, y_rate)
+    y_acc = jnp.where(keeping, 0.0, y_acc)
+    steer = track_lateral_reference(state, y_ref, y_rate, y_acc, params.gains, vehicle)
+    follow = _following_accel(state, context, params)
+    align = params.gap_position_gain * context.gap_offset + params.gap_speed_gain * (context.gap_speed - state[VX])
+    accel = jnp.where(preparing & (context.gap_present > 0.5), jnp.minimum(follow, align), follow)
+    return jnp.stack([steer, accel])

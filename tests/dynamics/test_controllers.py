@@ -125,10 +125,12 @@ def test_dispatch_matches_each_controller_and_is_jit_vmap_grad_safe(vehicle, con
         lead_speed=15.0,
     )
     x = make_state(py=LANE0 + 0.2, vx=17.0, psi=0.01)
-    for mode, fn in ((KEEP, keep_control), (PREPARE, prepare_control), (CHANGE, change_control)):
-        np.testing.assert_allclose(
-            jax.jit(controller)(mode, x, ctx, controls, vehicle), fn(x, ctx, controls, vehicle), rtol=1e-6
-        )
+    with_gap = ctx._replace(gap_present=1.0, gap_offset=-12.0, gap_speed=14.0, time_in_mode=0.7)
+    for c in (ctx, with_gap):
+        for mode, fn in ((KEEP, keep_control), (PREPARE, prepare_control), (CHANGE, change_control)):
+            np.testing.assert_allclose(
+                jax.jit(controller)(mode, x, c, controls, vehicle), fn(x, c, controls, vehicle), rtol=1e-6
+            )
     modes = jnp.array([KEEP, PREPARE, CHANGE, CHANGE])
     batched = jax.vmap(controller, in_axes=(0, None, None, None, None))(modes, x, ctx, controls, vehicle)
     np.testing.assert_allclose(batched[3], change_control(x, ctx, controls, vehicle), rtol=1e-6)
