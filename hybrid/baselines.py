@@ -1,0 +1,202 @@
+"""The study's baselines: SVM, Random Forest and Logistic Regression (scikit-learn) on per-frame features.
+
+As in the study, hyper-parameters come from cross-validation on the training session alone; the folds here are
+whole episodes (``GroupKFold``), because frames 1/60 s apart are nearly copies of each other and a random-frame
+split would leak. Frames are subsampled for training by a fixed stride within the training session (every
+``stride``-th frame, so every episode and every lane change keeps its share), and the RBF SVM, whose training cost
+grows about quadratically in the number of frames, is capped at ``svm_max_frames`` by a larger stride.
+Predictions are always made on every test frame.
+"""
+
+from __future__ import annotations
+
+import time
+from typing import NamedTuple
+
+import numpy as np
+from sklearn.base import clone
+from sklearn.ensemble import RandomForestClassifier
+from sklearn.linear_model import LogisticRegression
+from sklearn.model_selection import GridSearchCV, GroupKFold
+from sklearn.pipeline import make_pipeline
+from sklearn.preprocessing import StandardScaler
+from sklearn.svm import SVC
+
+SVM, RANDOM_FOREST, LOGISTIC_REGRESSION = "SVM", "RF", "LR"
+BASELINES = (SVM, RANDOM_FOREST, LOGISTIC_REGRESSION)
+
+
+class BaselineConfig(NamedTuple):
+    """How the baselines are trained.
+
+    Attributes:
+        stride: train on every ``stride``-th frame of the training session (6: 10 Hz from 60 Hz).
+        svm_max_frames: the SVM trains on at most this many frames (a larger stride when needed).
+        cv_folds: folds of the cross-validation over training episodes.
+        scoring: scikit-learn scorer the cross-validation maximises.
+        lr_c: grid of the logistic regression's inverse L2 strength.
+        rf_min_samples_leaf: grid of the forest's minimum leaf size; ``rf_trees`` trees.
+        svm_c, svm_gamma: grids of the RBF SVM's C and kernel width (``"scale"``: 1 / (F var(z))).
+        n_jobs: parallel jobs of the search and the forest.
+    """
+
+    stride: int = 6
+    svm_max_frames: int = 4000
+    cv_folds: int = 3
+    scoring: str = "balanced_accuracy"
+    lr_c: tuple = (0.1, 1.0, 10.0)
+    rf_trees: int = 100
+    rf_min_samples_leaf: tuple = (2, 10, 40)
+    svm_c: tuple = (1.0, 10.0)
+    svm_gamma: tuple = ("scale",)
+    n_jobs: int = 2
+
+    def check(self) -> BaselineConfig:
+        for name in ("stride", "svm_max_frames", "cv_folds", "rf_trees", "n_jobs"):
+            value = getattr(self, name)
+            if not (isinstance(value, int | np.integer) and value >= 1):
+                raise ValueError(f"BaselineConfig.{name} must be an int >= 1, got {value!r}")
+        if self.cv_folds < 2:
+            raise ValueError(f"BaselineConfig.cv_folds must be >= 2, got {self.cv_folds}")
+        for name in ("lr_c", "rf_min_samples_leaf", "svm_c", "svm_gamma"):
+            if not len(getattr(self, name)):
+                raise ValueError(f"BaselineConfig.{name} must list at least one value")
+        return self
+
+
+class FittedBaseline(NamedTuple):
+    """A baseline fitted on one training set.
+
+    Attributes:
+        name: ``"SVM"``, ``"RF"`` or ``"LR"``.
+        estimator: the refitted best scikit-learn estimator (``predict``, ``predict_proba``).
+        best_params: the grid point the cross-validation chose.
+        cv_score: its mean cross-validated score.
+        n_train_frames: frames it was trained on; ``stride`` the subsampling stride used.
+        fit_seconds: wall time of the search and the refit [s].
+    """
+
+    name: str
+    estimator: object
+    best_params: dict
+    cv_score: float
+    n_train_frames: int
+    stride: int
+    fit_seconds: float
+
+
+def baseline_search(name: str, config: BaselineConfig = BaselineConfig(), seed: int = 0):
+    """``(estimator, parameter grid)`` of one baseline; features are standardised inside the pipeline."""
+    if name == LOGISTIC_REGRESSION:
+        model = make_pipeline(StandardScaler(), LogisticRegression(max_iter=1000))
+        return model, {"logisticregression__C": list(config.lr_c)}
+    if name == RANDOM_FOREST:
+        model = RandomForestClassifier(n_estimators=config.rf_trees, random_state=seed, n_jobs=1)
+        return model, {"min_samples_leaf": list(config.rf_min_samples_leaf)}
+    if name == SVM:
+        model = make_pipeline(StandardScaler(), SVC(kernel="rbf", random_state=seed))
+        return model, {"svc__C": list(config.svm_c), "svc__gamma": list(config.svm_gamma)}
+    raise ValueError(f"name must be one of {BASELINES}, got {name!r}")
+
+
+def training_stride(name: str, n_frames: int, config: BaselineConfig = BaselineConfig()) -> int:
+    """The subsampling stride of baseline ``name`` for a training set of ``n_frames`` frames."""
+    stride = config.stride
+    if name == SVM:
+        stride = max(stride, -(-n_frames // config.svm_max_frames))
+    return int(stride)
+
+
+def _checked(features, labels, groups):
+    z = np.asarray(features, dtype=np.float64)
+    if z.ndim != 2 or z.shape[0] == 0:
+        raise ValueError(f"features must have shape [N > 0, F], got {list(z.shape)}")
+    if not np.all(np.isfinite(z)):
+        row, col = np.argwhere(~np.isfinite(z))[0]
+        raise ValueError(f"features must be finite; row {row}, column {col} is {z[row, col]}")
+    y = np.asarray(labels)
+    g = np.asarray(groups)
+    for name, a in (("labels", y), ("groups", g)):
+        if a.shape != (z.shape[0],):
+            raise ValueError(f"{name} must have shape [N={z.shape[0]}], got {list(a.shape)}")
+    if np.unique(y).size < 2:
+        raise ValueError(f"labels hold a single class {np.unique(y).tolist()}: nothing to classify")
+    return z, y, g
+
+
+def fit_baseline(
+    name: str, features, labels, groups, config: BaselineConfig = BaselineConfig(), seed: int = 0
+) -> FittedBaseline:
+    """Cross-validate ``name``'s grid on the training frames and refit the best point.
+
+    Args:
+        name: one of ``BASELINES``.
+        features: ``[N, F]`` training features (every frame of the training session, in episode order).
+        labels: ``[N]`` training labels (the drivers' button labels).
+        groups: ``[N]`` episode id per frame: the cross-validation folds never split an episode.
+        config: strides, grids and folds.
+        seed: seed of the forest and the SVM.
+    """
+    config = config.check()
+    z, y, g = _checked(features, labels, groups)
+    stride = training_stride(name, z.shape[0], config)
+    rows = np.arange(0, z.shape[0], stride)
+    z, y, g = z[rows], y[rows], g[rows]
+    folds = min(config.cv_folds, np.unique(g).size)
+    if folds < 2:
+        raise ValueError("groups must hold at least two episodes for the cross-validation")
+    model, grid = baseline_search(name, config, seed)
+    start = time.perf_counter()
+    if name == RANDOM_FOREST:
+        model.set_params(n_jobs=config.n_jobs)
+    search = GridSearchCV(
+        model, grid, scoring=config.scoring, cv=GroupKFold(n_splits=folds), refit=False,
+        n_jobs=1 if name == RANDOM_FOREST else config.n_jobs,
+    )
+    search.fit(z, y, groups=g)
+    best = clone(model).set_params(**search.best_params_)
+    if name == SVM:
+        # Platt scaling only for the final model: the search needs labels, not probabilities
+        best.set_params(svc__probability=True)
+    best.fit(z, y)
+    return FittedBaseline(
+        name, best, dict(search.best_params_), float(search.best_score_), int(z.shape[0]), stride,
+        time.perf_counter() - start,
+    )
+
+
+def svm_subsample_cost(
+    train_features, train_labels, test_features, test_labels, sizes=(500, 1000, 2000, 4000, 8000),
+    c: float = 10.0, seed: int = 0,
+):
+    """What subsampling costs the RBF SVM: fit and predict time and test scores against training size.
+
+    Each size trains on evenly strided frames of the training set (no search: ``C = c``, ``gamma="scale"``).
+
+    Returns:
+        A list of dicts ``n_train_frames, stride, fit_seconds, predict_seconds, n_support, accuracy,
+        balanced_accuracy`` (one per size not above the training set's size).
+    """
+    from sklearn.metrics import accuracy_score, balanced_accuracy_score
+
+    z, y, _ = _checked(train_features, train_labels, np.zeros(len(train_labels)))
+    zt = np.asarray(test_features, dtype=np.float64)
+    yt = np.asarray(test_labels)
+    rows = []
+    for size in sizes:
+        if size > z.shape[0]:
+            continue
+        stride = max(1, z.shape[0] // int(size))
+        idx = np.arange(0, z.shape[0], stride)[: int(size)]
+        model = make_pipeline(StandardScaler(), SVC(kernel="rbf", C=c, random_state=seed))
+        start = time.perf_counter()
+        model.fit(z[idx], y[idx])
+        fitted = time.perf_counter()
+        pred = model.predict(zt)
+        done = time.perf_counter()
+        rows.append({
+            "n_train_frames": int(idx.size), "stride": int(stride), "fit_seconds": fitted - start,
+            "predict_seconds": done - fitted, "n_support": int(model[-1].n_support_.sum()),
+            "accuracy": float(accuracy_score(yt, pred)), "balanced_accuracy": float(balanced_accuracy_score(yt, pred)),
+        })
+    return rows
