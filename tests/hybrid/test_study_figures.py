@@ -1,0 +1,502 @@
+"""Figures of the study's reproduction: each writes a valid PNG, and draws exactly what the metrics tables hold."""
+
+import matplotlib
+
+matplotlib.use("Agg")
+import matplotlib.image as mpimg
+import matplotlib.pyplot as plt
+import numpy as np
+import pandas as pd
+import pytest
+from matplotlib.image import AxesImage
+from matplotlib.patches import FancyArrowPatch, StepPatch
+
+from dynamics.road import Road
+from hybrid import metrics
+from hybrid import study_figures as sf
+from hybrid.features import FeatureSpec
+from hybrid.modes import ModeGraph, six_mode_graph, three_mode_graph
+
+PNG_SIGNATURE = b"\x89PNG\r\n\x1a\n"
+MODELS = ("SVM", "RF", "LR")
+
+
+@pytest.fixture(autouse=True)
+def _close_figures():
+    yield
+    plt.close("all")
+
+
+# --- inputs, made by the metrics functions from tiny arrays --------------------------------------------------------
+
+
+@pytest.fixture(scope="module")
+def frames():
+    """True modes, three models' predictions, a driver and a scenario per frame."""
+    rng = np.random.default_rng(3)
+    n = 240
+    y_true = np.repeat([0, 1, 2], [120, 70, 50])
+    rng.shuffle(y_true)
+    predictions = {}
+    for model, right in zip(MODELS, (0.9, 0.75, 0.6), strict=True):
+        wrong = rng.random(n) > right
+        predictions[model] = np.where(wrong, (y_true + 1) % 3, y_true)
+    driver = np.tile(np.array([1, 2, 3, 4]), n // 4)
+    scenario = np.tile(np.array([1, 2, 3]), n // 3)
+    return y_true, predictions, driver, scenario
+
+
+@pytest.fixture(scope="module")
+def offsets():
+    rng = np.random.default_rng(0)
+    offset = np.concatenate([rng.normal(0.0, 0.2, 150), rng.normal(0.4, 0.2, 80)])
+    label = np.repeat([0, 1], [150, 80])
+    return offset, label
+
+
+@pytest.fixture(scope="module")
+def timing_rows():
+    """``label_timing`` rows of six lane changes, one per episode, two drivers."""
+    t = np.round(np.arange(0.0, 20.0, 0.1), 1)
+    times, labels, episodes, drivers, exits = [], [], [], [], []
+    for e, (prepare_on, change_on) in enumerate(
+        [(5.0, 8.0), (6.0, 8.5), (4.0, 8.0), (7.0, 9.0), (5.5, 9.5), (6.5, 8.0)]
+    ):
+        label = np.zeros(t.size, dtype=int)
+        label[(t >= prepare_on) & (t < change_on)] = 1
+        label[(t >= change_on) & (t < 12.0)] = 2
+        times.append(t)
+        labels.append(label)
+        episodes.append(np.full(t.size, e))
+        drivers.append(np.full(t.size, "A" if e % 2 else "B"))
+        exits.append(change_on + 1.0 + 0.1 * e)
+    exits = np.asarray(exits)
+    timing = metrics.label_timing(
+        np.concatenate(times),
+        np.concatenate(labels),
+        exits,
+        exits + 0.8,
+        ttc=np.full(t.size * 6, 1.3),
+        episode=np.concatenate(episodes),
+        exit_episode=np.arange(6),
+        driver=np.concatenate(drivers),
+    )
+    return timing.lane_changes
+
+
+@pytest.fixture(scope="module")
+def horizon_curves():
+    t = np.round(np.arange(0.0, 12.0, 0.1), 1)
+    exit_time = np.array([8.0])
+    curves = {}
+    for model, start in (("SVM", 6.5), ("LR", 4.0)):
+        prediction = np.where((t >= start) & (t < 9.0), 1, 0)
+        curves[model] = metrics.horizon_recall(t, prediction, exit_time, bin_edges=np.arange(0.0, 10.5, 0.5))
+    return curves
+
+
+@pytest.fixture(scope="module")
+def probabilities():
+    rng = np.random.default_rng(1)
+    p = rng.dirichlet([1.0, 1.0, 1.0], 200)
+    labels = np.array([rng.choice(3, p=row) for row in p])
+    sharp = p**3 / (p**3).sum(axis=1, keepdims=True)
+    return {"LR": p, "SVM": sharp}, labels
+
+
+def _inputs(name, frames, offsets, timing_rows, horizon_curves, probabilities):
+    """Positional inputs of each figure function."""
+    y_true, predictions, driver, scenario = frames
+    offset, label = offsets
+    probs, labels = probabilities
+    if name == "plot_mode_diagram":
+        return (three_mode_graph(),)
+    if name == "plot_feature_grid":
+        return (FeatureSpec(),)
+    if name == "plot_lateral_offset_pdfs":
+        return metrics.lateral_offset_densities(offset, label), metrics.lateral_offset_ks(offset, label)
+    if name == "plot_timing_distributions":
+        return (timing_rows,)
+    if name == "plot_driver_accuracy":
+        return (_driver_report(frames),)
+    if name == "plot_confusion_matrices":
+        return ({m: metrics.confusion_table(y_true, p) for m, p in predictions.items()},)
+    if name == "plot_horizon_curves":
+        return (horizon_curves,)
+    if name == "plot_reliability":
+        return ({m: metrics.reliability_diagram(p, labels, n_bins=8) for m, p in probs.items()},)
+    if name == "plot_mode_calibration":
+        return ({m: metrics.mode_calibration_curves(p, labels, n_bins=5) for m, p in probs.items()},)
+    if name == "plot_scenario_accuracy":
+        return (metrics.scenario_accuracy_table(y_true, predictions, scenario),)
+    raise AssertionError(name)
+
+
+def _driver_report(frames):
+    y_true, predictions, driver, _ = frames
+    return pd.concat(
+        [metrics.frame_report(y_true, p, driver=driver).assign(model=m) for m, p in predictions.items()],
+        ignore_index=True,
+    )
+
+
+# --- every figure writes a PNG ------------------------------------------------------------------------------------
+
+
+@pytest.mark.parametrize("name", sf.__all__)
+def test_every_figure_writes_a_readable_png(
+    name, tmp_path, frames, offsets, timing_rows, horizon_curves, probabilities
+):
+    args = _inputs(name, frames, offsets, timing_rows, horizon_curves, probabilities)
+    function = getattr(sf, name)
+    assert isinstance(function(*args), matplotlib.figure.Figure)
+    target = tmp_path / "figures" / f"{name}.png"
+    written = function(*args, path=target)
+    assert written == target
+    data = target.read_bytes()
+    assert data[:8] == PNG_SIGNATURE and len(data) > 2000
+    image = mpimg.imread(target)
+    assert image.ndim == 3 and image.shape[0] > 100 and image.shape[1] > 100
+    assert image.std() > 0.01  # not a blank canvas
+    assert [p.name for p in target.parent.iterdir()] == [target.name]  # no temporary file left behind
+
+
+# --- 1. mode diagram ----------------------------------------------------------------------------------------------
+
+
+def _arrows(fig, prefix):
+    return sorted(
+        p.get_gid()
+        for ax in fig.axes
+        for p in ax.patches
+        if isinstance(p, FancyArrowPatch) and (p.get_gid() or "").startswith(prefix)
+    )
+
+
+@pytest.mark.parametrize(
+    "graph", [three_mode_graph(), three_mode_graph(True), six_mode_graph(), six_mode_graph(True)], ids=str
+)
+def test_mode_diagram_draws_one_arrow_per_allowed_switch(graph):
+    fig = sf.plot_mode_diagram(graph)
+    off_diagonal = graph.allowed & ~np.eye(graph.n_modes, dtype=bool)
+    expected = sorted(f"edge:{graph.names[i]}->{graph.names[j]}" for i, j in np.argwhere(off_diagonal))
+    assert _arrows(fig, "edge:") == expected
+    assert len(_arrows(fig, "loop:")) == graph.n_modes
+    nodes = [p.get_gid() for p in fig.axes[0].patches if (p.get_gid() or "").startswith("node:")]
+    assert nodes == [f"node:{n}" for n in graph.names]
+    assert not _arrows(sf.plot_mode_diagram(graph, self_loops=False), "loop:")
+
+
+def test_mode_diagram_of_the_study_has_its_four_switches():
+    fig = sf.plot_mode_diagram(three_mode_graph())
+    assert _arrows(fig, "edge:") == [
+        "edge:CHANGE->KEEP",
+        "edge:KEEP->PREPARE",
+        "edge:PREPARE->CHANGE",
+        "edge:PREPARE->KEEP",
+    ]
+
+
+def test_mode_diagram_of_any_graph():
+    allowed = np.array([[1, 1, 0, 0, 1], [0, 1, 1, 0, 0], [0, 0, 1, 1, 0], [1, 0, 0, 1, 0], [0, 0, 0, 0, 1]], bool)
+    graph = ModeGraph(("A", "B", "C", "D", "E"), allowed, (0, 1, 2, 0, 1))
+    assert len(_arrows(sf.plot_mode_diagram(graph), "edge:")) == 5
+
+
+def test_mode_diagram_rejects_bad_graphs():
+    graph = three_mode_graph()
+    with pytest.raises(ValueError, match=r"graph\.allowed must have shape \[3, 3\]"):
+        sf.plot_mode_diagram(graph._replace(allowed=np.eye(4, dtype=bool)))
+    with pytest.raises(ValueError, match=r"graph\.allowed must be a bool array"):
+        sf.plot_mode_diagram(graph._replace(allowed=graph.allowed.astype(int)))
+    with pytest.raises(TypeError, match="graph must be a ModeGraph"):
+        sf.plot_mode_diagram(graph.allowed)
+
+
+# --- 2. feature grid ----------------------------------------------------------------------------------------------
+
+
+def _by_gid(ax, gid):
+    found = [p for p in [*ax.patches, *ax.lines] if p.get_gid() == gid]
+    assert len(found) == 1, gid
+    return found[0]
+
+
+def _lane_of(rect, width):
+    low, high = rect.get_y(), rect.get_y() + rect.get_height()
+    lane = int(np.floor(0.5 * (low + high) / width))
+    assert lane * width <= low and high <= (lane + 1) * width
+    return lane
+
+
+def test_feature_grid_places_the_slots_and_mirrors_them():
+    spec, road = FeatureSpec(detection_radius=30.0), Road(lane_width=3.5)
+    fig = sf.plot_feature_grid(spec, road=road)
+    right, left = fig.axes[0], fig.axes[1]
+    for ax, ego_lane, other_lane in ((right, 0, 1), (left, 1, 0)):
+        slots = [_by_gid(ax, f"slot{s}") for s in (1, 2, 3)]
+        assert [_lane_of(s, road.lane_width) for s in slots] == [ego_lane, other_lane, other_lane]
+        assert _lane_of(_by_gid(ax, "ego"), road.lane_width) == ego_lane
+        # 1 and 2 ahead of the ego's mid-point, 3 behind it, each reaching the detection radius
+        spans = [(s.get_x(), s.get_x() + s.get_width()) for s in slots]
+        assert spans == [(0.0, 30.0), (0.0, 30.0), (-30.0, 0.0)]
+        boundary = _by_gid(ax, "detection").get_xdata()
+        assert np.nanmax(np.abs(boundary)) == pytest.approx(30.0)
+        assert np.nanmin(np.abs(boundary)) < 30.0  # a circle, not a pair of lines
+        texts = [t.get_text() for t in ax.texts]
+        assert all(label in texts for label in ("1", "2", "3", "E"))
+
+
+def test_feature_grid_rejects_a_road_without_another_lane():
+    with pytest.raises(ValueError, match=r"road\.n_lanes must be >= 2"):
+        sf.plot_feature_grid(road=Road(n_lanes=1))
+    with pytest.raises(TypeError, match="spec must be a FeatureSpec"):
+        sf.plot_feature_grid({"detection_radius": 50.0})
+
+
+# --- 3. lateral offsets -------------------------------------------------------------------------------------------
+
+
+def _steps(ax):
+    return [p for p in ax.patches if isinstance(p, StepPatch) and not p.get_fill()]
+
+
+def test_lateral_offset_pdfs_draw_the_densities_and_the_ks_test(offsets):
+    offset, label = offsets
+    densities = metrics.lateral_offset_densities(offset, label, bins=np.linspace(-1.0, 1.2, 23))
+    ks = metrics.lateral_offset_ks(offset, label)
+    ax = sf.plot_lateral_offset_pdfs(densities, ks).axes[0]
+    steps = _steps(ax)
+    assert [s.get_label() for s in steps] == ["KEEP", "PREPARE"]  # CHANGE has no frames: NaN, not drawn
+    for step, mode in zip(steps, ("KEEP", "PREPARE"), strict=True):
+        values, edges, _ = step.get_data()
+        np.testing.assert_allclose(values, densities[mode])
+        np.testing.assert_allclose(edges, np.linspace(-1.0, 1.2, 23))
+    assert f"KS D = {ks.statistic:.3f}" in ax.get_title()
+    assert f"p = {ks.pvalue:.2g}" in ax.get_title()
+
+
+def test_lateral_offset_pdfs_one_panel_per_driver(offsets):
+    offset, label = offsets
+    label3 = np.where(np.arange(offset.size) % 7 == 0, 2, label)
+    densities = {d: metrics.lateral_offset_densities(offset, label3) for d in ("A", "B")}
+    fig = sf.plot_lateral_offset_pdfs(densities, {"B": metrics.lateral_offset_ks(offset, label3)})
+    panels = [ax for ax in fig.axes if ax.get_visible()]
+    assert len(panels) == 2
+    assert [s.get_label() for s in _steps(panels[0])] == ["KEEP", "PREPARE", "CHANGE"]
+    assert "KS" not in panels[0].get_title() and "KS D" in panels[1].get_title()
+    with pytest.raises(ValueError, match="ks has driver 'C'"):
+        sf.plot_lateral_offset_pdfs(densities, {"C": metrics.lateral_offset_ks(offset, label3)})
+
+
+def test_lateral_offset_pdfs_reject_bad_tables(offsets):
+    densities = metrics.lateral_offset_densities(*offsets)
+    with pytest.raises(ValueError, match=r"densities lacks the column 'PREPARE'"):
+        sf.plot_lateral_offset_pdfs(densities.drop(columns="PREPARE"))
+    with pytest.raises(ValueError, match=r"densities\['B'\] lacks the column 'bin_low'"):
+        sf.plot_lateral_offset_pdfs({"A": densities, "B": densities.drop(columns="bin_low")})
+    with pytest.raises(ValueError, match="densities is empty"):
+        sf.plot_lateral_offset_pdfs(densities.iloc[:0])
+    with pytest.raises(TypeError, match="ks must be the KSResult"):
+        sf.plot_lateral_offset_pdfs(densities, ks=0.3)
+
+
+# --- 4. timing ----------------------------------------------------------------------------------------------------
+
+
+def test_timing_histograms_match_the_rows(timing_rows):
+    assert timing_rows[["T_P", "dT_P", "dT_LC"]].notna().all().all()
+    fig = sf.plot_timing_distributions(timing_rows, bins=4, show_paper=False)
+    for ax, metric in zip(fig.axes, ("T_P", "dT_P", "dT_LC"), strict=True):
+        values = timing_rows[metric].to_numpy()
+        edges = np.histogram_bin_edges(values, bins=4)
+        steps = [p for p in ax.patches if isinstance(p, StepPatch)]
+        assert [s.get_label() for s in steps] == ["driver A (n=3)", "driver B (n=3)"]
+        for step, driver in zip(steps, ("A", "B"), strict=True):
+            expected = np.histogram(values[timing_rows["driver"] == driver], bins=edges, density=True)[0]
+            np.testing.assert_allclose(step.get_data()[0], expected)
+            np.testing.assert_allclose(step.get_data()[1], edges)
+    pooled = sf.plot_timing_distributions(timing_rows, by_driver=False, metrics=("TTC_P", "THW_P"))
+    assert [s.get_label() for s in pooled.axes[0].patches if isinstance(s, StepPatch)] == ["all (n=6)"]
+    assert "no values" in [t.get_text() for t in pooled.axes[1].texts]  # no THW was given
+
+
+def test_timing_distributions_reject_bad_rows(timing_rows):
+    with pytest.raises(ValueError, match=r"rows lacks the column 'dT_LC'"):
+        sf.plot_timing_distributions(timing_rows.drop(columns="dT_LC"))
+    with pytest.raises(ValueError, match=r"rows lacks the column 'driver'"):
+        sf.plot_timing_distributions(timing_rows.drop(columns="driver"), by_driver=True)
+    with pytest.raises(ValueError, match="rows is empty"):
+        sf.plot_timing_distributions(timing_rows.iloc[:0])
+    with pytest.raises(ValueError, match="metrics must be among"):
+        sf.plot_timing_distributions(timing_rows, metrics=("T_LC",))
+
+
+# --- 5. per-driver accuracy ---------------------------------------------------------------------------------------
+
+
+def _bar_heights(ax):
+    return {c.get_label(): [b.get_height() for b in c.patches] for c in ax.containers}
+
+
+def test_driver_accuracy_bars_equal_the_report(frames):
+    report = _driver_report(frames)
+    fig = sf.plot_driver_accuracy(report)
+    assert len(fig.axes) == 2
+    by_driver = report[report["grouping"] == "driver"]
+    for ax, metric in zip(fig.axes, ("accuracy", "balanced_accuracy"), strict=True):
+        heights = _bar_heights(ax)
+        assert list(heights) == list(MODELS)
+        for model in MODELS:
+            rows = by_driver[by_driver["model"] == model].sort_values("group")
+            np.testing.assert_allclose(heights[model], rows[metric])
+    # a long table with a driver column draws the same bars
+    long = by_driver.rename(columns={"group": "driver"}).drop(columns="grouping")
+    same = sf.plot_driver_accuracy(long, metrics=("accuracy",))
+    assert _bar_heights(same.axes[0]) == _bar_heights(fig.axes[0])
+
+
+def test_driver_accuracy_rejects_bad_tables(frames):
+    report = _driver_report(frames)
+    with pytest.raises(ValueError, match="table lacks the column 'model'"):
+        sf.plot_driver_accuracy(report.drop(columns="model"))
+    with pytest.raises(ValueError, match="table lacks the column 'macro_f2'"):
+        sf.plot_driver_accuracy(report, metrics=("accuracy", "macro_f2"))
+    with pytest.raises(ValueError, match="grouping == 'driver'"):
+        sf.plot_driver_accuracy(report[report["grouping"] != "driver"])
+    with pytest.raises(ValueError, match="more than one row for model 'SVM'"):
+        sf.plot_driver_accuracy(pd.concat([report, report[report["model"] == "SVM"]]))
+
+
+# --- 6. confusion matrices ----------------------------------------------------------------------------------------
+
+
+def test_confusion_images_equal_the_tables(frames):
+    y_true, predictions, _, _ = frames
+    tables = {m: metrics.confusion_table(y_true, p) for m, p in predictions.items()}
+    counts = {m: metrics.confusion_table(y_true, p, normalize=None) for m, p in predictions.items()}
+    for given in (tables, counts):
+        fig = sf.plot_confusion_matrices(given)
+        panels = [ax for ax in fig.axes if ax.images and ax.get_title()]
+        assert [ax.get_title().split("\n")[0] for ax in panels] == list(MODELS)
+        for ax, model in zip(panels, MODELS, strict=True):
+            image = ax.images[0]
+            assert isinstance(image, AxesImage)
+            np.testing.assert_allclose(image.get_array(), tables[model].to_numpy())
+            assert image.get_clim() == (0.0, 1.0) and image.get_cmap().name == "gray"
+            shown = [float(t.get_text()) for t in ax.texts]
+            np.testing.assert_allclose(shown, tables[model].to_numpy().ravel(), atol=0.005)
+    # white is 1: the greyscale maps 1 to white and 0 to black
+    gray = plt.get_cmap("gray")
+    assert gray(1.0)[:3] == (1.0, 1.0, 1.0) and gray(0.0)[:3] == (0.0, 0.0, 0.0)
+
+
+def test_confusion_matrices_reject_bad_tables(frames):
+    y_true, predictions, _, _ = frames
+    table = metrics.confusion_table(y_true, predictions["SVM"])
+    with pytest.raises(ValueError, match=r"tables\['SVM'\] lacks the column 'CHANGE'"):
+        sf.plot_confusion_matrices({"SVM": table.rename(columns={"CHANGE": "OTHER"})})
+    with pytest.raises(ValueError, match=r"tables\['SVM'\] must be square"):
+        sf.plot_confusion_matrices({"SVM": table.iloc[:2]})
+    with pytest.raises(ValueError, match="tables is empty"):
+        sf.plot_confusion_matrices({})
+    with pytest.raises(TypeError, match=r"tables\['SVM'\] must be a pandas DataFrame"):
+        sf.plot_confusion_matrices({"SVM": table.to_numpy()})
+
+
+# --- 7. horizon curves --------------------------------------------------------------------------------------------
+
+
+def test_horizon_lines_equal_the_recall(horizon_curves):
+    fig = sf.plot_horizon_curves(horizon_curves)
+    lines = {line.get_label(): line for line in fig.axes[0].lines}
+    assert list(lines) == ["SVM", "LR"]
+    for model, curve in horizon_curves.items():
+        np.testing.assert_array_equal(lines[model].get_ydata(), curve["recall"])
+        centres = 0.5 * (curve["time_to_exit_low"] + curve["time_to_exit_high"])
+        np.testing.assert_allclose(lines[model].get_xdata(), centres)
+    # the LR alert starts 4 s before the exit, the SVM's 1.5 s
+    assert np.nanmin(horizon_curves["LR"]["recall"][:8]) == 1.0
+    assert horizon_curves["SVM"]["recall"].iloc[4] == 0.0
+    assert horizon_curves["SVM"]["recall"].iloc[-3:].isna().all()  # no frame 8.5 s or more before the exit
+    low, high = fig.axes[0].get_xlim()
+    assert low > high == 0.0  # time runs toward the exit
+
+
+def test_horizon_curves_reject_missing_columns(horizon_curves):
+    with pytest.raises(ValueError, match=r"curves\['LR'\] lacks the column 'recall'"):
+        sf.plot_horizon_curves({"LR": horizon_curves["LR"].drop(columns="recall")})
+    with pytest.raises(ValueError, match=r"curves\['LR'\] is empty"):
+        sf.plot_horizon_curves({"LR": horizon_curves["LR"].iloc[:0]})
+
+
+# --- 8. reliability -----------------------------------------------------------------------------------------------
+
+
+def test_reliability_lines_equal_the_diagrams(probabilities):
+    probs, labels = probabilities
+    diagrams = {m: metrics.reliability_diagram(p, labels, n_bins=8) for m, p in probs.items()}
+    ece = {"LR": metrics.expected_calibration_error(probs["LR"], labels, n_bins=8)}
+    fig = sf.plot_reliability(diagrams, ece=ece)
+    ax, count_ax = fig.axes
+    lines = {line.get_label(): line for line in ax.lines}
+    assert f"LR (ECE {ece['LR']:.3f})" in lines and "SVM" in lines
+    np.testing.assert_array_equal(_by_gid(ax, "diagonal").get_ydata(), [0.0, 1.0])
+    for label, model in ((f"LR (ECE {ece['LR']:.3f})", "LR"), ("SVM", "SVM")):
+        filled = diagrams[model]["count"] > 0
+        np.testing.assert_allclose(lines[label].get_ydata(), diagrams[model]["accuracy"][filled])
+        np.testing.assert_allclose(lines[label].get_xdata(), diagrams[model]["confidence"][filled])
+    counts = [p.get_data()[0] for p in count_ax.patches if isinstance(p, StepPatch)]
+    np.testing.assert_array_equal(np.nan_to_num(counts[0]), diagrams["LR"]["count"])
+    legend = [t.get_text() for t in ax.get_legend().get_texts()]
+    assert f"LR (ECE {ece['LR']:.3f})" in legend
+
+
+def test_reliability_rejects_bad_inputs(probabilities):
+    probs, labels = probabilities
+    diagram = metrics.reliability_diagram(probs["LR"], labels)
+    with pytest.raises(ValueError, match=r"diagrams\['LR'\] lacks the column 'count'"):
+        sf.plot_reliability({"LR": diagram.drop(columns="count")})
+    with pytest.raises(ValueError, match="ece has model 'RF'"):
+        sf.plot_reliability({"LR": diagram}, ece={"RF": 0.1})
+    curves = metrics.mode_calibration_curves(probs["LR"], labels)
+    with pytest.raises(ValueError, match=r"curves\['LR'\] lacks the column 'observed_frequency'"):
+        sf.plot_mode_calibration({"LR": curves.drop(columns="observed_frequency")})
+
+
+def test_mode_calibration_one_panel_per_mode(probabilities):
+    probs, labels = probabilities
+    curves = {m: metrics.mode_calibration_curves(p, labels, n_bins=5) for m, p in probs.items()}
+    fig = sf.plot_mode_calibration(curves)
+    panels = [ax for ax in fig.axes if ax.get_visible()]
+    assert [ax.get_title() for ax in panels] == ["KEEP", "PREPARE", "CHANGE"]
+    line = next(line for line in panels[1].lines if line.get_label() == "SVM")
+    expected = curves["SVM"][curves["SVM"]["mode"] == "PREPARE"]["observed_frequency"]
+    np.testing.assert_allclose(line.get_ydata(), expected)
+
+
+# --- 9. scenarios -------------------------------------------------------------------------------------------------
+
+
+def test_scenario_bars_equal_the_table(frames):
+    y_true, predictions, _, scenario = frames
+    table = metrics.scenario_accuracy_table(y_true, predictions, scenario)
+    ax = sf.plot_scenario_accuracy(table).axes[0]
+    assert [t.get_text() for t in ax.get_xticklabels()] == ["Overall", "Scen. 1", "Scen. 2", "Scen. 3"]
+    heights = _bar_heights(ax)
+    assert list(heights) == list(MODELS)
+    for model in MODELS:
+        np.testing.assert_allclose(heights[model], table.loc[model, ["Overall", "Scen. 1", "Scen. 2", "Scen. 3"]])
+    # the same table with the method as a column
+    assert _bar_heights(sf.plot_scenario_accuracy(table.reset_index()).axes[0]) == heights
+
+
+def test_scenario_accuracy_rejects_bad_tables(frames):
+    y_true, predictions, _, scenario = frames
+    table = metrics.scenario_accuracy_table(y_true, predictions, scenario)
+    with pytest.raises(ValueError, match="table lacks the column 'Overall'"):
+        sf.plot_scenario_accuracy(table.drop(columns="Overall"))
+    with pytest.raises(ValueError, match="table is empty"):
+        sf.plot_scenario_accuracy(table.iloc[:0])
+    with pytest.raises(TypeError, match="table must be a pandas DataFrame"):
+        sf.plot_scenario_accuracy(table.to_dict())
