@@ -817,7 +817,8 @@ def plot_reliability(
         diagrams: ``{model name: reliability_diagram(...)}``: DataFrames with ``bin_low``, ``bin_high``,
             ``count``, ``confidence`` and ``accuracy`` (NaN in empty bins, which are left out).
         path: where to write the PNG; None returns the figure.
-        ece: optional ``{model name: expected_calibration_error(...)}``, shown in the legend.
+        ece: optional ``{model name: expected_calibration_error(...)}``, shown in the legend of the models it
+            names (entries of models not in ``diagrams`` are ignored, so one dict of every model's ECE serves).
         title: figure title.
 
     The upper panel has one ``Line2D`` per model (label starting with the model name) through the non-empty
@@ -827,10 +828,14 @@ def plot_reliability(
     if ece is not None:
         if not isinstance(ece, Mapping):
             raise TypeError(f"ece must be a dict {{model name: ECE}}, got {type(ece).__name__}")
-        ece = {str(k): v for k, v in ece.items()}
-        unknown = [k for k in ece if k not in diagrams]
-        if unknown:
-            raise ValueError(f"ece has model {unknown[0]!r}, which diagrams lacks")
+        given = {str(k): v for k, v in ece.items()}
+        ece = {}
+        for model in diagrams:
+            if model in given:
+                try:
+                    ece[model] = float(given[model])
+                except (TypeError, ValueError) as err:
+                    raise TypeError(f"ece[{model!r}] must be a number, got {type(given[model]).__name__}") from err
     fig, (ax, count_ax) = plt.subplots(
         2, 1, figsize=(5.6, 6.4), sharex=True, height_ratios=(3, 1), layout="constrained"
     )
@@ -845,7 +850,7 @@ def plot_reliability(
         filled = (count > 0) & np.isfinite(confidence) & np.isfinite(accuracy)
         label = model
         if ece is not None and model in ece:
-            label = f"{model} (ECE {float(ece[model]):.3f})"
+            label = f"{model} (ECE {ece[model]:.3f})"
         ax.plot(confidence[filled], accuracy[filled], marker="o", ms=4, lw=1.5, color=colour, label=label)
         count_ax.stairs(np.where(count > 0, count, np.nan), np.append(low, high[-1]), color=colour, lw=1.2)
     ax.set_xlim(0.0, 1.0)

@@ -457,8 +457,11 @@ def test_reliability_rejects_bad_inputs(probabilities):
     diagram = metrics.reliability_diagram(probs["LR"], labels)
     with pytest.raises(ValueError, match=r"diagrams\['LR'\] lacks the column 'count'"):
         sf.plot_reliability({"LR": diagram.drop(columns="count")})
-    with pytest.raises(ValueError, match="ece has model 'RF'"):
-        sf.plot_reliability({"LR": diagram}, ece={"RF": 0.1})
+    with pytest.raises(TypeError, match=r"ece\['LR'\] must be a number"):
+        sf.plot_reliability({"LR": diagram}, ece={"LR": "low"})
+    # an ECE of a model without a diagram is left out, not an error
+    legend = sf.plot_reliability({"LR": diagram}, ece={"RF": 0.1}).axes[0].get_legend().get_texts()
+    assert [t.get_text() for t in legend] == ["perfect calibration", "LR"]
     curves = metrics.mode_calibration_curves(probs["LR"], labels)
     with pytest.raises(ValueError, match=r"curves\['LR'\] lacks the column 'observed_frequency'"):
         sf.plot_mode_calibration({"LR": curves.drop(columns="observed_frequency")})
