@@ -23,6 +23,7 @@ argument and the column, a wrong type a ``TypeError``.
 
 from __future__ import annotations
 
+import functools
 from collections.abc import Mapping, Sequence
 
 import matplotlib
@@ -111,6 +112,22 @@ def _numeric(table: pd.DataFrame, column: str, name: str, *, allow_nan: bool = T
     return values
 
 
+def _closes_on_error(function):
+    """Close the figures ``function`` opened when it raises (bad input found while drawing, a failed write)."""
+
+    @functools.wraps(function)
+    def wrapper(*args, **kwargs):
+        before = set(plt.get_fignums())
+        try:
+            return function(*args, **kwargs)
+        except Exception:
+            for number in set(plt.get_fignums()) - before:
+                plt.close(number)
+            raise
+
+    return wrapper
+
+
 def _finish(fig, path):
     if path is None:
         return fig
@@ -190,6 +207,7 @@ def _boundary(centre: np.ndarray, direction: np.ndarray) -> np.ndarray:
     return centre + d * (scale + 0.04)
 
 
+@_closes_on_error
 def plot_mode_diagram(graph: ModeGraph, path=None, *, self_loops: bool = True, title: str | None = None):
     """The modes of ``graph`` as nodes and its allowed transitions as arrows (the study's mode figure).
 
@@ -393,6 +411,7 @@ def _draw_road(ax, spec: FeatureSpec, road: Road, ego_lane: int, label: str) -> 
     ax.set_title(label, fontsize=10)
 
 
+@_closes_on_error
 def plot_feature_grid(spec: FeatureSpec = FeatureSpec(), path=None, *, road: Road = Road(), title: str | None = None):
     """The study's ordering of the feature vector: three slots around the ego car E on a two-lane road.
 
@@ -452,6 +471,7 @@ def _ks_text(ks, name: str) -> str:
     return text
 
 
+@_closes_on_error
 def plot_lateral_offset_pdfs(
     densities, ks=None, path=None, *, modes: Sequence[str] = MODE_NAMES, title: str | None = None
 ):
@@ -536,6 +556,7 @@ def plot_lateral_offset_pdfs(
 # --- 4. timing ----------------------------------------------------------------------------------------------------
 
 
+@_closes_on_error
 def plot_timing_distributions(
     rows,
     path=None,
@@ -626,6 +647,7 @@ def _grouped_bars(ax, table: pd.DataFrame, column: str, categories: list, models
     ax.set_xticks(x, [str(c) for c in categories])
 
 
+@_closes_on_error
 def plot_driver_accuracy(table, path=None, *, metrics: Sequence[str] | None = None, title: str | None = None):
     """Per-driver accuracy (and balanced accuracy) of several models, grouped bars (the study's accuracy figure).
 
@@ -703,6 +725,7 @@ def _row_normalised(table: pd.DataFrame, name: str) -> np.ndarray:
     return np.where(sums > 0, matrix / np.where(sums > 0, sums, 1.0), 0.0)
 
 
+@_closes_on_error
 def plot_confusion_matrices(
     tables: Mapping[str, pd.DataFrame], path=None, *, annotate: bool = True, title: str | None = None
 ):
@@ -755,6 +778,7 @@ def plot_confusion_matrices(
 # --- 7. horizon curves --------------------------------------------------------------------------------------------
 
 
+@_closes_on_error
 def plot_horizon_curves(curves: Mapping[str, pd.DataFrame], path=None, *, title: str | None = None):
     """Recall of PREPARE or CHANGE (any non-KEEP prediction) against the time left to the lane exit, per model.
 
@@ -808,6 +832,7 @@ def plot_horizon_curves(curves: Mapping[str, pd.DataFrame], path=None, *, title:
 # --- 8. reliability -----------------------------------------------------------------------------------------------
 
 
+@_closes_on_error
 def plot_reliability(
     diagrams: Mapping[str, pd.DataFrame], path=None, *, ece: Mapping[str, float] | None = None, title: str | None = None
 ):
@@ -866,6 +891,7 @@ def plot_reliability(
     return _finish(fig, path)
 
 
+@_closes_on_error
 def plot_mode_calibration(curves: Mapping[str, pd.DataFrame], path=None, *, title: str | None = None):
     """One-vs-rest calibration curves: a panel per mode, one line per model.
 
@@ -912,6 +938,7 @@ def plot_mode_calibration(curves: Mapping[str, pd.DataFrame], path=None, *, titl
 # --- 9. scenarios -------------------------------------------------------------------------------------------------
 
 
+@_closes_on_error
 def plot_scenario_accuracy(table, path=None, *, title: str | None = None):
     """Accuracy [%] overall and by scenario (vehicles within 50 m of the ego: 1, 2, 3), grouped bars per model.
 

@@ -503,3 +503,11 @@ def test_scenario_accuracy_rejects_bad_tables(frames):
         sf.plot_scenario_accuracy(table.iloc[:0])
     with pytest.raises(TypeError, match="table must be a pandas DataFrame"):
         sf.plot_scenario_accuracy(table.to_dict())
+
+
+def test_bad_input_leaves_no_figure_open(horizon_curves):
+    plt.close("all")
+    good = horizon_curves["LR"]
+    with pytest.raises(ValueError, match=r"curves\['SVM'\]\['recall'\] must hold numbers"):
+        sf.plot_horizon_curves({"LR": good, "SVM": good.assign(recall="high")})
+    assert plt.get_fignums() == []
