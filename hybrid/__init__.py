@@ -11,7 +11,9 @@
   (logistic and rule drivers), button labelling, the batch simulator with sensors and tracks in the loop.
 * ``dataset``, ``dataset_io``, ``generate``, ``timing_table``: datasets, their Parquet chunks and manifest, streamed
   generation with resume, the study's Table I of a dataset.
-* ``highd``, ``ngsim``, ``recorded``: importers of recorded traffic.
+* ``highd``, ``ngsim``, ``recorded``: importers of recorded traffic; ``highd_export``: a dataset written in highD's
+  format; ``recorded_fit``: a model fitted to recorded data, its posterior on every frame, per-manoeuvre scores.
 * ``metrics``: per-frame, per-manoeuvre, calibration and driver-behaviour metrics.
-* ``scheduled_drive``, ``plots``, ``cli``: the closed-loop drive, figures and the command line.
+* ``scheduled_drive``, ``plots``, ``trace_plots``, ``recorded_report``, ``cli``: the closed-loop drive, figures
+  (posterior traces, anticipation), the files of a fit on recorded data, and the command line.
 """

@@ -111,6 +111,85 @@ def _simulate(args) -> int:
     return 0
 
 
+def _fit_recorded(args) -> int:
+    import numpy as np
+
+    def fail(message) -> int:
+        print(f"hybrid-intent: error: {message}", file=sys.stderr)
+        return 2
+
+    if args.ngsim is not None and (args.recordings is not None or args.direction is not None):
+        return fail("--recordings and --direction select highD recordings; NGSIM takes --location")
+    try:
+        if args.highd is not None:
+            from .highd import read_highd
+
+            dataset = read_highd(args.highd, args.recordings, driving_direction=args.direction,
+                                 expected_frame_rate=None if args.any_frame_rate else 25.0)
+            source = {"format": "highD", "path": str(args.highd), "recordings": args.recordings,
+                      "driving_direction": args.direction}
+        else:
+            from .ngsim import read_ngsim
+
+            dataset = read_ngsim(args.ngsim if len(args.ngsim) > 1 else args.ngsim[0], location=args.location)
+            source = {"format": "NGSIM", "paths": [str(p) for p in args.ngsim], "location": args.location}
+    except (FileNotFoundError, ValueError) as err:
+        return fail(err)
+    if dataset.n_episodes == 0:
+        return fail("the recording holds no episode long enough to use (see its import summary)")
+    from .recorded_fit import dataset_posterior, fit_recorded, manoeuvre_evaluation
+    from .recorded_report import write_recorded_report
+
+    print(f"read {dataset!r}")
+    try:
+        model, report = fit_recorded(dataset, args.objective, args.window, args.max_windows, args.steps,
+                                     args.batch_size, args.polish_steps, args.seed)
+    except ValueError as err:
+        return fail(err)
+    print(f"fitted ({report.objective}) on {report.n_windows} windows of {report.window_frames} frames in "
+          f"{report.seconds:.1f} s, final loss {report.final_loss:.3f}")
+    filtered, smoothed = dataset_posterior(model, dataset)
+    detections, _, evaluation = manoeuvre_evaluation(dataset, np.argmax(filtered, axis=1), model.graph.n_modes)
+    summary = write_recorded_report(args.out, dataset, model, report, filtered, smoothed, detections, evaluation,
+                                    max_figures=args.max_figures, posterior_format=args.posterior_format,
+                                    source=source)
+    ev = summary["evaluation"]
+    mean = ev["mean_anticipation_time"]
+    rate = ev["false_alarms_per_hour"]
+    print(f"lane changes: {ev['n_lane_changes']}, detected {ev['n_detected']}, mean anticipation "
+          f"{'n/a' if mean is None else f'{mean:.2f} s'}, false alarms {ev['false_alarms']} "
+          f"({'n/a' if rate is None else f'{rate:.2f}'} per hour of lane keeping)")
+    print(f"wrote {args.out} (summary: {summary['files']['summary']})")
+    return 0
+
+
+def _reproduce(args) -> int:
+    import time
+
+    from .dataset_io import load_dataset
+    from .study import PAPER_SCALE, QUICK_SCALE, run_study
+    from .study_report import write_study
+
+    scale = QUICK_SCALE if args.quick else PAPER_SCALE
+    data = load_dataset(args.data) if args.data is not None else None
+    oof = load_dataset(args.out_of_family_data) if args.out_of_family_data is not None else None
+    start = time.perf_counter()
+    result = run_study(scale, seed=args.seed, data=data, out_of_family_data=oof, progress=not args.no_progress)
+    written = write_study(result, args.out)
+    headline = result.tables["headline"].set_index("model")
+    summary = {
+        "scale": scale.name,
+        "seconds": round(time.perf_counter() - start, 1),
+        "files": len(written),
+        "report": str(args.out / "report.md"),
+        "balanced_accuracy_vs_label": headline["balanced_accuracy_vs_label"].round(4).to_dict(),
+        "targets_met": int(result.tables["targets"]["met"].sum()),
+        "targets": len(result.tables["targets"]),
+    }
+    print(json.dumps(summary, indent=2))
+    return 0
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(
         prog="hybrid-intent",
@@ -153,6 +232,56 @@ def build_parser() -> argparse.ArgumentParser:
                           help="fail instead of resuming when --out already holds chunks")
     simulate.add_argument("--table", action="store_true", help="print the study's Table I of the data")
     simulate.set_defaults(run=_simulate)
+
+    recorded = sub.add_parser(
+        "fit-recorded",
+        help="import a highD or NGSIM recording, fit a hybrid model, write posteriors, figures and a summary",
+        description="Import recorded traffic, fit a HybridModel on windows of it (supervised on the recorded "
+        "KEEP/CHANGE labels by default, or latent), and write to --out: model.npz, the per-frame posterior, "
+        "lane_changes.csv, posterior traces around lane changes (figures/), anticipation.png, summary.json and "
+        "summary.md.",
+    )
+    source = recorded.add_mutually_exclusive_group(required=True)
+    source.add_argument("--highd", type=Path, help="highD folder, one of a recording's files, or its prefix")
+    source.add_argument("--ngsim", type=Path, nargs="+", help="NGSIM trajectory file(s) or folder")
+    recorded.add_argument("--recordings", type=int, nargs="+", default=None,
+                          help="highD: recording numbers to read from a folder (default all)")
+    recorded.add_argument("--direction", type=int, choices=(1, 2), default=None,
+                          help="highD: drivingDirection to read (1 upper, 2 lower; default both)")
+    recorded.add_argument("--any-frame-rate", action="store_true",
+                          help="highD: accept a frameRate other than 25 Hz (e.g. an exported simulated dataset)")
+    recorded.add_argument("--location", default=None, help="NGSIM: us-101 or i-80")
+    recorded.add_argument("--objective", choices=("supervised", "latent"), default="supervised",
+                          help="supervised on the recorded labels (KEEP -> CHANGE allowed), or latent (modes "
+                          "summed out, PREPARE before CHANGE)")
+    recorded.add_argument("--window", type=_positive(float), default=8.0, help="fitting window [s]")
+    recorded.add_argument("--max-windows", type=_positive(int), default=64, help="most windows fitted on")
+    recorded.add_argument("--steps", type=_positive(int), default=200, help="Adam steps")
+    recorded.add_argument("--polish-steps", type=int, default=20, help="L-BFGS iterations after Adam (0: none)")
+    recorded.add_argument("--batch-size", type=_positive(int), default=16, help="windows per Adam step")
+    recorded.add_argument("--seed", type=int, default=0, help="seed of the windows and minibatches")
+    recorded.add_argument("--max-figures", type=int, default=12, help="most posterior-trace figures written")
+    recorded.add_argument("--posterior-format", choices=("parquet", "csv"), default="parquet",
+                          help="file format of the per-frame posterior")
+    recorded.add_argument("--out", type=Path, default=Path("results/fit-recorded"), help="output folder")
+    recorded.set_defaults(run=_fit_recorded)
+    reproduce = sub.add_parser(
+        "reproduce",
+        help="the whole study on synthetic drivers: data, baselines, hybrid model, every table and figure",
+        description="Simulate the study's five drivers (two sessions each) and the out-of-family drivers, fit "
+        "SVM, RF and LR (cross-validated on the training session), the guard classifier and the hybrid posterior "
+        "per driver, and write every table (Markdown, CSV), figure (PNG), results.json and report.md.",
+    )
+    reproduce.add_argument("--out", type=Path, default=Path("results"), help="folder to write")
+    reproduce.add_argument("--quick", action="store_true",
+                           help="a small scale (3 min per session) that runs in a minute or two")
+    reproduce.add_argument("--seed", type=int, default=0, help="seed of the simulation and the fits")
+    reproduce.add_argument("--data", type=Path, default=None,
+                           help="a dataset folder (hybrid-intent simulate) to use instead of simulating")
+    reproduce.add_argument("--out-of-family-data", type=Path, default=None,
+                           help="a dataset folder of out-of-family drivers to use instead of simulating")
+    reproduce.add_argument("--no-progress", action="store_true", help="no progress bar")
+    reproduce.set_defaults(run=_reproduce)
     return parser
 
 

@@ -1,0 +1,192 @@
+"""Figures of mode posteriors over time and of per-manoeuvre anticipation (matplotlib, Agg; written atomically).
+
+Generic over the number of modes and the frame rate: times are in seconds, probabilities ``[T, K]`` for any
+``K``, modes are ints ``0 .. K - 1`` (``-1`` unknown, left unshaded).
+
+* ``plot_mode_trace``: the probability of each mode over time as lines, the background shaded by the true or
+  recorded mode, the lane-exit moment(s) as vertical lines.
+* ``plot_anticipation``: one bar per lane change, its anticipation time (exit time minus the start of the alert
+  that announced it), detected changes as bars and missed ones as crosses at zero, with the mean.
+"""
+
+from __future__ import annotations
+
+import matplotlib
+
+matplotlib.use("Agg")
+import matplotlib.pyplot as plt
+import numpy as np
+
+from .plots import MODE_COLOURS, save_figure
+
+LINE_COLOURS = ("#1f5fa8", "#e08a14", "#c0282d")
+"""Line colours of the first three modes (KEEP, PREPARE, CHANGE); further modes take matplotlib's cycle."""
+
+
+def _mode_colours(k: int, base) -> list:
+    cycle = plt.rcParams["axes.prop_cycle"].by_key().get("color", ["grey"])
+    return [base[i] if i < len(base) else cycle[i % len(cycle)] for i in range(k)]
+
+
+def _frame_edges(time: np.ndarray) -> np.ndarray:
+    """``[T + 1]`` edges around the frame times (midpoints, the ends extended by half a step)."""
+    if len(time) == 1:
+        return np.array([time[0] - 0.5, time[0] + 0.5])
+    mid = 0.5 * (time[1:] + time[:-1])
+    return np.r_[2 * time[0] - mid[0], mid, 2 * time[-1] - mid[-1]]
+
+
+def plot_mode_trace(
+    time,
+    probabilities,
+    modes,
+    mode_names,
+    lane_exit_time=None,
+    title: str | None = None,
+    path=None,
+    *,
+    ax=None,
+    secondary=None,
+    secondary_label: str = "smoothed",
+):
+    """Mode probabilities over time, shaded by the true or recorded mode, with the lane exit marked.
+
+    Args:
+        time: ``[T]`` frame times [s], increasing.
+        probabilities: ``[T, K]`` probability of each mode per frame (e.g. the filter's).
+        modes: ``[T]`` true or recorded mode per frame (ints ``0 .. K - 1``, ``-1`` unknown: not shaded).
+        mode_names: ``K`` names, in mode order.
+        lane_exit_time: a time or a sequence of times [s] to mark (None: none).
+        title: figure title.
+        path: write the figure there (PNG, atomically) and return the path; None returns the figure.
+        ax: draw into this axes instead of a new figure (then the figure is neither saved nor closed).
+        secondary: optional second ``[T, K]`` probabilities, drawn dashed (e.g. the smoother's).
+        secondary_label: legend name of ``secondary``.
+
+    Raises:
+        ValueError: shapes that do not agree, or modes outside ``-1 .. K - 1``.
+    """
+    time = np.asarray(time, np.float64)
+    probabilities = np.asarray(probabilities, np.float64)
+    modes = np.asarray(modes)
+    names = [str(n) for n in mode_names]
+    k = len(names)
+    if time.ndim != 1 or len(time) == 0:
+        raise ValueError(f"time must be a non-empty [T] array of seconds, got shape {list(time.shape)}")
+    if probabilities.shape != (len(time), k):
+        raise ValueError(f"probabilities must have shape [T={len(time)}, K={k}], got {list(probabilities.shape)}")
+    if modes.shape != time.shape:
+        raise ValueError(f"modes must have shape [T={len(time)}], got {list(modes.shape)}")
+    if modes.size and (modes.min() < -1 or modes.max() >= k):
+        raise ValueError(f"modes must be -1 (unknown) or 0 .. {k - 1}, got values {np.unique(modes).tolist()}")
+    if secondary is not None:
+        secondary = np.asarray(secondary, np.float64)
+        if secondary.shape != probabilities.shape:
+            raise ValueError(f"secondary must have the shape of probabilities {list(probabilities.shape)}")
+    own = ax is None
+    if own:
+        fig, ax = plt.subplots(figsize=(8, 3.2))
+    else:
+        fig = ax.figure
+    shades = _mode_colours(k, MODE_COLOURS)
+    lines = _mode_colours(k, LINE_COLOURS)
+    edges = _frame_edges(time)
+    start = 0
+    for i in range(1, len(modes) + 1):
+        if i == len(modes) or modes[i] != modes[start]:
+            if modes[start] >= 0:
+                ax.axvspan(edges[start], edges[i], color=shades[int(modes[start])], lw=0, zorder=0)
+            start = i
+    for j in range(k):
+        ax.plot(time, probabilities[:, j], color=lines[j], lw=1.6, label=f"p({names[j]})")
+        if secondary is not None:
+            ax.plot(time, secondary[:, j], color=lines[j], lw=1.0, ls="--")
+    if secondary is not None:
+        ax.plot([], [], color="grey", lw=1.0, ls="--", label=secondary_label)
+    exits = [] if lane_exit_time is None else np.atleast_1d(np.asarray(lane_exit_time, np.float64))
+    for n, t in enumerate(e for e in exits if np.isfinite(e)):
+        ax.axvline(t, color="black", lw=1.2, ls=":", label="lane exit" if n == 0 else None)
+    handles, _ = ax.get_legend_handles_labels()
+    patches = [matplotlib.patches.Patch(color=shades[j], label=f"true {names[j]}") for j in range(k)
+               if np.any(modes == j)]
+    ax.legend(handles=handles + patches, loc="center left", bbox_to_anchor=(1.01, 0.5), fontsize=8)
+    ax.set_xlim(edges[0], edges[-1])
+    ax.set_ylim(-0.03, 1.03)
+    ax.set_xlabel("time [s]")
+    ax.set_ylabel("mode probability")
+    ax.grid(alpha=0.3)
+    if title:
+        ax.set_title(title)
+    if not own:
+        return ax
+    fig.tight_layout()
+    return fig if path is None else save_figure(fig, path)
+
+
+def plot_anticipation(
+    anticipation_time,
+    detected,
+    labels=None,
+    max_horizon: float | None = None,
+    title: str | None = None,
+    path=None,
+    *,
+    ax=None,
+):
+    """Anticipation time of each lane change relative to its lane exit; missed changes marked at zero.
+
+    Args:
+        anticipation_time: ``[C]`` exit time minus alert start [s] (NaN where missed).
+        detected: ``[C]`` bool.
+        labels: optional ``C`` tick labels (e.g. episode and change number); default the change index.
+        max_horizon: the cap of the anticipation times [s], drawn as a line when a time reaches it.
+        title: figure title.
+        path: write the figure there (PNG, atomically) and return the path; None returns the figure.
+        ax: draw into this axes instead of a new figure.
+
+    Raises:
+        ValueError: shapes that do not agree, or a detected change without a finite anticipation time.
+    """
+    anticipation = np.asarray(anticipation_time, np.float64).reshape(-1)
+    detected = np.asarray(detected, bool).reshape(-1)
+    c = len(anticipation)
+    if detected.shape != (c,):
+        raise ValueError(f"detected must have shape [C={c}], got {list(detected.shape)}")
+    if np.any(detected & ~np.isfinite(anticipation)):
+        raise ValueError("every detected lane change needs a finite anticipation_time")
+    labels = [str(i) for i in range(c)] if labels is None else [str(s) for s in labels]
+    if len(labels) != c:
+        raise ValueError(f"labels must have {c} entries, got {len(labels)}")
+    own = ax is None
+    if own:
+        fig, ax = plt.subplots(figsize=(max(4.0, min(16.0, 1.0 + 0.35 * c)), 3.4))
+    else:
+        fig = ax.figure
+    x = np.arange(c)
+    ax.axhline(0.0, color="black", lw=1.0)
+    if c == 0:
+        ax.text(0.5, 0.5, "no lane changes", ha="center", va="center", transform=ax.transAxes)
+    if detected.any():
+        ax.bar(x[detected], anticipation[detected], color=LINE_COLOURS[2], width=0.7,
+               label=f"detected ({int(detected.sum())} of {c})")
+        mean = float(np.mean(anticipation[detected]))
+        ax.axhline(mean, color=LINE_COLOURS[2], lw=1.0, ls="--", label=f"mean {mean:.2f} s")
+    if (~detected).any():
+        ax.plot(x[~detected], np.zeros(int((~detected).sum())), "x", color="black", ms=8, mew=2,
+                label=f"missed ({int((~detected).sum())})")
+    if max_horizon is not None and np.any(anticipation[detected] >= max_horizon - 1e-9):
+        ax.axhline(max_horizon, color="grey", lw=0.8, ls=":", label=f"cap {max_horizon:g} s")
+    ax.set_xticks(x)
+    ax.set_xticklabels(labels, rotation=90 if c > 12 else 0, fontsize=7 if c > 12 else 9)
+    ax.set_xlim(-0.7, max(c, 1) - 0.3)
+    ax.set_xlabel("lane change")
+    ax.set_ylabel("anticipation before lane exit [s]")
+    ax.grid(alpha=0.3, axis="y")
+    if c:
+        ax.legend(fontsize=8, loc="best")
+    if title:
+        ax.set_title(title)
+    if not own:
+        return ax
+    fig.tight_layout()
+    return fig if path is None else save_figure(fig, path)
