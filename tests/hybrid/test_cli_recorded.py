@@ -109,3 +109,47 @@ def test_bad_input_gets_a_clear_error_and_exit_code_2(tmp_path, capsys, run):
         main(["fit-recorded", "--out", str(tmp_path / "out")])
     assert exit_info.value.code == 2
     assert "one of the arguments --highd --ngsim is required" in capsys.readouterr().err
+
+
+def test_windows_hold_every_lane_change_and_the_objective_picks_the_graph(tmp_path):
+    from hybrid.recorded import lane_changes
+    from hybrid.recorded_fit import recorded_model, training_windows
+
+    dataset = read_highd(write_recording(tmp_path))
+    starts, n_around = training_windows(dataset, 50, 64)
+    assert n_around == 2 and len(starts) == 2 + 4 * 2  # two lane changes, then two 50-frame tiles per track
+    time = dataset.frames["time"]
+    episode = dataset.frames["episode"]
+    for e, crossing in zip(*(lane_changes(dataset)[k] for k in ("episode", "lane_crossing_time")), strict=True):
+        inside = [s for s in starts[:n_around] if episode[s] == e and time[s] < crossing < time[s + 49]]
+        assert len(inside) == 1
+    assert np.all(episode[starts] == episode[starts + 49])  # no window spans two episodes
+    assert len(training_windows(dataset, 50, 3)[0]) == 3
+    assert training_windows(dataset, 101, 8)[0].size == 0  # longer than every track
+    assert recorded_model(dataset, "supervised").graph.allowed[0, 2]
+    latent = recorded_model(dataset, "latent")
+    assert not latent.graph.allowed[0, 2] and latent.config.dt == pytest.approx(0.04)
+    with pytest.raises(ValueError, match="objective must be one of"):
+        recorded_model(dataset, "unsupervised")
+
+
+def test_report_writes_a_csv_posterior_and_caps_the_figures(tmp_path):
+    from hybrid.recorded_fit import FitReport, manoeuvre_evaluation, recorded_model
+    from hybrid.recorded_report import write_recorded_report
+
+    dataset = read_highd(write_recording(tmp_path / "highd"))
+    model = recorded_model(dataset)
+    rng = np.random.default_rng(0)
+    filtered = rng.dirichlet(np.ones(3), dataset.n_frames).astype(np.float32)
+    smoothed = rng.dirichlet(np.ones(3), dataset.n_frames).astype(np.float32)
+    detections, _, evaluation = manoeuvre_evaluation(dataset, filtered.argmax(1), 3)
+    report = FitReport("supervised", 50, 10, 2, 0, 0, float("nan"), 0.0)
+    summary = write_recorded_report(tmp_path / "out", dataset, model, report, filtered, smoothed, detections,
+                                    evaluation, max_figures=0, posterior_format="csv")
+    table = pd.read_csv(tmp_path / "out" / "posterior.csv")
+    np.testing.assert_allclose(table["smoothed_CHANGE"], smoothed[:, 2], rtol=1e-6)
+    assert summary["files"]["traces"] == [] and not (tmp_path / "out" / "figures").exists()
+    assert json.loads((tmp_path / "out" / "summary.json").read_text())["fit"]["final_loss"] is None  # NaN -> null
+    with pytest.raises(ValueError, match="posterior_format must be 'parquet' or 'csv'"):
+        write_recorded_report(tmp_path / "out", dataset, model, report, filtered, smoothed, detections, evaluation,
+                              posterior_format="feather")
