@@ -3,9 +3,9 @@ frame, and the per-manoeuvre evaluation of that posterior against the recorded l
 
 * Graph and objective: recorded labels go KEEP -> CHANGE with no PREPARE (nobody pressed a button), so the
   supervised fit (the default) uses ``three_mode_graph(allow_keep_to_change=True)`` and learns the guard into
-  CHANGE from the labelled onsets; PREPARE keeps its prior and gets no probability mass. The latent fit sums the
-  modes out (labels unused) on the study's graph, where a change must pass through PREPARE, so the fit has to
-  find a PREPARE phase in the motion before each change itself.
+  CHANGE from the labelled onsets; no label leads into PREPARE, so the fit drives its probability toward zero.
+  The latent fit sums the modes out (labels unused) on the study's graph, where a change must pass through
+  PREPARE, so the fit has to find a PREPARE phase in the motion before each change itself.
 * Windows: the batched fit needs episodes of one length, so the fit sees windows of ``window`` frames cut from the
   episodes: one around each lane change (its first frame in the new lane at 60 % of the window, moved to stay
   inside the episode), then non-overlapping tiles of every episode from its start, drawn at random (``seed``) to

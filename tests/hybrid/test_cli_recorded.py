@@ -103,6 +103,8 @@ def test_bad_input_gets_a_clear_error_and_exit_code_2(tmp_path, capsys, run):
     assert main(["fit-recorded", "--highd", str(prefix), "--window", "60", "--out", str(tmp_path / "out")]) == 2
     assert "no episode is as long as a window of 60 s" in capsys.readouterr().err
 
+    assert main(["fit-recorded", "--ngsim", str(missing), "--location", "us-101", "--out", str(tmp_path / "o")]) == 2
+    assert str(missing) in capsys.readouterr().err
     assert main(["fit-recorded", "--ngsim", str(missing), "--recordings", "1", "--out", str(tmp_path / "o")]) == 2
     assert "--recordings and --direction select highD" in capsys.readouterr().err
     with pytest.raises(SystemExit) as exit_info:
