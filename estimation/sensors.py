@@ -112,13 +112,34 @@ def sample_measurements(key, sensor: SensorModel, states, exists, origin) -> Mea
     """``measure`` without the checks, for use inside ``jit``/``scan`` (same shapes; ``exists`` boolean)."""
     noise_key, miss_key = jax.random.split(key)
     m = sensor.emission_matrix.shape[0]
-    chol = jnp.linalg.cholesky(sensor.noise_cov)
     white = jax.random.normal(noise_key, (*states.shape[:-1], m), dtype=states.dtype)
-    values = states @ sensor.emission_matrix.T + white @ chol.T
-    offset = states @ sensor.position_matrix.T - origin
+    uniform = jax.random.uniform(miss_key, states.shape[:-1], dtype=states.dtype)
+    return measurements_from_draws(sensor, jnp.linalg.cholesky(sensor.noise_cov), states, exists, origin, white,
+                                   uniform)
+
+
+def measurements_from_draws(sensor: SensorModel, noise_factor, states, exists, origin, white,
+                            uniform) -> Measurements:
+    """``sample_measurements`` with its random draws given, for loops that draw many steps at once.
+
+    Args:
+        sensor: ``SensorModel``.
+        noise_factor: ``[M, M]`` lower Cholesky factor of ``sensor.noise_cov`` (compute it once, outside the loop).
+        states: ``[..., D]`` true target states; ``exists``: ``[...]`` boolean; ``origin``: ``[P]``.
+        white: ``[..., M]`` standard normal draws; ``uniform``: ``[...]`` uniform draws in ``[0, 1)``.
+
+    Returns:
+        ``Measurements``: ``states H^T + white L^T`` where detected (in range, existing, ``uniform`` at or above
+        the miss probability), NaN elsewhere. The small products are written as sums of columns, so they stay
+        elementwise under ``vmap``.
+    """
+    h = sensor.emission_matrix
+    values = sum(states[..., j:j + 1] * h[:, j] for j in range(h.shape[1]))
+    values = values + sum(white[..., j:j + 1] * noise_factor[:, j] for j in range(noise_factor.shape[1]))
+    p = sensor.position_matrix
+    offset = sum(states[..., j:j + 1] * p[:, j] for j in range(p.shape[1])) - origin
     in_range = jnp.sum(offset**2, axis=-1) <= sensor.detection_range**2
-    hit = jax.random.uniform(miss_key, states.shape[:-1], dtype=states.dtype) >= sensor.miss_probability
-    detected = exists & in_range & hit
+    detected = exists & in_range & (uniform >= sensor.miss_probability)
     return Measurements(jnp.where(detected[..., None], values, jnp.nan), detected)
 
 

@@ -35,8 +35,8 @@ from dynamics.state import PSI, PX, PY, make_state, world_observation
 from dynamics.traffic import IDMParams, ScriptedSpeed, leaders, scripted_following_acceleration
 from estimation.kalman import LinearGaussianSSM
 from estimation.motion_models import constant_velocity
-from estimation.sensors import position_velocity_sensor, sample_measurements
-from estimation.tracks import TrackerParams, track_step
+from estimation.sensors import measurements_from_draws, position_velocity_sensor
+from estimation.tracks import AxisTrackCarry, TrackerParams, axis_track_step, initial_axis_track_carry, split_axes
 
 from .drivers import GAP_ACCEPTANCE, DriverParams, select_driver
 from .environment import environment
@@ -133,33 +133,89 @@ def sensing_models(config: SimulatorConfig, dtype=None) -> tuple:
     return cast(sensor), TrackerParams(cast(ssm), jnp.asarray(config.max_misses, jnp.int32))
 
 
+def _loop_sensing(config: SimulatorConfig, dtype=None) -> tuple:
+    """``(SensorModel, noise factor [4, 4], AxisTrackerParams)`` for the simulation loop (build outside ``jit``).
+
+    The tracks' constant-velocity model, measured whole with per-axis noise, splits exactly into independent
+    per-axis filters (``estimation.split_axes``), and the sensor's Cholesky factor is computed once here.
+    """
+    sensor, tracker = sensing_models(config, dtype)
+    axis_tracker = split_axes(tracker)
+    if axis_tracker is None:  # cannot happen for the models built by sensing_models
+        raise ValueError("the simulator's track model must decouple by axis (constant velocity, measured whole)")
+    return sensor, jnp.linalg.cholesky(sensor.noise_cov), axis_tracker
+
+
+BLOCK_STEPS = 60
+"""Steps whose random draws are made at once, at the top of each block of the time loop (one call per block
+instead of several small draws per step, which on a CPU cost more than the step's arithmetic)."""
+
+
+class _EgoDraws(NamedTuple):
+    """One step's random draws for the ego of one episode (``[S, ...]`` for a block of steps).
+
+    Attributes:
+        noise: ``[n]`` standard normal, the ego's noise (steering and acceleration for a population driver).
+        mode_gumbel: ``[K]`` standard Gumbel: the next mode is ``argmax(log p + gumbel)``, exactly the draw of
+            ``jax.random.categorical``.
+    """
+
+    noise: jnp.ndarray
+    mode_gumbel: jnp.ndarray
+
+
+class _SensorDraws(NamedTuple):
+    """One step's sensor draws for one episode: ``noise [M, 4]`` standard normal, ``uniform [M]`` in [0, 1)."""
+
+    noise: jnp.ndarray
+    uniform: jnp.ndarray
+
+
+class _DrawKeys(NamedTuple):
+    """Keys of an episode's draws: the ego's and the sensor's per block of steps, and the sensor's first step."""
+
+    ego: jax.Array
+    sensor: jax.Array
+    first: jax.Array
+
+
+def _draw_keys(key) -> _DrawKeys:
+    return _DrawKeys(*jax.random.split(key, 3))
+
+
+def _ego_draws(key, block, n_steps: int, n_noise: int, n_modes: int, dtype) -> _EgoDraws:
+    """Ego draws of steps ``block * n_steps ...`` of one episode, from ``fold_in(key, block)``."""
+    k_noise, k_mode = jax.random.split(jax.random.fold_in(key, block))
+    return _EgoDraws(jax.random.normal(k_noise, (n_steps, n_noise), dtype),
+                     jax.random.gumbel(k_mode, (n_steps, n_modes), dtype))
+
+
+def _sensor_draws(key, shape: tuple, dtype) -> _SensorDraws:
+    k_noise, k_miss = jax.random.split(key)
+    return _SensorDraws(jax.random.normal(k_noise, (*shape, MAX_NEIGHBOURS, 4), dtype),
+                        jax.random.uniform(k_miss, (*shape, MAX_NEIGHBOURS), dtype))
+
+
 class _Scene(NamedTuple):
-    """Neighbour truth and the ego's tracks at one frame."""
+    """Neighbour truth and the ego's tracks at one frame (``[M]`` along-road quantities, ``[M, 2]`` tracks)."""
 
-    positions: jnp.ndarray
-    velocities: jnp.ndarray
-    measurements: jnp.ndarray
-    measured: jnp.ndarray
-    track_means: jnp.ndarray
-    tracked: jnp.ndarray
-
-
-def _neighbour_truth(scenario: Scenario, position, speed, road: Road):
-    lane_y = lane_centre(road, scenario.lane)
-    positions = jnp.stack([position, lane_y], axis=-1)
-    velocities = jnp.stack([speed, jnp.zeros_like(speed)], axis=-1)
-    return positions, velocities
+    position: jnp.ndarray  # [M] true centre along the road [m]
+    speed: jnp.ndarray  # [M] true speed [m/s]
+    measurements: jnp.ndarray  # [M, 4] NaN where not detected
+    measured: jnp.ndarray  # [M]
+    track_position: jnp.ndarray  # [M, 2]
+    track_velocity: jnp.ndarray  # [M, 2]
+    tracked: jnp.ndarray  # [M]
 
 
-def _sense(key, x, scenario, position, speed, track_carry, sensor, tracker, road):
-    positions, velocities = _neighbour_truth(scenario, position, speed, road)
-    truth = jnp.concatenate([positions, velocities], axis=-1)
-    meas = sample_measurements(key, sensor, truth, scenario.present, x[:2])
-    observed = jnp.broadcast_to(meas.detected[:, None], meas.values.shape)
-    track_carry, outputs = jax.vmap(track_step, in_axes=(None, 0, 0, 0))(tracker, track_carry, meas.values, observed)
-    means, _, active, _, _ = outputs
-    scene = _Scene(positions, velocities, meas.values, meas.detected, means, active)
-    return track_carry, scene
+def _sense(x, scenario, position, speed, tracks: AxisTrackCarry, draws: _SensorDraws, sensing, road):
+    """Measure the neighbours and update one per-axis Kalman track each: ``(tracks, measurements, detected)``."""
+    sensor, noise_factor, tracker = sensing
+    truth = jnp.stack([position, lane_centre(road, scenario.lane).astype(position.dtype), speed,
+                       jnp.zeros_like(speed)], axis=-1)
+    meas = measurements_from_draws(sensor, noise_factor, truth, scenario.present, x[:2], draws.noise, draws.uniform)
+    tracks, _ = jax.vmap(axis_track_step, in_axes=(None, 0, 0, 0))(tracker, tracks, meas.values, meas.detected)
+    return tracks, meas.values, meas.detected
 
 
 def _move_neighbours(scenario: Scenario, position, speed, x, t, config: SimulatorConfig, vehicle: VehicleParams):
@@ -189,8 +245,8 @@ def _move_neighbours(scenario: Scenario, position, speed, x, t, config: Simulato
 def _hazards(x, scene: _Scene, scenario: Scenario, config: SimulatorConfig, vehicle: VehicleParams):
     """``(collision, off_road)`` at this frame, from the true neighbour boxes."""
     half = box_lateral_half_extent(x[PSI], vehicle.length, vehicle.width)
-    dx = jnp.abs(scene.positions[:, 0] - x[PX])
-    dy = jnp.abs(scene.positions[:, 1] - x[PY])
+    dx = jnp.abs(scene.position - x[PX])
+    dy = jnp.abs(lane_centre(config.road, scenario.lane) - x[PY])
     overlap = (dx < 0.5 * (vehicle.length + config.neighbour_length)) & (dy < half + 0.5 * config.neighbour_width)
     off_road = (x[PY] - half < 0.0) | (x[PY] + half > road_width(config.road))
     return jnp.any(overlap & scenario.present), off_road
@@ -237,12 +293,13 @@ def _rule_next_mode(driver: DriverParams, carry: _DriverCarry, x, z, config: Sim
     return next_mode.astype(jnp.int32), jnp.where(next_mode != q, 0.0, hold)
 
 
-def _driver_step(key, driver: DriverParams, carry: _DriverCarry, x, scene: _Scene, config: SimulatorConfig,
-                 vehicle: VehicleParams):
-    """Control, vehicle step and next mode of a population driver."""
+def _driver_step(driver: DriverParams, carry: _DriverCarry, x, scene: _Scene, draws: _EgoDraws,
+                 config: SimulatorConfig, vehicle: VehicleParams):
+    """Control, vehicle step and next mode of a population driver (``draws.noise``: steering, acceleration)."""
     road, spec = config.road, config.spec
-    z = features(x, scene.track_means[:, :2], scene.track_means[:, 2:], scene.tracked, road, spec)
-    ctx = environment(x, scene.track_means[:, :2], scene.track_means[:, 2:], scene.tracked, road, spec)
+    pos, vel, valid = scene.track_position, scene.track_velocity, scene.tracked
+    z = features(x, pos, vel, valid, road, spec)
+    ctx = environment(x, pos, vel, valid, road, spec)
     in_change = carry.mode == CHANGE
     ctx = ctx._replace(
         time_in_mode=carry.time_in_mode,
@@ -250,18 +307,16 @@ def _driver_step(key, driver: DriverParams, carry: _DriverCarry, x, scene: _Scen
         target_lane_y=jnp.where(carry.mode == KEEP, ctx.lane_y, carry.target_lane_y),
         lane_y=jnp.where(in_change, lane_centre(road, carry.origin_lane), ctx.lane_y),
     )
-    k_steer, k_accel, k_mode = jax.random.split(key, 3)
     u = controller(carry.mode, x, ctx, driver.controls, vehicle)
     decay = jnp.exp(-config.dt / driver.steer_noise_time)
-    steer_noise = decay * carry.steer_noise + driver.steer_noise_std * jnp.sqrt(1 - decay**2) * jax.random.normal(
-        k_steer, dtype=x.dtype
-    )
-    u = u + jnp.stack([steer_noise, driver.accel_noise_std * jax.random.normal(k_accel, dtype=x.dtype)])
+    steer_noise = decay * carry.steer_noise + driver.steer_noise_std * jnp.sqrt(1 - decay**2) * draws.noise[0]
+    u = u + jnp.stack([steer_noise, driver.accel_noise_std * draws.noise[1]])
     x_next = rk4_step(x, u, vehicle, config.dt)
 
-    logistic_mode = jax.random.categorical(k_mode, guard_log_probs(driver.guard, z, _ALLOWED)[carry.mode])
+    log_probs = guard_log_probs(driver.guard, z, _ALLOWED)[carry.mode]
+    logistic_mode = jnp.argmax(log_probs + draws.mode_gumbel).astype(jnp.int32)
     rule_mode, hold = _rule_next_mode(driver, carry, x, z, config)
-    next_mode = jnp.where(driver.kind == GAP_ACCEPTANCE, rule_mode, logistic_mode.astype(jnp.int32))
+    next_mode = jnp.where(driver.kind == GAP_ACCEPTANCE, rule_mode, logistic_mode)
     switched = next_mode != carry.mode
     _, other_lane, _ = lane_geometry(x_next[PY], road)
     entering = switched & (next_mode != KEEP)
@@ -281,52 +336,105 @@ def _initial_ego(scenario: Scenario, road: Road, dtype):
     return make_state(px=0.0, py=lane_centre(road, scenario.ego_lane), vx=scenario.ego_speed).astype(dtype)
 
 
-def _rollout(key, scenario: Scenario, x0, config: SimulatorConfig, vehicle: VehicleParams, sensing, ego_update,
-             ego_carry):
-    """Scan the scene over the episode with ``ego_update(key, carry, x, scene) -> (carry, x_next, u)``."""
-    dtype = x0.dtype
-    sensor, tracker = sensing
-    track_carry = jax.tree_util.tree_map(
-        lambda a: jnp.broadcast_to(a, (MAX_NEIGHBOURS, *jnp.shape(a))),
-        (tracker.model.initial_mean, tracker.model.initial_cov, jnp.zeros((), bool), jnp.zeros((), jnp.int32)),
-    )
-    position0 = scenario.position.astype(dtype)
-    speed0 = scenario.initial_speed.astype(dtype)
+class _StepRecord(NamedTuple):
+    """What the time loop records per step of one episode (components apart; stacked after the loop)."""
 
-    def step(carry, k):
-        x, position, speed, track_carry, ego_carry = carry
-        step_key = jax.random.fold_in(key, k)
-        k_sense, k_ego = jax.random.split(step_key)
-        t = k * config.dt
-        track_carry, scene = _sense(k_sense, x, scenario, position, speed, track_carry, sensor, tracker,
-                                    config.road)
-        mode = ego_carry.mode
-        ego_carry, x_next, u = ego_update(k_ego, ego_carry, x, scene)
-        collision, off_road = _hazards(x, scene, scenario, config, vehicle)
-        position, speed = _move_neighbours(scenario, position, speed, x, t, config, vehicle)
-        out = (x, u, mode, scene, collision, off_road)
-        return (x_next, position, speed, track_carry, ego_carry), out
-
-    init = (x0, position0, speed0, track_carry, ego_carry)
-    _, (states, controls, modes, scene, collision, off_road) = jax.lax.scan(
-        step, init, jnp.arange(config.n_steps, dtype=jnp.int32)
-    )
-    return states, controls, modes, scene, collision, off_road
+    state: tuple  # 8 scalars
+    control: tuple  # 2 scalars
+    mode: jnp.ndarray
+    position: jnp.ndarray  # [M]
+    speed: jnp.ndarray  # [M]
+    measurements: jnp.ndarray  # [M, 4]
+    measured: jnp.ndarray  # [M]
+    track_position: jnp.ndarray  # [M, 2]
+    track_velocity: jnp.ndarray  # [M, 2]
+    tracked: jnp.ndarray  # [M]
+    collision: jnp.ndarray
+    off_road: jnp.ndarray
 
 
-def simulate_episode(key, scenario: Scenario, driver: DriverParams, config: SimulatorConfig,
-                     vehicle: VehicleParams, sensing=None) -> EpisodeRecord:
-    """One episode of a population driver (``vmap`` over keys, scenarios and drivers).
+def _rollout(keys, scenarios: Scenario, x0, config: SimulatorConfig, vehicle: VehicleParams, sensing, ego_update,
+             ego_carry, episode_consts, n_ego_noise: int, n_modes: int):
+    """Scan a batch of ``B`` episodes over time; every argument has a leading ``[B]`` axis (``keys``, ``x0 [B, 8]``).
 
-    ``sensing`` is ``sensing_models(config)``, built outside ``jit`` (default: built here, outside jit only).
+    ``ego_update(consts, carry, x, scene, draws) -> (carry, x_next [8], u [2])`` is written for ONE episode, with
+    ``consts`` its row of ``episode_consts``. Returns a ``_StepRecord`` of ``[B, T, ...]`` arrays.
+
+    How the loop is laid out, for speed on a CPU (the results are those of the step as described in the module
+    docstring): the step is ``vmap``-ed over the batch INSIDE the time loop, so the carry holds one array per
+    quantity with the episodes along it (the ego state as 8 such arrays, not ``[B, 8]``, which XLA would fill by
+    recomputing the step for each component). The measurement and track update of frame k+1 run at the end of
+    step k and travel in the carry: read from memory by their many consumers (slots, features, context,
+    hazards) instead of being fused into, and so recomputed in, each of them. Random draws are made per block of
+    ``BLOCK_STEPS`` steps.
     """
-    sensing = sensing_models(config) if sensing is None else sensing
-    dyn_key, label_key = jax.random.split(key)
-    dtype = jnp.result_type(float)
-    x0 = _initial_ego(scenario, config.road, dtype)
-    road = config.road
+    dtype = x0.dtype
+    n_steps = config.n_steps
+    block = min(BLOCK_STEPS, n_steps)
+    n_blocks = -(-n_steps // block)
+    batch = x0.shape[0]
+    draw_keys = jax.vmap(_draw_keys)(keys)
+    position0 = scenarios.position.astype(dtype)
+    speed0 = scenarios.initial_speed.astype(dtype)
+    tracks0 = jax.tree_util.tree_map(lambda a: jnp.broadcast_to(a, (batch, MAX_NEIGHBOURS, *jnp.shape(a))),
+                                     initial_axis_track_carry(sensing[2]))
+    first = jax.vmap(_sensor_draws, in_axes=(0, None, None))(draw_keys.first, (), dtype)
+    tracks0, meas0, detected0 = jax.vmap(_sense, in_axes=(0, 0, 0, 0, 0, 0, None, None))(
+        x0, scenarios, position0, speed0, tracks0, first, sensing, config.road)
+    init = (tuple(x0[:, i] for i in range(x0.shape[1])), position0, speed0, tracks0, meas0, detected0, ego_carry)
+
+    def episode_step(carry, k, ego_draws, sensor_draws, scenario, consts):
+        x_parts, position, speed, tracks, meas, detected, ego = carry
+        x = jnp.stack(x_parts)
+        scene = _Scene(position, speed, meas, detected, tracks.position, tracks.velocity, tracks.active)
+        mode = ego.mode
+        ego, x_next, u = ego_update(consts, ego, x, scene, ego_draws)
+        collision, off_road = _hazards(x, scene, scenario, config, vehicle)
+        next_position, next_speed = _move_neighbours(scenario, position, speed, x, k * config.dt, config, vehicle)
+        next_tracks, next_meas, next_detected = _sense(x_next, scenario, next_position, next_speed, tracks,
+                                                       sensor_draws, sensing, config.road)
+        out = _StepRecord(x_parts, (u[0], u[1]), mode, position, speed, meas, detected, tracks.position,
+                          tracks.velocity, tracks.active, collision, off_road)
+        x_next_parts = tuple(x_next[i] for i in range(x_next.shape[0]))
+        return (x_next_parts, next_position, next_speed, next_tracks, next_meas, next_detected, ego), out
+
+    batched_step = jax.vmap(episode_step, in_axes=(0, None, 0, 0, 0, 0))
+
+    def block_step(carry, b):
+        ego_draws = jax.vmap(_ego_draws, in_axes=(0, None, None, None, None, None))(
+            draw_keys.ego, b, block, n_ego_noise, n_modes, dtype)
+        # The sensor draws of block b serve frames b * block + 1 ... (b + 1) * block (frame 0 has its own).
+        sensor_draws = jax.vmap(lambda k: _sensor_draws(jax.random.fold_in(k, b), (block,), dtype))(draw_keys.sensor)
+        draws = jax.tree_util.tree_map(lambda a: jnp.moveaxis(a, 1, 0), (ego_draws, sensor_draws))
+
+        def inner(c, step_inputs):
+            k, (e, s) = step_inputs
+            return batched_step(c, k, e, s, scenarios, episode_consts)
+
+        return jax.lax.scan(inner, carry, (b * block + jnp.arange(block, dtype=jnp.int32), draws))
+
+    _, out = jax.lax.scan(block_step, init, jnp.arange(n_blocks, dtype=jnp.int32))
+    return jax.tree_util.tree_map(lambda a: jnp.moveaxis(a.reshape(n_blocks * block, *a.shape[2:])[:n_steps], 0, 1),
+                                  out)
+
+
+def _episode_record(scenarios: Scenario, out: _StepRecord, labels, events, road: Road) -> EpisodeRecord:
+    """``EpisodeRecord`` (``[B, T, ...]``) from the time loop's record."""
+    lane_y = lane_centre(road, scenarios.lane).astype(out.position.dtype)[:, None, :]
+    positions = jnp.stack([out.position, jnp.broadcast_to(lane_y, out.position.shape)], axis=-1)
+    velocities = jnp.stack([out.speed, jnp.zeros_like(out.speed)], axis=-1)
+    return EpisodeRecord(
+        jnp.stack(out.state, axis=-1), jnp.stack(out.control, axis=-1), out.mode, labels, positions, velocities,
+        jnp.broadcast_to(scenarios.present[:, None, :], out.measured.shape), out.measurements, out.measured,
+        jnp.concatenate([out.track_position, out.track_velocity], axis=-1), out.tracked, out.collision,
+        out.off_road, events,
+    )
+
+
+def _initial_driver_carry(scenario: Scenario, x0, road: Road) -> _DriverCarry:
+    dtype = x0.dtype
     _, other_lane, _ = lane_geometry(x0[PY], road)
-    carry = _DriverCarry(
+    return _DriverCarry(
         mode=jnp.asarray(KEEP, jnp.int32),
         time_in_mode=jnp.zeros((), dtype),
         mode_start_y=x0[PY],
@@ -336,68 +444,103 @@ def simulate_episode(key, scenario: Scenario, driver: DriverParams, config: Simu
         steer_noise=jnp.zeros((), dtype),
     )
 
-    def update(k, c, x, scene):
-        c, x_next, u = _driver_step(k, driver, c, x, scene, config, vehicle)
-        return c, x_next, u
 
-    states, controls, modes, scene, collision, off_road = _rollout(dyn_key, scenario, x0, config, vehicle, sensing,
-                                                                   update, carry)
-    labels, events = human_labels(label_key, modes, driver.labelling, config.dt)
-    return EpisodeRecord(states, controls, modes, labels, scene.positions, scene.velocities,
-                         jnp.broadcast_to(scenario.present, (*modes.shape, MAX_NEIGHBOURS)), scene.measurements,
-                         scene.measured, scene.track_means, scene.tracked, collision, off_road, events)
+def _simulate_population(keys, scenarios: Scenario, drivers: DriverParams, config: SimulatorConfig,
+                         vehicle: VehicleParams, sensing) -> EpisodeRecord:
+    """Episodes of population drivers, all arrays with a leading ``[B]`` axis."""
+    dyn_keys, label_keys = jnp.moveaxis(jax.vmap(jax.random.split)(keys), 1, 0)
+    dtype = jnp.result_type(float)
+    x0 = jax.vmap(_initial_ego, in_axes=(0, None, None))(scenarios, config.road, dtype)
+    carry = jax.vmap(_initial_driver_carry, in_axes=(0, 0, None))(scenarios, x0, config.road)
+
+    def update(driver, c, x, scene, draws):
+        return _driver_step(driver, c, x, scene, draws, config, vehicle)
+
+    out = _rollout(dyn_keys, scenarios, x0, config, vehicle, sensing, update, carry, drivers, 2, _ALLOWED.shape[0])
+    labels, events = jax.vmap(human_labels, in_axes=(0, 0, 0, None))(label_keys, out.mode, drivers.labelling,
+                                                                     config.dt)
+    return _episode_record(scenarios, out, labels, events, config.road)
+
+
+def _batch_of_one(tree):
+    return jax.tree_util.tree_map(lambda a: jnp.asarray(a)[None], tree)
+
+
+def _first(tree):
+    return jax.tree_util.tree_map(lambda a: a[0], tree)
+
+
+def simulate_episode(key, scenario: Scenario, driver: DriverParams, config: SimulatorConfig,
+                     vehicle: VehicleParams, sensing=None) -> EpisodeRecord:
+    """One episode of a population driver (``simulate_batch`` runs many at once, faster than a ``vmap`` of this).
+
+    ``sensing`` is ``_loop_sensing(config)``, built outside ``jit`` (default: built here, outside jit only).
+    """
+    sensing = _loop_sensing(config) if sensing is None else sensing
+    record = _simulate_population(_batch_of_one(key), _batch_of_one(scenario), _batch_of_one(driver), config,
+                                  vehicle, sensing)
+    return _first(record)
 
 
 class _ModelCarry(NamedTuple):
     mode: jnp.ndarray
 
 
+def _simulate_model(keys, scenarios: Scenario, params, hybrid_config, normaliser, config: SimulatorConfig,
+                    vehicle: VehicleParams, sensing) -> EpisodeRecord:
+    """Episodes of a fitted hybrid model, all arrays with a leading ``[B]`` axis."""
+    from .mode_dynamics import mode_step
+
+    dtype = jnp.result_type(float)
+    x0 = jax.vmap(_initial_ego, in_axes=(0, None, None))(scenarios, config.road, dtype)
+    observed = jnp.asarray(hybrid_config.observed)
+    base = jnp.asarray(hybrid_config.graph.base_modes, jnp.int32)
+    allowed = hybrid_config.graph.allowed
+
+    def update(_, c, x, scene, draws):
+        pos, vel, valid = scene.track_position, scene.track_velocity, scene.tracked
+        z = features(x, pos, vel, valid, hybrid_config.road, hybrid_config.spec)
+        ctx = environment(x, pos, vel, valid, hybrid_config.road, hybrid_config.spec)
+        mean = mode_step(base[c.mode], x, ctx, params.dynamics, vehicle, hybrid_config.road, hybrid_config.dt)
+        std = jnp.exp(params.dynamics.log_noise_std[c.mode])
+        x_next = mean.at[observed].add(std * draws.noise)
+        logits = guard_log_probs(params.guard, normaliser(z), allowed)[c.mode]
+        next_mode = jnp.argmax(logits + draws.mode_gumbel).astype(jnp.int32)
+        return _ModelCarry(next_mode), x_next, jnp.zeros(2, x.dtype)
+
+    initial = jax.vmap(lambda k: jax.random.categorical(jax.random.fold_in(k, -1), params.initial_logits))(keys)
+    out = _rollout(keys, scenarios, x0, config, vehicle, sensing, update, _ModelCarry(initial.astype(jnp.int32)),
+                   None, int(observed.shape[0]), len(hybrid_config.graph.base_modes))
+    batch = out.mode.shape[0]
+    events = LabelEvents(*(jnp.zeros((batch, 0), jnp.int32) for _ in range(4)), jnp.zeros(batch, jnp.int32))
+    return _episode_record(scenarios, out, out.mode, events, config.road)
+
+
 def simulate_model_episode(key, scenario: Scenario, params, hybrid_config, normaliser, config: SimulatorConfig,
                            vehicle: VehicleParams, sensing=None) -> EpisodeRecord:
-    """One episode of a fitted hybrid model in a sampled scene (``vmap`` over keys and scenarios).
+    """One episode of a fitted hybrid model in a sampled scene (``simulate_model_batch`` runs many at once).
 
     The ego moves by the model's closed-loop mode dynamics plus its noise ``Sigma_q`` on the observed
     components, and its next mode is drawn from the model's guard on the normalised features of the tracks;
     scene, sensors and tracks are those of ``simulate_episode``. ``labels`` are the modes themselves.
     """
-    from .mode_dynamics import mode_step
+    sensing = _loop_sensing(config) if sensing is None else sensing
+    record = _simulate_model(_batch_of_one(key), _batch_of_one(scenario), params, hybrid_config, normaliser,
+                             config, vehicle, sensing)
+    return _first(record)
 
-    sensing = sensing_models(config) if sensing is None else sensing
-    dtype = jnp.result_type(float)
-    x0 = _initial_ego(scenario, config.road, dtype)
-    observed = jnp.asarray(hybrid_config.observed)
-    base = jnp.asarray(hybrid_config.graph.base_modes, jnp.int32)
-    allowed = hybrid_config.graph.allowed
 
-    def update(k, c, x, scene):
-        pos, vel, valid = scene.track_means[:, :2], scene.track_means[:, 2:], scene.tracked
-        z = features(x, pos, vel, valid, hybrid_config.road, hybrid_config.spec)
-        ctx = environment(x, pos, vel, valid, hybrid_config.road, hybrid_config.spec)
-        k_noise, k_mode = jax.random.split(k)
-        mean = mode_step(base[c.mode], x, ctx, params.dynamics, vehicle, hybrid_config.road, hybrid_config.dt)
-        std = jnp.exp(params.dynamics.log_noise_std[c.mode])
-        x_next = mean.at[observed].add(std * jax.random.normal(k_noise, std.shape, dtype=x.dtype))
-        logits = guard_log_probs(params.guard, normaliser(z), allowed)[c.mode]
-        return _ModelCarry(jax.random.categorical(k_mode, logits).astype(jnp.int32)), x_next, jnp.zeros(2, x.dtype)
-
-    initial = jax.random.categorical(jax.random.fold_in(key, -1), params.initial_logits).astype(jnp.int32)
-    states, controls, modes, scene, collision, off_road = _rollout(key, scenario, x0, config, vehicle, sensing,
-                                                                   update, _ModelCarry(initial))
-    events = LabelEvents(*(jnp.zeros(0, jnp.int32) for _ in range(4)), jnp.zeros((), jnp.int32))
-    return EpisodeRecord(states, controls, modes, modes, scene.positions, scene.velocities,
-                         jnp.broadcast_to(scenario.present, (*modes.shape, MAX_NEIGHBOURS)), scene.measurements,
-                         scene.measured, scene.track_means, scene.tracked, collision, off_road, events)
+def _episode_keys(key, episode_indices):
+    """``(scenario keys, run keys)`` ``[E]`` of episodes ``episode_indices``."""
+    keys = jax.vmap(jax.random.split)(jax.vmap(episode_key, in_axes=(None, 0))(key, episode_indices))
+    return keys[:, 0], keys[:, 1]
 
 
 def _model_episodes(key, episode_indices, params, normaliser, vehicle, sensing, *, hybrid_config, config):
-    def one(index):
-        k = episode_key(key, index)
-        scenario_key, run_key = jax.random.split(k)
-        scenario = sample_scenario(scenario_key, config.scenario, config.road)
-        return scenario, simulate_model_episode(run_key, scenario, params, hybrid_config, normaliser, config,
-                                                vehicle, sensing)
-
-    return jax.vmap(one)(episode_indices)
+    scenario_keys, run_keys = _episode_keys(key, episode_indices)
+    scenarios = jax.vmap(sample_scenario, in_axes=(0, None, None))(scenario_keys, config.scenario, config.road)
+    return scenarios, _simulate_model(run_keys, scenarios, params, hybrid_config, normaliser, config, vehicle,
+                                      sensing)
 
 
 def simulate_model_batch(key, episode_indices, model, config: SimulatorConfig = SimulatorConfig(), devices=None,
@@ -411,7 +554,7 @@ def simulate_model_batch(key, episode_indices, model, config: SimulatorConfig = 
         )
     per_device_batch = PER_DEVICE_BATCH if per_device_batch is None else int(per_device_batch)
     run = _compiled(_model_episodes, hybrid_config=model.config, config=config)
-    args = (key, model.params, model.normaliser, model.vehicle, sensing_models(config))
+    args = (key, model.params, model.normaliser, model.vehicle, _loop_sensing(config))
     return _gather(_run_blocks(run, np.asarray(episode_indices, np.int32), None, devices, per_device_batch, args))
 
 
@@ -457,18 +600,11 @@ def episode_key(key, episode_index):
     return jax.random.fold_in(key, episode_index)
 
 
-def _episode_from_index(key, episode_index, driver_id, population, config, vehicle, sensing):
-    k = episode_key(key, episode_index)
-    scenario_key, run_key = jax.random.split(k)
-    scenario = sample_scenario(scenario_key, config.scenario, config.road)
-    record = simulate_episode(run_key, scenario, select_driver(population, driver_id), config, vehicle, sensing)
-    return scenario, record
-
-
 def _population_episodes(key, episode_indices, driver_ids, population, vehicle, sensing, *, config):
-    return jax.vmap(_episode_from_index, in_axes=(None, 0, 0, None, None, None, None))(
-        key, episode_indices, driver_ids, population, config, vehicle, sensing
-    )
+    scenario_keys, run_keys = _episode_keys(key, episode_indices)
+    scenarios = jax.vmap(sample_scenario, in_axes=(0, None, None))(scenario_keys, config.scenario, config.road)
+    drivers = jax.vmap(select_driver, in_axes=(None, 0))(population, driver_ids)
+    return scenarios, _simulate_population(run_keys, scenarios, drivers, config, vehicle, sensing)
 
 
 @lru_cache(maxsize=16)
@@ -498,5 +634,5 @@ def simulate_batch(key, episode_indices, driver_ids, population: DriverParams,
     if driver_ids.size and (driver_ids.min() < 0 or driver_ids.max() >= n_drivers):
         raise ValueError(f"driver_ids must lie in 0..{n_drivers - 1} (the population's drivers)")
     run = _compiled(_population_episodes, config=config)
-    args = (key, population, vehicle, sensing_models(config))
+    args = (key, population, vehicle, _loop_sensing(config))
     return _gather(_run_blocks(run, episode_indices, driver_ids, devices, per_device_batch, args))

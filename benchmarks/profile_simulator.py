@@ -1,0 +1,200 @@
+"""Where the batch simulator's step spends its time: each piece of the step jitted alone over a realistic batch.
+
+Every piece runs as the simulator runs it: written for one episode, ``vmap``-ed over ``B`` episodes inside a
+``lax.scan`` over ``T`` steps, fed with the per-step inputs a real simulation recorded (so branches and masks
+see realistic data). Its time divided by ``B * T`` is its cost per episode-step; the full program's time is
+that of one ``simulate_batch`` block (scenario sampling, the time loop, labels and the recorded outputs).
+
+Run: ``python benchmarks/profile_simulator.py [--batch 256] [--steps 600]`` (one XLA device); prints a Markdown
+table (microseconds per episode-step, best of 5 after a compile call).
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+import time
+from pathlib import Path
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser()
+    parser.add_argument("--batch", type=int, default=256)
+    parser.add_argument("--steps", type=int, default=600)
+    args = parser.parse_args()
+
+    import jax
+    import jax.numpy as jnp
+    import numpy as np
+
+    from dynamics.controllers import controller
+    from dynamics.discretisation import rk4_step
+    from dynamics.params import VehicleParams
+    from estimation.tracks import initial_axis_track_carry
+    from hybrid import simulator as sim
+    from hybrid.drivers import DEFAULT_POPULATION, select_driver, stack_drivers
+    from hybrid.environment import environment
+    from hybrid.features import features
+    from hybrid.guards import guard_log_probs
+    from hybrid.scenarios import MAX_NEIGHBOURS, ScenarioConfig
+
+    b, t = args.batch, args.steps
+    config = sim.SimulatorConfig(scenario=ScenarioConfig(duration=t * sim.DT))
+    vehicle = VehicleParams()
+    population = stack_drivers(DEFAULT_POPULATION)
+    sensing = sim._loop_sensing(config)
+    idx = np.arange(b, dtype=np.int32)
+    driver_ids = idx % len(DEFAULT_POPULATION)
+    scenarios, record = sim.simulate_batch(jax.random.key(0), idx, driver_ids, population, config,
+                                           per_device_batch=b)
+
+    def by_step(a):
+        return jnp.asarray(np.swapaxes(np.asarray(a), 0, 1))  # [B, T, ...] -> [T, B, ...]
+
+    x, u, mode = by_step(record.states), by_step(record.controls), by_step(record.modes)
+    positions, speeds = by_step(record.neighbour_positions), by_step(record.neighbour_velocities)
+    tracks, tracked = by_step(record.track_means), by_step(record.tracked)
+    scenarios = jax.tree_util.tree_map(jnp.asarray, scenarios)
+    drivers = jax.vmap(select_driver, in_axes=(None, 0))(population, jnp.asarray(driver_ids))
+    steps = jnp.broadcast_to(jnp.arange(t, dtype=jnp.int32)[:, None], (t, b))
+
+    def per_step(tree):
+        return jax.tree_util.tree_map(lambda a: jnp.broadcast_to(a, (t, *a.shape)), tree)
+
+    rows = []
+
+    def timeit(name, step, xs, carry0):
+        """``step(carry, inputs) -> carry`` for ONE episode, vmapped over B inside a scan over T."""
+        batched = jax.vmap(step)
+
+        @jax.jit
+        def run(inputs, c0):
+            return jax.lax.scan(lambda c, i: (batched(c, i), None), c0, inputs)[0]
+
+        t0 = time.perf_counter()
+        jax.block_until_ready(run(xs, carry0))
+        compile_s = time.perf_counter() - t0
+        best = min(_timed(lambda: run(xs, carry0)) for _ in range(5))
+        rows.append((name, best / (b * t) * 1e6, compile_s))
+
+    def _timed(fn):
+        t0 = time.perf_counter()
+        jax.block_until_ready(fn())
+        return time.perf_counter() - t0
+
+    # The whole simulate_batch block program.
+    run = sim._compiled(sim._population_episodes, config=config)
+    full_args = (jax.random.key(1), jnp.asarray(idx), jnp.asarray(driver_ids), population, vehicle, sensing)
+    t0 = time.perf_counter()
+    jax.block_until_ready(run(*full_args))
+    compile_s = time.perf_counter() - t0
+    full = min(_timed(lambda: run(*full_args)) for _ in range(3))
+    rows.append(("full step: one simulate_batch block program (all below, scenarios, labels, recorded outputs)",
+                 full / (b * t) * 1e6, compile_s))
+
+    keys = jax.vmap(jax.random.key)(jnp.arange(b))
+    draw_keys = jax.vmap(sim._draw_keys)(keys)
+    block = sim.BLOCK_STEPS
+
+    def draws_step(c, inputs):
+        dk, k = inputs
+        e = sim._ego_draws(dk.ego, k, block, 2, 3, jnp.float32)
+        s = sim._sensor_draws(jax.random.fold_in(dk.sensor, k), (block,), jnp.float32)
+        return c + e.noise.sum() + e.mode_gumbel.sum() + s.noise.sum() + s.uniform.sum()
+
+    n_blocks = t // block  # n_blocks iterations of a block's draws: the time per B * T is the cost per step
+    timeit("random draws, per block of 60 steps (ego noise, Gumbel, sensor noise and misses)", draws_step,
+           (per_step(draw_keys)[:n_blocks], steps[:n_blocks]), jnp.zeros(b))
+
+    tracks0 = jax.tree_util.tree_map(lambda a: jnp.broadcast_to(a, (b, MAX_NEIGHBOURS, *jnp.shape(a))),
+                                     initial_axis_track_carry(sensing[2]))
+    sensor_draws = jax.vmap(lambda k: sim._sensor_draws(k, (t,), jnp.float32))(keys)
+    sensor_draws = jax.tree_util.tree_map(lambda a: jnp.moveaxis(a, 1, 0), sensor_draws)
+
+    def sense_step(c, inputs):
+        ego, sc, pos, speed, d = inputs
+        c, _, _ = sim._sense(ego, sc, pos[:, 0], speed[:, 0], c, d, sensing, config.road)
+        return c
+
+    timeit("sensor + 3 per-axis Kalman track updates", sense_step,
+           (x, per_step(scenarios), positions, speeds, sensor_draws), tracks0)
+
+    def feature_step(c, inputs):
+        ego, tm, tr = inputs
+        return c + features(ego, tm[:, :2], tm[:, 2:], tr, config.road, config.spec).sum()
+
+    timeit("features (slot search + 29 features)", feature_step, (x, tracks, tracked), jnp.zeros(b))
+
+    def context_step(c, inputs):
+        ego, tm, tr = inputs
+        ctx = environment(ego, tm[:, :2], tm[:, 2:], tr, config.road, config.spec)
+        return c + sum(jnp.where(jnp.isfinite(a), a, 0.0) for a in ctx)
+
+    timeit("driving context (slot search + gap)", context_step, (x, tracks, tracked), jnp.zeros(b))
+
+    contexts = jax.jit(jax.vmap(jax.vmap(lambda e, tm, tr: environment(e, tm[:, :2], tm[:, 2:], tr, config.road,
+                                                                     config.spec))))(x, tracks, tracked)
+
+    def control_step(c, inputs):
+        q, ego, ctx, drv = inputs
+        return c + controller(q, ego, ctx, drv.controls, vehicle).sum()
+
+    timeit("mode controller", control_step, (mode, x, contexts, per_step(drivers)), jnp.zeros(b))
+
+    def vehicle_step(c, inputs):
+        ego, control = inputs
+        return c + rk4_step(ego, control, vehicle, config.dt).sum()
+
+    timeit("vehicle RK4 step", vehicle_step, (x, u), jnp.zeros(b))
+
+    z = jax.jit(jax.vmap(jax.vmap(lambda e, tm, tr: features(e, tm[:, :2], tm[:, 2:], tr, config.road,
+                                                             config.spec))))(x, tracks, tracked)
+    gumbel = jax.random.gumbel(jax.random.key(2), (t, b, 3))
+
+    def guard_step(c, inputs):
+        zk, q, g, drv = inputs
+        return c + jnp.argmax(guard_log_probs(drv.guard, zk, sim._ALLOWED)[q] + g)
+
+    timeit("guard log-probabilities + mode draw", guard_step, (z, mode, gumbel, per_step(drivers)),
+           jnp.zeros(b, jnp.int32))
+
+    carry0 = jax.vmap(sim._initial_driver_carry, in_axes=(0, 0, None))(scenarios, x[0], config.road)
+
+    def rule_step(c, inputs):
+        ego, zk, q, drv = inputs
+        next_mode, hold = sim._rule_next_mode(drv, c._replace(mode=q), ego, zk, config)
+        return c._replace(hold=hold, origin_lane=c.origin_lane + next_mode)
+
+    timeit("rule driver's next mode", rule_step, (x, z, mode, per_step(drivers)), carry0)
+
+    def neighbour_step(c, inputs):
+        sc, pos, speed, ego, k = inputs
+        p, s = sim._move_neighbours(sc, pos[:, 0], speed[:, 0], ego, k * config.dt, config, vehicle)
+        return c + p.sum() + s.sum()
+
+    timeit("neighbours: leaders + scripted speed with IDM braking", neighbour_step,
+           (per_step(scenarios), positions, speeds, x, steps), jnp.zeros(b))
+
+    def hazard_step(c, inputs):
+        sc, pos, ego = inputs
+        scene = sim._Scene(pos[:, 0], pos[:, 0], None, None, None, None, None)
+        collision, off_road = sim._hazards(ego, scene, sc, config, vehicle)
+        return c + collision + off_road
+
+    timeit("collision and off-road checks", hazard_step, (per_step(scenarios), positions, x), jnp.zeros(b, jnp.int32))
+
+    parts = sum(us for _, us, _ in rows[1:])
+    print(f"B = {b} episodes, T = {t} steps, one XLA device ({jax.devices()[0].device_kind})\n")
+    print("| piece of the step | us per episode-step | share of the full step | compile [s] |")
+    print("|---|---|---|---|")
+    for name, us, c in rows:
+        print(f"| {name} | {us:.3f} | {us / rows[0][1]:.0%} | {c:.1f} |")
+    print(f"| sum of the pieces | {parts:.3f} | {parts / rows[0][1]:.0%} | |")
+    print(f"| rest: loop, recorded outputs, sampling, labels, fusion across pieces | {rows[0][1] - parts:.3f} | "
+          f"{(rows[0][1] - parts) / rows[0][1]:.0%} | |")
+
+
+if __name__ == "__main__":
+    main()
