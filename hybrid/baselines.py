@@ -15,6 +15,7 @@ from typing import NamedTuple
 
 import numpy as np
 from sklearn.base import clone
+from sklearn.calibration import CalibratedClassifierCV
 from sklearn.ensemble import RandomForestClassifier
 from sklearn.linear_model import LogisticRegression
 from sklearn.model_selection import GridSearchCV, GroupKFold
@@ -156,8 +157,8 @@ def fit_baseline(
     search.fit(z, y, groups=g)
     best = clone(model).set_params(**search.best_params_)
     if name == SVM:
-        # Platt scaling only for the final model: the search needs labels, not probabilities
-        best.set_params(svc__probability=True)
+        # Platt scaling for the final model only: the search needs labels, not probabilities
+        best = CalibratedClassifierCV(best, method="sigmoid", cv=folds, ensemble=False)
     best.fit(z, y)
     return FittedBaseline(
         name, best, dict(search.best_params_), float(search.best_score_), int(z.shape[0]), stride,

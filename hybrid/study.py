@@ -332,7 +332,7 @@ def behaviour_tables(dataset: Dataset) -> dict:
     ks_rows.append({"driver": "all", **pooled._asdict()})
     return {
         "table_one": table, "per_driver_means": per_driver, "timing_rows": timing.lane_changes,
-        "ks": pd.DataFrame(ks_rows), "densities": lateral_offset_densities(offset, label),
+        "lateral_offset_ks": pd.DataFrame(ks_rows), "densities": lateral_offset_densities(offset, label),
     }
 
 

@@ -1,0 +1,289 @@
+"""Writing a run of the study: every table (Markdown and CSV), the figures (PNG), ``results.json``, ``report.md``.
+
+Layout under ``out``::
+
+    report.md               every table and figure, with the targets and whether each was met
+    results.json            headline numbers, targets, stage times, the scale and seed
+    tables/<name>.csv|.md   one file pair per table
+    figures/<name>.png      the study's figures and the toolkit's own
+
+Every file is written atomically (a temporary file in the same folder, then a rename).
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import os
+import tempfile
+from dataclasses import asdict
+from pathlib import Path
+
+import numpy as np
+import pandas as pd
+
+from dynamics.controllers import MODE_NAMES
+
+from . import study_figures as figures
+from .baselines import BASELINES, LOGISTIC_REGRESSION
+from .metrics import KSResult, scenario_accuracy_table
+from .modes import three_mode_graph
+from .study import HYBRID_FILTERED, HYBRID_SMOOTHED, StudyResult
+from .trace_plots import plot_mode_trace
+
+PAPER_ACCURACY = (0.85, 0.92)
+TARGET_MARGIN = 0.03
+TARGET_DETECTION = 0.95
+TARGET_ANTICIPATION = 1.5
+TARGET_FALSE_ALARMS = 1.0
+TARGET_ECE = 0.05
+
+FIGURES = (
+    "mode_diagram", "feature_grid", "lateral_offset_pdfs", "timing_distributions", "driver_accuracy",
+    "scenario_accuracy", "confusion_matrices", "logistic_trace", "hybrid_trace", "horizon_curves", "reliability",
+    "out_of_family_driver_accuracy",
+)
+TABLES = (
+    "headline", "targets", "table_one", "per_driver_means", "scenario_accuracy", "scenario_accuracy_driver_0",
+    "frame_scores", "manoeuvres", "per_manoeuvre", "calibration", "horizon", "reliability", "confusion_vs_label",
+    "confusion_vs_mode", "lateral_offset_ks", "individual_vs_global", "svm_subsampling", "fits",
+    "out_of_family_headline", "out_of_family_targets", "out_of_family_frame_scores", "out_of_family_manoeuvres",
+)
+
+
+def _atomic_text(path: Path, text: str) -> Path:
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=".tmp-", suffix=path.suffix)
+    try:
+        with os.fdopen(fd, "w") as handle:
+            handle.write(text)
+        os.replace(tmp, path)
+    finally:
+        if os.path.exists(tmp):
+            os.remove(tmp)
+    return path
+
+
+def _long(tables: dict, key: str = "model") -> pd.DataFrame:
+    """``{name: DataFrame}`` -> one DataFrame with a ``key`` column (index kept as a column when named)."""
+    parts = []
+    for name, table in tables.items():
+        t = table.reset_index() if table.index.name is not None else table.copy()
+        t.insert(0, key, name)
+        parts.append(t)
+    return pd.concat(parts, ignore_index=True) if parts else pd.DataFrame()
+
+
+def _markdown(table: pd.DataFrame, digits: int = 3) -> str:
+    t = table.reset_index() if table.index.name is not None else table
+    return t.to_markdown(index=False, floatfmt=f".{digits}f")
+
+
+def targets_table(headline: pd.DataFrame) -> pd.DataFrame:
+    """The issue's targets against the run's figures: ``target, model, value, goal, met, by``."""
+    h = headline.set_index("model")
+    baselines = [m for m in BASELINES if m in h.index]
+    rows = []
+    for m in baselines:
+        a = float(h.loc[m, "accuracy_vs_label"])
+        low, high = PAPER_ACCURACY
+        rows.append({"target": "baseline accuracy in the paper's regime (vs labels)", "model": m, "value": a,
+                     "goal": f"{low:.2f} to {high:.2f}", "met": low <= a <= high,
+                     "by": a - high if a > high else (a - low if a < low else 0.0)})
+    for reference in ("label", "mode"):
+        column = f"balanced_accuracy_vs_{reference}"
+        best = max(baselines, key=lambda m: h.loc[m, column])
+        for model in (HYBRID_FILTERED, HYBRID_SMOOTHED):
+            margin = float(h.loc[model, column] - h.loc[best, column])
+            rows.append({"target": f"balanced accuracy over the best baseline ({best}), vs {reference}s",
+                         "model": model, "value": margin, "goal": f">= +{TARGET_MARGIN:.2f}",
+                         "met": margin >= TARGET_MARGIN, "by": margin - TARGET_MARGIN})
+    m = HYBRID_FILTERED
+    checks = (
+        ("lane changes detected before the lane exit", "detection_rate", TARGET_DETECTION, ">="),
+        ("mean anticipation [s]", "mean_anticipation_s", TARGET_ANTICIPATION, ">="),
+        ("false alarms per 10 min of lane keeping", "false_alarms_per_10_min", TARGET_FALSE_ALARMS, "<="),
+        ("ECE (vs true modes)", "ece_vs_mode", TARGET_ECE, "<="),
+    )
+    for text, column, goal, sense in checks:
+        value = float(h.loc[m, column])
+        met = value >= goal if sense == ">=" else value <= goal
+        rows.append({"target": text, "model": m, "value": value, "goal": f"{sense} {goal:g}", "met": bool(met),
+                     "by": value - goal})
+    return pd.DataFrame(rows)
+
+
+def _example_change(result: StudyResult, window: tuple = (-8.0, 4.0)):
+    """Rows of the test frames around the first lane change of the first test driver with a full window."""
+    ev = result.default
+    f = ev.frames
+    driver = int(f["driver"].min())
+    for _, change in ev.exits.iterrows():
+        rows = np.flatnonzero((f["episode"] == change["episode"]).to_numpy())
+        if f["driver"].iloc[rows[0]] != driver:
+            continue
+        t = f["time"].to_numpy()[rows]
+        inside = (t >= change["exit_time"] + window[0]) & (t <= change["exit_time"] + window[1])
+        if t[0] <= change["exit_time"] + window[0] and t[-1] >= change["exit_time"] + window[1]:
+            return rows[inside], float(change["exit_time"])
+    change = ev.exits.iloc[0]
+    rows = np.flatnonzero((f["episode"] == change["episode"]).to_numpy())
+    return rows, float(change["exit_time"])
+
+
+def write_figures(result: StudyResult, out: Path) -> dict:
+    """Every figure of the run under ``out / "figures"``; returns ``{name: path}``."""
+    t = result.tables
+    d = out / "figures"
+    paths = {
+        "mode_diagram": figures.plot_mode_diagram(three_mode_graph(), d / "mode_diagram.png"),
+        "feature_grid": figures.plot_feature_grid(path=d / "feature_grid.png"),
+    }
+    ks = t["lateral_offset_ks"]
+    pooled = ks[ks["driver"] == "all"].iloc[0]
+    paths["lateral_offset_pdfs"] = figures.plot_lateral_offset_pdfs(
+        t["densities"], KSResult(*(pooled[f] for f in KSResult._fields)), d / "lateral_offset_pdfs.png")
+    paths["timing_distributions"] = figures.plot_timing_distributions(t["timing_rows"],
+                                                                      d / "timing_distributions.png")
+    scores = t["frame_scores"]
+    individual = scores[(scores["reference"] == "label") & ~scores["model"].str.endswith("(global)")]
+    paths["driver_accuracy"] = figures.plot_driver_accuracy(individual, d / "driver_accuracy.png")
+    paths["scenario_accuracy"] = figures.plot_scenario_accuracy(t["scenario_accuracy"], d / "scenario_accuracy.png")
+    shown = [m for m in (*BASELINES, HYBRID_FILTERED) if m in t["confusion_vs_label"]]
+    paths["confusion_matrices"] = figures.plot_confusion_matrices(
+        {m: t["confusion_vs_label"][m] for m in shown}, d / "confusion_matrices.png")
+    rows, exit_time = _example_change(result)
+    f = result.default.frames
+    time = f["time"].to_numpy()[rows]
+    for name, model in (("logistic_trace", LOGISTIC_REGRESSION), ("hybrid_trace", HYBRID_FILTERED)):
+        paths[name] = plot_mode_trace(
+            time, result.default.probabilities[model][rows], f["label"].to_numpy()[rows], MODE_NAMES,
+            lane_exit_time=exit_time, title=f"{model}: mode probabilities over a lane change (labels shaded)",
+            path=d / f"{name}.png")
+    horizon = {m: c for m, c in t["horizon"].items() if not m.endswith("(global)")}
+    paths["horizon_curves"] = figures.plot_horizon_curves(horizon, d / "horizon_curves.png")
+    calibration = t["calibration"].set_index("model")["ece_vs_mode"].to_dict()
+    diagrams = {m: r for m, r in t["reliability"].items() if not m.endswith("(global)")}
+    paths["reliability"] = figures.plot_reliability(diagrams, d / "reliability.png", ece=calibration)
+    if "out_of_family_frame_scores" in t:
+        s = t["out_of_family_frame_scores"]
+        paths["out_of_family_driver_accuracy"] = figures.plot_driver_accuracy(
+            s[s["reference"] == "label"], d / "out_of_family_driver_accuracy.png",
+            title="out-of-family drivers: per-driver accuracy")
+    return {k: Path(v) for k, v in paths.items()}
+
+
+def _table_files(result: StudyResult) -> dict:
+    t = result.tables
+    ev = result.default
+    f = ev.frames
+    first = (f["driver"] == f["driver"].min()).to_numpy()
+    scenario_0 = scenario_accuracy_table(f["label"].to_numpy()[first],
+                                         {m: p[first] for m, p in ev.predictions.items()},
+                                         f["scenario"].to_numpy()[first])
+    files = {
+        "headline": t["headline"], "targets": t["targets"], "table_one": t["table_one"],
+        "per_driver_means": t["per_driver_means"], "scenario_accuracy": t["scenario_accuracy"],
+        "scenario_accuracy_driver_0": scenario_0, "frame_scores": t["frame_scores"], "manoeuvres": t["manoeuvres"],
+        "per_manoeuvre": _long(t["per_manoeuvre"]), "calibration": t["calibration"], "horizon": _long(t["horizon"]),
+        "reliability": _long(t["reliability"]), "confusion_vs_label": _long(t["confusion_vs_label"]),
+        "confusion_vs_mode": _long(t["confusion_vs_mode"]), "lateral_offset_ks": t["lateral_offset_ks"],
+        "individual_vs_global": t["individual_vs_global"], "svm_subsampling": t["svm_subsampling"],
+        "fits": t["fits"],
+    }
+    if "out_of_family_headline" in t:
+        files.update({
+            "out_of_family_headline": t["out_of_family_headline"], "out_of_family_targets": t["out_of_family_targets"],
+            "out_of_family_frame_scores": t["out_of_family_frame_scores"],
+            "out_of_family_manoeuvres": t["out_of_family_manoeuvres"],
+        })
+    return files
+
+
+def _jsonable(value):
+    if isinstance(value, dict):
+        return {str(k): _jsonable(v) for k, v in value.items()}
+    if isinstance(value, list | tuple):
+        return [_jsonable(v) for v in value]
+    if isinstance(value, np.generic):
+        value = value.item()
+    if isinstance(value, float) and not math.isfinite(value):
+        return None
+    return value
+
+
+def write_study(result: StudyResult, out) -> dict:
+    """Write every table, figure, ``results.json`` and ``report.md`` of ``result`` under ``out``.
+
+    Returns:
+        ``{name: path}`` of every file written.
+    """
+    out = Path(out)
+    result.tables["targets"] = targets_table(result.tables["headline"])
+    if "out_of_family_headline" in result.tables:
+        result.tables["out_of_family_targets"] = targets_table(result.tables["out_of_family_headline"])
+    written = {}
+    tables = _table_files(result)
+    for name, table in tables.items():
+        written[f"{name}.csv"] = _atomic_text(out / "tables" / f"{name}.csv", table.to_csv(index=table.index.name
+                                                                                             is not None))
+        written[f"{name}.md"] = _atomic_text(out / "tables" / f"{name}.md", _markdown(table) + "\n")
+    figure_paths = write_figures(result, out)
+    written.update({f"{k}.png": v for k, v in figure_paths.items()})
+    summary = {
+        "scale": asdict(result.scale), "seed": result.seed, "stage_seconds": result.seconds,
+        "headline": result.tables["headline"].to_dict(orient="records"),
+        "targets": result.tables["targets"].to_dict(orient="records"),
+        "table_one": result.tables["table_one"].reset_index().to_dict(orient="records"),
+        "datasets": {k: {"episodes": int(v.n_episodes), "frames": int(v.n_frames)}
+                     for k, v in result.datasets.items() if v is not None},
+    }
+    if "out_of_family_headline" in result.tables:
+        summary["out_of_family_headline"] = result.tables["out_of_family_headline"].to_dict(orient="records")
+        summary["out_of_family_targets"] = result.tables["out_of_family_targets"].to_dict(orient="records")
+    written["results.json"] = _atomic_text(out / "results.json", json.dumps(_jsonable(summary), indent=2) + "\n")
+    written["report.md"] = _atomic_text(out / "report.md", report_markdown(result, tables, figure_paths, out))
+    return written
+
+
+def report_markdown(result: StudyResult, tables: dict, figure_paths: dict, out: Path) -> str:
+    """``report.md``: the run's tables and figures with a line on what each is."""
+    s = result.scale
+    lines = [
+        "# The study, reproduced on synthetic drivers",
+        "",
+        f"Scale `{s.name}`: {s.n_drivers} default drivers and {s.out_of_family_drivers} out-of-family drivers, two "
+        f"sessions of {s.session_hours:g} h each (train on the first, test on the second), seed {result.seed}. "
+        f"Stage times [s]: " + ", ".join(f"{k} {v:.0f}" for k, v in result.seconds.items()) + ".",
+        "",
+    ]
+    sections = (
+        ("Headline: every model on the held-out sessions", "headline",
+         "Accuracy against the drivers' button labels (what the study had) and the true modes; lane changes "
+         "detected before the box leaves the lane, mean anticipation [s], false alarms per 10 min of lane keeping, "
+         "ECE of the mode probabilities."),
+        ("Targets", "targets", "Each target of the study's reproduction, the run's figure and the margin (`by`)."),
+        ("Table I: timing and TTC/THW at the label transitions", "table_one",
+         "Mean and SD of the per-driver means, beside the paper's."),
+        ("Accuracy by scenario (vehicles within 50 m), all drivers [%]", "scenario_accuracy", ""),
+        ("Accuracy by scenario, driver 0 [%] (the study's Table II)", "scenario_accuracy_driver_0", ""),
+        ("Lane changes: detection, anticipation, false alarms", "manoeuvres", ""),
+        ("Calibration", "calibration", "Brier score and ECE against true modes and labels."),
+        ("Lateral offset, KEEP vs PREPARE (two-sample KS)", "lateral_offset_ks", ""),
+        ("Individual vs global (pooled) models: per-driver accuracy vs labels", "individual_vs_global", ""),
+        ("What subsampling costs the RBF SVM (driver 0)", "svm_subsampling", ""),
+        ("Fits: training frames, stride and time", "fits", ""),
+        ("Out-of-family drivers (rules with hysteresis and a reaction time)", "out_of_family_headline", ""),
+        ("Out-of-family targets", "out_of_family_targets", ""),
+    )
+    for title, name, text in sections:
+        if name not in tables:
+            continue
+        lines += [f"## {title}", ""]
+        if text:
+            lines += [text, ""]
+        lines += [_markdown(tables[name]), ""]
+    lines += ["## Figures", ""]
+    for name, path in figure_paths.items():
+        lines += [f"![{name}]({Path(path).relative_to(out).as_posix()})", ""]
+    return "\n".join(lines)

@@ -1,0 +1,184 @@
+"""The study's pipeline: baselines, per-frame helpers, the targets table and ``hybrid-intent reproduce --quick``."""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pandas as pd
+import pytest
+from sklearn.metrics import accuracy_score
+
+from hybrid.baselines import (
+    BASELINES,
+    LOGISTIC_REGRESSION,
+    RANDOM_FOREST,
+    SVM,
+    BaselineConfig,
+    fit_baseline,
+    svm_subsample_cost,
+    training_stride,
+)
+from hybrid.dataset import Dataset
+from hybrid.study import HYBRID_FILTERED, HYBRID_SMOOTHED, lateral_offsets, scenario_of_frames
+from hybrid.study_report import FIGURES, TABLES, targets_table
+
+
+def _blobs(n_episodes=12, frames=60, seed=0):
+    """Three Gaussian classes in 4-D, whole episodes of one class each plus a few frames of another."""
+    rng = np.random.default_rng(seed)
+    centres = np.array([[0, 0, 0, 0], [3, 0, 0, 0], [0, 3, 0, 0]], float)
+    labels = np.repeat(np.arange(n_episodes) % 3, frames)
+    labels[::7] = (labels[::7] + 1) % 3
+    z = centres[labels] + rng.normal(size=(labels.size, 4))
+    return z, labels, np.repeat(np.arange(n_episodes), frames)
+
+
+@pytest.mark.parametrize("name", BASELINES)
+def test_baselines_learn_separable_classes(name):
+    z, y, g = _blobs()
+    zt, yt, _ = _blobs(seed=1)
+    config = BaselineConfig(stride=2, svm_max_frames=200, rf_trees=20, n_jobs=1)
+    fitted = fit_baseline(name, z, y, g, config)
+    assert fitted.name == name
+    assert fitted.n_train_frames == len(np.arange(0, len(z), fitted.stride))
+    assert accuracy_score(yt, fitted.estimator.predict(zt)) > 0.85
+    p = fitted.estimator.predict_proba(zt)
+    np.testing.assert_allclose(p.sum(axis=1), 1.0, atol=1e-9)
+    grid_key = next(iter(fitted.best_params))
+    assert grid_key in ("logisticregression__C", "min_samples_leaf", "svc__C", "svc__gamma")
+
+
+def test_logistic_baseline_equals_scikit_learn_at_the_chosen_c():
+    from sklearn.linear_model import LogisticRegression
+    from sklearn.preprocessing import StandardScaler
+
+    z, y, g = _blobs()
+    config = BaselineConfig(stride=1, lr_c=(0.5,), n_jobs=1)
+    fitted = fit_baseline(LOGISTIC_REGRESSION, z, y, g, config)
+    scaler = StandardScaler().fit(z)
+    reference = LogisticRegression(C=0.5, max_iter=1000).fit(scaler.transform(z), y)
+    np.testing.assert_allclose(fitted.estimator.predict_proba(z), reference.predict_proba(scaler.transform(z)),
+                               atol=1e-6)
+
+
+def test_svm_stride_caps_its_training_frames():
+    config = BaselineConfig(stride=6, svm_max_frames=4000)
+    assert training_stride(RANDOM_FOREST, 216_000, config) == 6
+    assert training_stride(SVM, 216_000, config) == 54
+    assert len(range(0, 216_000, 54)) <= 4000
+    assert training_stride(SVM, 1000, config) == 6
+
+
+def test_baseline_input_errors_name_the_argument():
+    z, y, g = _blobs()
+    with pytest.raises(ValueError, match="name must be one of"):
+        fit_baseline("kNN", z, y, g)
+    bad = z.copy()
+    bad[5, 2] = np.nan
+    with pytest.raises(ValueError, match="row 5, column 2"):
+        fit_baseline(LOGISTIC_REGRESSION, bad, y, g)
+    with pytest.raises(ValueError, match="labels must have shape"):
+        fit_baseline(LOGISTIC_REGRESSION, z, y[:-1], g)
+    with pytest.raises(ValueError, match="single class"):
+        fit_baseline(LOGISTIC_REGRESSION, z, np.zeros_like(y), g)
+    with pytest.raises(ValueError, match="two episodes"):
+        fit_baseline(LOGISTIC_REGRESSION, z, y, np.zeros_like(g))
+    with pytest.raises(ValueError, match="cv_folds"):
+        fit_baseline(LOGISTIC_REGRESSION, z, y, g, BaselineConfig(cv_folds=1))
+
+
+def test_svm_subsample_cost_rows():
+    z, y, _ = _blobs()
+    rows = svm_subsample_cost(z, y, z, y, sizes=(60, 120, 10_000))
+    assert [r["n_train_frames"] for r in rows] == [60, 120]
+    assert all(r["fit_seconds"] >= 0 and r["n_support"] > 0 and 0 <= r["accuracy"] <= 1 for r in rows)
+
+
+def _one_frame_dataset(ego_y, neighbours):
+    """A dataset of len(ego_y) frames of one episode, ego at x = 0, with neighbour tracks ``[(x, y) or None]``."""
+    n = len(ego_y)
+    m = len(neighbours[0])
+    frames = {
+        "episode": np.zeros(n, np.int64), "frame": np.arange(n), "time": np.arange(n) / 60.0,
+        "ego_px": np.zeros(n), "ego_py": np.asarray(ego_y, float), "ego_psi": np.zeros(n), "ego_vx": np.full(n, 20.0),
+        "ego_vy": np.zeros(n), "mode": np.zeros(n, np.int64), "label": np.zeros(n, np.int64),
+        "driver": np.zeros(n, np.int64), "session": np.zeros(n, np.int64),
+    }
+    for i in range(m):
+        tracked = np.array([row[i] is not None for row in neighbours])
+        xy = np.array([row[i] if row[i] is not None else (0.0, 0.0) for row in neighbours], float)
+        frames[f"nb{i}_present"] = tracked
+        frames[f"nb{i}_tracked"] = tracked
+        for q, col in (("x", 0), ("y", 1)):
+            frames[f"nb{i}_{q}"] = xy[:, col]
+            frames[f"nb{i}_track_{q}"] = xy[:, col]
+        for q in ("vx", "vy"):
+            frames[f"nb{i}_{q}"] = np.zeros(n)
+            frames[f"nb{i}_track_{q}"] = np.zeros(n)
+    episodes = {"episode": [0], "driver": [0], "session": [0], "n_frames": [n]}
+    return Dataset(frames, episodes, {"dt": 1 / 60, "n_neighbours": m})
+
+
+def test_scenario_counts_tracked_vehicles_within_50_m():
+    data = _one_frame_dataset(
+        [1.85, 1.85, 5.55],
+        [[(30.0, 1.85), (-49.0, 5.55), None], [(51.0, 1.85), (0.0, 5.55), (40.0, 30.0)], [None, None, None]],
+    )
+    # frame 1: 51 m is out; (40, 28.15) is sqrt(40^2 + 28.15^2) = 48.9 m, in
+    np.testing.assert_array_equal(scenario_of_frames(data), [2, 2, 0])
+
+
+def test_lateral_offset_from_the_lane_centre():
+    data = _one_frame_dataset([1.85, 2.35, 5.0, 7.4], [[None]] * 4)
+    np.testing.assert_allclose(lateral_offsets(data), [0.0, 0.5, 5.0 - 5.55, 7.4 - 5.55], atol=1e-6)
+
+
+def test_targets_table_flags_each_target():
+    models = ["SVM", "RF", "LR", HYBRID_FILTERED, HYBRID_SMOOTHED]
+    headline = pd.DataFrame({
+        "model": models,
+        "accuracy_vs_label": [0.90, 0.95, 0.84, 0.96, 0.97],
+        "balanced_accuracy_vs_label": [0.80, 0.85, 0.70, 0.89, 0.87],
+        "balanced_accuracy_vs_mode": [0.80, 0.84, 0.70, 0.86, 0.88],
+        "detection_rate": [1.0] * 5, "mean_anticipation_s": [2.0] * 4 + [1.0],
+        "false_alarms_per_10_min": [0.5] * 3 + [2.0, 0.5], "ece_vs_mode": [0.01] * 3 + [0.04, 0.2],
+    })
+    t = targets_table(headline)
+    regime = t[t["target"].str.startswith("baseline accuracy")].set_index("model")
+    assert regime["met"].to_dict() == {"SVM": True, "RF": False, "LR": False}
+    np.testing.assert_allclose(regime.loc["RF", "by"], 0.03)
+    margin = t[t["target"].str.contains("over the best baseline")]
+    vs_label = margin[margin["target"].str.contains("vs labels")].set_index("model")
+    np.testing.assert_allclose(vs_label["value"], [0.04, 0.02])
+    assert vs_label["met"].tolist() == [True, False]
+    vs_mode = margin[margin["target"].str.contains("vs modes")].set_index("model")
+    assert vs_mode["met"].tolist() == [False, True]
+    rest = t[t["model"].eq(HYBRID_FILTERED) & ~t["target"].str.contains("best baseline")].set_index("target")
+    assert rest["met"].tolist() == [True, True, False, True]
+
+
+@pytest.mark.slow
+def test_reproduce_quick_writes_every_file(tmp_path):
+    from hybrid.cli import main
+
+    out = tmp_path / "results"
+    assert main(["reproduce", "--quick", "--out", str(out), "--no-progress"]) == 0
+    for name in TABLES:
+        for suffix in (".csv", ".md"):
+            path = out / "tables" / f"{name}{suffix}"
+            assert path.is_file() and path.stat().st_size > 0, path
+    for name in FIGURES:
+        path = out / "figures" / f"{name}.png"
+        assert path.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n", path
+    summary = json.loads((out / "results.json").read_text())
+    models = {row["model"] for row in summary["headline"]}
+    assert {"SVM", "RF", "LR", HYBRID_FILTERED, HYBRID_SMOOTHED} <= models
+    for row in summary["headline"]:
+        assert 0.0 <= row["accuracy_vs_label"] <= 1.0
+    report = (out / "report.md").read_text()
+    for name in FIGURES:
+        assert f"figures/{name}.png" in report
+    table_one = pd.read_csv(out / "tables" / "table_one.csv")
+    assert set(table_one["metric"]) == {"T_P", "dT_P", "dT_LC", "TTC_P", "TTC_LC", "THW_P", "THW_LC"}
+    assert not list(out.rglob(".tmp-*"))
