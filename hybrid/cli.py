@@ -134,7 +134,8 @@ def _fit_recorded(args) -> int:
             dataset = read_ngsim(args.ngsim if len(args.ngsim) > 1 else args.ngsim[0], location=args.location)
             source = {"format": "NGSIM", "paths": [str(p) for p in args.ngsim], "location": args.location}
     except (FileNotFoundError, ValueError) as err:
-        return fail(err)
+        hint = " (on the command line: --any-frame-rate)" if "expected_frame_rate=None" in str(err) else ""
+        return fail(f"{err}{hint}")
     if dataset.n_episodes == 0:
         return fail("the recording holds no episode long enough to use (see its import summary)")
     from .recorded_fit import dataset_posterior, fit_recorded, manoeuvre_evaluation

@@ -100,6 +100,10 @@ def test_bad_input_gets_a_clear_error_and_exit_code_2(tmp_path, capsys, run):
     err = capsys.readouterr().err
     assert "01_tracks.csv" in err and "laneId" in err
 
+    fast = write_recording(tmp_path / "fast", frame_rate=60.0)
+    assert main(["fit-recorded", "--highd", str(fast), "--out", str(tmp_path / "out")]) == 2
+    assert "expected 25 Hz" in (err := capsys.readouterr().err) and "--any-frame-rate" in err
+
     assert main(["fit-recorded", "--highd", str(prefix), "--window", "60", "--out", str(tmp_path / "out")]) == 2
     assert "no episode is as long as a window of 60 s" in capsys.readouterr().err
 
