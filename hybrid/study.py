@@ -7,7 +7,8 @@ parameters come from cross-validation over the training session's episodes (``hy
 * ``Guard``: the toolkit's static guard classifier (``StaticIntentClassifier``, the study's LR in JAX);
 * ``Hybrid (filtered)`` and ``Hybrid (smoothed)``: the hybrid model's posterior (guard + mode dynamics), causal and
   offline, fitted on the training session's button labels (``objective="supervised"``; the drivers' missed
-  PREPARE presses make KEEP -> CHANGE label steps, so the model's graph allows that edge).
+  PREPARE presses make KEEP -> CHANGE label steps, so the model's graph allows the switches the labels make,
+  ``label_graph``).
 
 Every model is scored per frame against the drivers' labels (what the study had) and against the true modes
 (what the simulator adds); per manoeuvre against the lane-exit moment of the ego's bounding box. The pooled
@@ -47,7 +48,7 @@ from .metrics import (
     scenario_accuracy_table,
 )
 from .model import HybridModel
-from .modes import three_mode_graph
+from .modes import ModeGraph, three_mode_graph
 from .recorded import dataset_features
 from .timing_table import study_table
 
@@ -102,7 +103,7 @@ class StudyScale:
 
 PAPER_SCALE = StudyScale()
 QUICK_SCALE = StudyScale(
-    name="quick", session_hours=0.05, episode_seconds=60.0, fit_steps=15, polish_steps=5, batch_size=3,
+    name="quick", session_hours=0.05, episode_seconds=60.0, fit_steps=20, polish_steps=0, batch_size=3,
     baselines=BaselineConfig(svm_max_frames=1500, rf_trees=40), svm_sizes=(500, 1000), global_models=False,
 )
 
@@ -159,12 +160,23 @@ def episode_arrays(dataset: Dataset):
     )
 
 
+def label_graph(labels) -> ModeGraph:
+    """The study's graph plus every switch the button labels ``[E, T]`` make (a missed PREPARE press gives
+    KEEP -> CHANGE, a PREPARE pressed before the end of a change CHANGE -> PREPARE), so that a supervised fit
+    on the labels is possible."""
+    graph = three_mode_graph(allow_keep_to_change=True)
+    labels = np.asarray(labels)
+    seen = np.zeros_like(graph.allowed)
+    seen[labels[..., :-1].ravel(), labels[..., 1:].ravel()] = True
+    return graph._replace(allowed=graph.allowed | seen)
+
+
 def fit_hybrid(train: Dataset, scale: StudyScale, seed: int = 0) -> tuple[HybridModel, float]:
     """The hybrid model fitted on ``train``'s button labels; returns ``(model, fit seconds)``."""
     import jax
 
-    model = HybridModel(graph=three_mode_graph(allow_keep_to_change=True), dt=train.dt)
     states, positions, velocities, present, labels = episode_arrays(train)
+    model = HybridModel(graph=label_graph(labels), dt=train.dt)
     start = time.perf_counter()
     episodes = model.episodes(states, positions, velocities, present, labels=labels)
     model.fit(episodes, objective="supervised", n_steps=scale.fit_steps, polish_steps=scale.polish_steps,

@@ -182,3 +182,14 @@ def test_reproduce_quick_writes_every_file(tmp_path):
     table_one = pd.read_csv(out / "tables" / "table_one.csv")
     assert set(table_one["metric"]) == {"T_P", "dT_P", "dT_LC", "TTC_P", "TTC_LC", "THW_P", "THW_LC"}
     assert not list(out.rglob(".tmp-*"))
+
+
+def test_label_graph_adds_the_switches_the_labels_make():
+    from hybrid.modes import three_mode_graph
+    from hybrid.study import label_graph
+
+    labels = np.array([[0, 0, 1, 2, 1, 2, 0], [0, 2, 2, 0, 0, 0, 0]])
+    allowed = label_graph(labels).allowed
+    expected = three_mode_graph(allow_keep_to_change=True).allowed.copy()
+    expected[2, 1] = True
+    np.testing.assert_array_equal(allowed, expected)
