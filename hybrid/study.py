@@ -286,6 +286,30 @@ def frame_scores_table(ev: Evaluation) -> pd.DataFrame:
     return table[["model", "reference", "grouping", "group", "n_frames", "accuracy", "balanced_accuracy", "macro_f1"]]
 
 
+def false_alarm_kinds(ev: Evaluation, prediction, alarms, after_exit: float = 3.0) -> dict:
+    """Where each false alarm starts: within ``after_exit`` seconds after a lane exit of its episode (the end of
+    a change), in an alert during which the true mode leaves KEEP (an intention the driver then gave up), or in
+    plain lane keeping. Returns counts ``false_alarms_after_change``, ``false_alarms_with_intent``,
+    ``false_alarms_plain``."""
+    f = ev.frames
+    episode, t, mode = f["episode"].to_numpy(), f["time"].to_numpy(), f["mode"].to_numpy()
+    alert = np.asarray(prediction) != 0
+    exits = ev.exits.groupby("episode")["exit_time"].apply(np.asarray).to_dict()
+    kinds = {"false_alarms_after_change": 0, "false_alarms_with_intent": 0, "false_alarms_plain": 0}
+    for start in alarms.start_index:
+        stop = start
+        while stop < len(alert) and alert[stop] and episode[stop] == episode[start]:
+            stop += 1
+        before = exits.get(episode[start], np.zeros(0))
+        if np.any((before <= t[start]) & (before >= t[start] - after_exit)):
+            kinds["false_alarms_after_change"] += 1
+        elif np.any(mode[start:stop] != 0):
+            kinds["false_alarms_with_intent"] += 1
+        else:
+            kinds["false_alarms_plain"] += 1
+    return kinds
+
+
 def manoeuvre_table(ev: Evaluation) -> tuple[pd.DataFrame, dict]:
     """Lane-change detection, anticipation and false alarms per model; and each model's per-manoeuvre rows."""
     f = ev.frames
@@ -296,7 +320,7 @@ def manoeuvre_table(ev: Evaluation) -> tuple[pd.DataFrame, dict]:
         alarms = false_alarms(f["time"], pred, f["mode"], ev.exits["exit_time"], episode=f["episode"],
                               exit_episode=ev.exits["episode"])
         per_change[name] = det.assign(episode=ev.exits["episode"].to_numpy(), exit_time=ev.exits["exit_time"])
-        rows.append({"model": name, **manoeuvre_summary(det, alarms)})
+        rows.append({"model": name, **manoeuvre_summary(det, alarms), **false_alarm_kinds(ev, pred, alarms)})
     table = pd.DataFrame(rows)
     table["false_alarms_per_10_min"] = table["false_alarms_per_hour"] / 6.0
     return table, per_change

@@ -193,3 +193,24 @@ def test_label_graph_adds_the_switches_the_labels_make():
     expected = three_mode_graph(allow_keep_to_change=True).allowed.copy()
     expected[2, 1] = True
     np.testing.assert_array_equal(allowed, expected)
+
+
+def test_false_alarm_kinds_on_a_hand_made_episode():
+    from hybrid.metrics import false_alarms
+    from hybrid.study import Evaluation, false_alarm_kinds
+
+    t = np.arange(0, 30, 0.5)
+    mode = np.zeros(t.size, int)
+    mode[(t >= 20) & (t < 22)] = 1  # an intention given up: no lane exit follows
+    pred = np.zeros(t.size, int)
+    pred[(t >= 5) & (t < 6)] = 1  # plain false alarm
+    pred[(t >= 12) & (t < 13)] = 2  # 1 s after the lane exit at 11 s
+    pred[(t >= 19.5) & (t < 21)] = 1  # starts in KEEP, overlaps the intention
+    frames = pd.DataFrame({"episode": 0, "time": t, "mode": mode})
+    exits = pd.DataFrame({"episode": [0], "exit_time": [11.0]})
+    ev = Evaluation(frames, exits=exits)
+    alarms = false_alarms(t, pred, mode, exits["exit_time"], episode=frames["episode"],
+                          exit_episode=exits["episode"], max_horizon=2.0)
+    assert alarms.count == 3
+    assert false_alarm_kinds(ev, pred, alarms) == {
+        "false_alarms_after_change": 1, "false_alarms_with_intent": 1, "false_alarms_plain": 1}
