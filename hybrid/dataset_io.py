@@ -17,8 +17,6 @@ from __future__ import annotations
 
 import hashlib
 import json
-import os
-import tempfile
 from pathlib import Path
 
 import numpy as np
@@ -26,6 +24,7 @@ import pyarrow as pa
 import pyarrow.parquet as pq
 
 from .dataset import Dataset, concatenate, frame_units
+from .files import atomic_write
 
 SCHEMA = "hybrid-intent/dataset"
 SCHEMA_VERSION = 1
@@ -40,26 +39,14 @@ def _sha256(path: Path) -> str:
     return digest.hexdigest()
 
 
-def _atomic_write_bytes(path: Path, write) -> None:
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=".tmp-", suffix=path.suffix)
-    os.close(fd)
-    try:
-        write(tmp)
-        os.replace(tmp, path)
-    finally:
-        if os.path.exists(tmp):
-            os.remove(tmp)
-
-
 def _write_table(columns: dict, path: Path) -> None:
     table = pa.table({k: np.asarray(v) for k, v in columns.items()})
-    _atomic_write_bytes(path, lambda tmp: pq.write_table(table, tmp, compression="zstd"))
+    atomic_write(path, lambda tmp: pq.write_table(table, tmp, compression="zstd"))
 
 
 def _write_manifest(root: Path, manifest: dict) -> None:
     text = json.dumps(manifest, indent=1, sort_keys=False, default=_json_default)
-    _atomic_write_bytes(root / MANIFEST, lambda tmp: Path(tmp).write_text(text))
+    atomic_write(root / MANIFEST, lambda tmp: Path(tmp).write_text(text))
 
 
 def _json_default(value):

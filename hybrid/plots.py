@@ -2,8 +2,6 @@
 
 from __future__ import annotations
 
-import os
-import tempfile
 from pathlib import Path
 
 import matplotlib
@@ -16,23 +14,17 @@ from dynamics.controllers import MODE_NAMES
 from dynamics.road import Road
 from dynamics.state import PSI, PY, ROLL, STEER, VX
 
+from .files import atomic_write
+
 MODE_COLOURS = ("#dfe8f5", "#fbe3c4", "#f6c9c9")
 
 
 def save_figure(fig, path) -> Path:
-    """Save ``fig`` to ``path`` atomically (temporary file in the same folder, then rename)."""
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(dir=path.parent, suffix=path.suffix, prefix=".tmp-")
-    os.close(fd)
+    """Save ``fig`` to ``path`` atomically (temporary file in the same folder, then rename) and close it."""
     try:
-        fig.savefig(tmp, dpi=130, bbox_inches="tight")
-        os.replace(tmp, path)
+        return atomic_write(path, lambda tmp: fig.savefig(tmp, dpi=130, bbox_inches="tight"))
     finally:
-        if os.path.exists(tmp):
-            os.remove(tmp)
-    plt.close(fig)
-    return path
+        plt.close(fig)
 
 
 def shade_modes(ax, time, modes) -> None:

@@ -21,37 +21,11 @@ table, posterior traces around lane changes, the anticipation figure and a summa
 from __future__ import annotations
 
 import json
-import math
-import os
-import tempfile
 from pathlib import Path
 
 import numpy as np
 
-
-def _atomic(path: Path, write) -> Path:
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=".tmp-", suffix=path.suffix)
-    os.close(fd)
-    try:
-        write(tmp)
-        os.replace(tmp, path)
-    finally:
-        if os.path.exists(tmp):
-            os.remove(tmp)
-    return path
-
-
-def _json_value(value):
-    if isinstance(value, dict):
-        return {str(k): _json_value(v) for k, v in value.items()}
-    if isinstance(value, list | tuple):
-        return [_json_value(v) for v in value]
-    if isinstance(value, np.generic):
-        value = value.item()
-    if isinstance(value, float) and not math.isfinite(value):
-        return None
-    return value
+from .files import atomic_write, json_safe
 
 
 def posterior_table(dataset, filtered, smoothed, mode_names):
@@ -103,11 +77,11 @@ def write_recorded_report(
     table = posterior_table(dataset, filtered, smoothed, names)
     posterior_path = out / f"posterior.{posterior_format}"
     if posterior_format == "parquet":
-        _atomic(posterior_path, lambda tmp: table.to_parquet(tmp, index=False))
+        atomic_write(posterior_path, lambda tmp: table.to_parquet(tmp, index=False))
     else:
-        _atomic(posterior_path, lambda tmp: table.to_csv(tmp, index=False))
+        atomic_write(posterior_path, lambda tmp: table.to_csv(tmp, index=False))
     files["posterior"] = str(posterior_path)
-    files["lane_changes"] = str(_atomic(out / "lane_changes.csv", lambda tmp: detections.to_csv(tmp, index=False)))
+    files["lane_changes"] = str(atomic_write(out / "lane_changes.csv", lambda tmp: detections.to_csv(tmp, index=False)))
 
     figures = []
     bounds = dataset.episode_bounds
@@ -147,12 +121,12 @@ def write_recorded_report(
         "import_summary": {k: v for k, v in dataset.meta.get("import_summary", {}).items() if k != "per_recording"},
         "files": files,
     }
-    full = _json_value(full)
+    full = json_safe(full)
     files["summary"] = str(out / "summary.json")
     files["summary_markdown"] = str(out / "summary.md")
-    full["files"] = _json_value(files)
-    _atomic(out / "summary.json", lambda tmp: Path(tmp).write_text(json.dumps(full, indent=2) + "\n"))
-    _atomic(out / "summary.md", lambda tmp: Path(tmp).write_text(_markdown(full)))
+    full["files"] = json_safe(files)
+    atomic_write(out / "summary.json", lambda tmp: Path(tmp).write_text(json.dumps(full, indent=2) + "\n"))
+    atomic_write(out / "summary.md", lambda tmp: Path(tmp).write_text(_markdown(full)))
     return full
 
 

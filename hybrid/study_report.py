@@ -13,9 +13,6 @@ Every file is written atomically (a temporary file in the same folder, then a re
 from __future__ import annotations
 
 import json
-import math
-import os
-import tempfile
 from dataclasses import asdict
 from pathlib import Path
 
@@ -26,6 +23,7 @@ from dynamics.controllers import MODE_NAMES
 
 from . import study_figures as figures
 from .baselines import BASELINES, LOGISTIC_REGRESSION
+from .files import atomic_text, json_safe
 from .metrics import KSResult, scenario_accuracy_table
 from .modes import three_mode_graph
 from .study import HYBRID_FILTERED, HYBRID_SMOOTHED, StudyResult
@@ -49,19 +47,6 @@ TABLES = (
     "confusion_vs_mode", "lateral_offset_ks", "individual_vs_global", "svm_subsampling", "fits",
     "out_of_family_headline", "out_of_family_targets", "out_of_family_frame_scores", "out_of_family_manoeuvres",
 )
-
-
-def _atomic_text(path: Path, text: str) -> Path:
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=".tmp-", suffix=path.suffix)
-    try:
-        with os.fdopen(fd, "w") as handle:
-            handle.write(text)
-        os.replace(tmp, path)
-    finally:
-        if os.path.exists(tmp):
-            os.remove(tmp)
-    return path
 
 
 def _long(tables: dict, key: str = "model") -> pd.DataFrame:
@@ -200,18 +185,6 @@ def _table_files(result: StudyResult) -> dict:
     return files
 
 
-def _jsonable(value):
-    if isinstance(value, dict):
-        return {str(k): _jsonable(v) for k, v in value.items()}
-    if isinstance(value, list | tuple):
-        return [_jsonable(v) for v in value]
-    if isinstance(value, np.generic):
-        value = value.item()
-    if isinstance(value, float) and not math.isfinite(value):
-        return None
-    return value
-
-
 def write_study(result: StudyResult, out) -> dict:
     """Write every table, figure, ``results.json`` and ``report.md`` of ``result`` under ``out``.
 
@@ -225,9 +198,9 @@ def write_study(result: StudyResult, out) -> dict:
     written = {}
     tables = _table_files(result)
     for name, table in tables.items():
-        written[f"{name}.csv"] = _atomic_text(out / "tables" / f"{name}.csv", table.to_csv(index=table.index.name
+        written[f"{name}.csv"] = atomic_text(out / "tables" / f"{name}.csv", table.to_csv(index=table.index.name
                                                                                              is not None))
-        written[f"{name}.md"] = _atomic_text(out / "tables" / f"{name}.md", _markdown(table) + "\n")
+        written[f"{name}.md"] = atomic_text(out / "tables" / f"{name}.md", _markdown(table) + "\n")
     figure_paths = write_figures(result, out)
     written.update({f"{k}.png": v for k, v in figure_paths.items()})
     summary = {
@@ -241,8 +214,8 @@ def write_study(result: StudyResult, out) -> dict:
     if "out_of_family_headline" in result.tables:
         summary["out_of_family_headline"] = result.tables["out_of_family_headline"].to_dict(orient="records")
         summary["out_of_family_targets"] = result.tables["out_of_family_targets"].to_dict(orient="records")
-    written["results.json"] = _atomic_text(out / "results.json", json.dumps(_jsonable(summary), indent=2) + "\n")
-    written["report.md"] = _atomic_text(out / "report.md", report_markdown(result, tables, figure_paths, out))
+    written["results.json"] = atomic_text(out / "results.json", json.dumps(json_safe(summary), indent=2) + "\n")
+    written["report.md"] = atomic_text(out / "report.md", report_markdown(result, tables, figure_paths, out))
     return written
 
 
