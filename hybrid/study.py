@@ -50,6 +50,8 @@ from .metrics import (
 from .model import HybridModel
 from .modes import ModeGraph, three_mode_graph
 from .recorded import dataset_features
+from .scenarios import ScenarioConfig
+from .simulator import SimulatorConfig
 from .timing_table import study_table
 
 GUARD, HYBRID_FILTERED, HYBRID_SMOOTHED = "Guard", "Hybrid (filtered)", "Hybrid (smoothed)"
@@ -464,13 +466,14 @@ def run_study(scale: StudyScale = PAPER_SCALE, seed: int = 0, data: Dataset | No
         bar.set_postfix_str(text)
 
     on_stage("simulating")
+    config = SimulatorConfig(scenario=ScenarioConfig(duration=scale.episode_seconds))
     if data is None:
         data = simulate_dataset(seed, session_plan(scale.n_drivers, 2, scale.session_hours, scale.episode_seconds),
-                                DEFAULT_POPULATION[: scale.n_drivers])
+                                DEFAULT_POPULATION[: scale.n_drivers], config)
     oof = out_of_family_data
     if oof is None and scale.out_of_family_drivers:
         plan = session_plan(scale.out_of_family_drivers, 2, scale.session_hours, scale.episode_seconds)
-        oof = simulate_dataset(seed + 1, plan, OUT_OF_FAMILY_POPULATION[: scale.out_of_family_drivers])
+        oof = simulate_dataset(seed + 1, plan, OUT_OF_FAMILY_POPULATION[: scale.out_of_family_drivers], config)
     _check_sessions(data, "data")
     done("simulate")
     on_stage("Table I and lateral offsets")

@@ -42,7 +42,8 @@ def _checked(probabilities, labels) -> tuple[np.ndarray, np.ndarray]:
         i = int(np.flatnonzero(np.abs(sums - 1.0) > SUM_TOLERANCE)[0])
         raise ValueError(f"each row of probabilities must sum to 1, row {i} sums to {sums[i]:.6g}")
     y = as_modes(labels, "labels", n_modes=p.shape[1], length=p.shape[0])
-    return p, y
+    # rows within the tolerance (float32 posteriors) are renormalised, as scikit-learn's checks are tighter
+    return p / sums[:, None], y
 
 
 def brier_score(probabilities, labels) -> float:
