@@ -2,8 +2,9 @@
 controller + vehicle), float32, 60-s episodes at 60 Hz; beside it highway-env's ``highway-fast-v0``; and the memory
 of streaming a dataset to disk.
 
-Run: ``python benchmarks/bench_simulator.py [--episodes 256] [--stream-episodes 512]``. The sharded figure runs in
-a subprocess with ``--xla_force_host_platform_device_count`` set to the core count.
+Run: ``python benchmarks/bench_simulator.py [--episodes 1024] [--stream-episodes 1024]``. Each device count runs in
+its own subprocess (``--xla_force_host_platform_device_count``: 1 and the core count); so does the stream to disk,
+sharded over all cores, whose peak resident memory is that process's own.
 """
 
 from __future__ import annotations
@@ -80,7 +81,7 @@ def measure_stream(n_episodes: int) -> dict:
     plan = session_plan(5, 1, n_episodes / 5 / 60)
     with tempfile.TemporaryDirectory() as tmp:
         t0 = time.perf_counter()
-        summary = generate_dataset(Path(tmp) / "d", 0, plan, episodes_per_chunk=128, progress=False)
+        summary = generate_dataset(Path(tmp) / "d", 0, plan, episodes_per_chunk=256, progress=False)
         seconds = time.perf_counter() - t0
         size = sum(p.stat().st_size for p in Path(tmp).rglob("*.parquet"))
     peak = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
@@ -88,24 +89,30 @@ def measure_stream(n_episodes: int) -> dict:
             "peak_rss_mib": peak, "parquet_mib": size / 2**20, "collision_free": summary["collision_free_fraction"]}
 
 
+def _worker(flag: str, n: int, devices: int) -> dict:
+    env = {**os.environ, "XLA_FLAGS": f"--xla_force_host_platform_device_count={devices}", "PYTHONPATH": str(ROOT)}
+    out = subprocess.run([sys.executable, __file__, flag, "--episodes", str(n)], env=env, capture_output=True,
+                         text=True, check=True)
+    return json.loads(out.stdout.strip().splitlines()[-1])
+
+
 def main() -> None:
     parser = argparse.ArgumentParser()
-    parser.add_argument("--episodes", type=int, default=256)
-    parser.add_argument("--stream-episodes", type=int, default=512)
+    parser.add_argument("--episodes", type=int, default=1024)
+    parser.add_argument("--stream-episodes", type=int, default=1024)
     parser.add_argument("--worker", action="store_true", help=argparse.SUPPRESS)
+    parser.add_argument("--stream-worker", action="store_true", help=argparse.SUPPRESS)
     args = parser.parse_args()
     if args.worker:
         print(json.dumps(measure_simulator(args.episodes)))
         return
+    if args.stream_worker:
+        print(json.dumps(measure_stream(args.episodes)))
+        return
     cores = os.cpu_count() or 1
-    runs = {}
-    for n in (1, cores):
-        env = {**os.environ, "XLA_FLAGS": f"--xla_force_host_platform_device_count={n}", "PYTHONPATH": str(ROOT)}
-        out = subprocess.run([sys.executable, __file__, "--worker", "--episodes", str(args.episodes)], env=env,
-                             capture_output=True, text=True, check=True)
-        runs[n] = json.loads(out.stdout.strip().splitlines()[-1])
+    runs = {n: _worker("--worker", args.episodes, n) for n in (1, cores)}
     highway = measure_highway_env()
-    stream = measure_stream(args.stream_episodes)
+    stream = _worker("--stream-worker", args.stream_episodes, cores)
     machine = machine_description()
     payload = {"machine": machine, "simulator": runs, "highway_env": highway, "stream": stream,
                "targets": {"sharded_episode_steps_per_s": 5e6, "ratio_to_highway_env": 1e4, "stream_peak_gb": 2}}
@@ -119,7 +126,8 @@ def main() -> None:
     else:
         rows.append(["highway-env", "not measured", str(highway.get("error") if highway else "")])
     stream_rate = stream["frames"] / stream["seconds"] / 1e6
-    rows.append([f"stream {stream['episodes']} episodes to Parquet", f"{stream_rate:.3f} M",
+    rows.append([f"stream {stream['episodes']} episodes to Parquet ({cores} devices, chunks of 256)",
+                 f"{stream_rate:.3f} M",
                  f"peak RSS {stream['peak_rss_mib']:.0f} MiB, {stream['parquet_mib']:.0f} MiB on disk"])
     table = markdown_table(["what", "episode-steps/s", "notes"], rows)
     append_results("Batch simulator", machine, table,

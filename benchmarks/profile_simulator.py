@@ -94,32 +94,41 @@ def main() -> None:
     rows.append(("full step: one simulate_batch block program (all below, scenarios, labels, recorded outputs)",
                  full / (b * t) * 1e6, compile_s))
 
-    keys = jax.vmap(jax.random.key)(jnp.arange(b))
-    draw_keys = jax.vmap(sim._draw_keys)(keys)
+    key_words = jax.vmap(lambda i: jax.random.key_data(jax.random.key(i)))(jnp.arange(b))
     block = sim.BLOCK_STEPS
-
-    def draws_step(c, inputs):
-        dk, k = inputs
-        e = sim._ego_draws(dk.ego, k, block, 2, 3, jnp.float32)
-        s = sim._sensor_draws(jax.random.fold_in(dk.sensor, k), (block,), jnp.float32)
-        return c + e.noise.sum() + e.mode_gumbel.sum() + s.noise.sum() + s.uniform.sum()
-
     n_blocks = t // block  # n_blocks iterations of a block's draws: the time per B * T is the cost per step
-    timeit("random draws, per block of 60 steps (ego noise, Gumbel, sensor noise and misses)", draws_step,
-           (per_step(draw_keys)[:n_blocks], steps[:n_blocks]), jnp.zeros(b))
+
+    @jax.jit
+    def all_draws(words):
+        def one_block(c, k):
+            frames = k * block + jnp.arange(block, dtype=jnp.int32)
+            e = sim._ego_draws(words, frames, 2, 3, jnp.float32)
+            s = sim._sensor_draws(words, frames + 1, jnp.float32)
+            return c + e.noise.sum(0)[:, 0] + e.mode_gumbel.sum(0)[:, 0] + s.noise.sum(0)[:, 0, 0] + s.uniform.sum(
+                0)[:, 0], None
+        return jax.lax.scan(one_block, jnp.zeros(b), jnp.arange(n_blocks))[0]
+
+    t0 = time.perf_counter()
+    jax.block_until_ready(all_draws(key_words))
+    compile_s = time.perf_counter() - t0
+    best = min(_timed(lambda: all_draws(key_words)) for _ in range(5))
+    rows.append(("random draws (counter-based Threefry: ego noise, Gumbel, sensor noise and misses)",
+                 best / (b * t) * 1e6, compile_s))
 
     tracks0 = jax.tree_util.tree_map(lambda a: jnp.broadcast_to(a, (b, MAX_NEIGHBOURS, *jnp.shape(a))),
                                      initial_axis_track_carry(sensing[2]))
-    sensor_draws = jax.vmap(lambda k: sim._sensor_draws(k, (t,), jnp.float32))(keys)
-    sensor_draws = jax.tree_util.tree_map(lambda a: jnp.moveaxis(a, 1, 0), sensor_draws)
+    tracker = jax.tree_util.tree_map(
+        lambda a: jnp.broadcast_to(a, (t, b, MAX_NEIGHBOURS, 2) if jnp.ndim(a) else (t, b, MAX_NEIGHBOURS)),
+        sensing[2])
+    sensor_draws = sim._sensor_draws(key_words, jnp.arange(t, dtype=jnp.int32), jnp.float32)
 
     def sense_step(c, inputs):
-        ego, sc, pos, speed, d = inputs
-        c, _, _ = sim._sense(ego, sc, pos[:, 0], speed[:, 0], c, d, sensing, config.road)
+        ego, sc, pos, speed, d, tr = inputs
+        c, _, _ = sim._sense(ego, sc, pos[:, 0], speed[:, 0], c, d, sensing, tr, config.road)
         return c
 
     timeit("sensor + 3 per-axis Kalman track updates", sense_step,
-           (x, per_step(scenarios), positions, speeds, sensor_draws), tracks0)
+           (x, per_step(scenarios), positions, speeds, sensor_draws, tracker), tracks0)
 
     def feature_step(c, inputs):
         ego, tm, tr = inputs
@@ -139,13 +148,15 @@ def main() -> None:
 
     def control_step(c, inputs):
         q, ego, ctx, drv = inputs
-        return c + controller(q, ego, ctx, drv.controls, vehicle).sum()
+        control = controller(q, ego, ctx, drv.controls, vehicle)
+        return c + control[0] + control[1]
 
     timeit("mode controller", control_step, (mode, x, contexts, per_step(drivers)), jnp.zeros(b))
 
     def vehicle_step(c, inputs):
         ego, control = inputs
-        return c + rk4_step(ego, control, vehicle, config.dt).sum()
+        x_next = rk4_step(ego, control, vehicle, config.dt)
+        return c + sum(x_next[i] for i in range(8))  # components apart, as the simulator carries them
 
     timeit("vehicle RK4 step", vehicle_step, (x, u), jnp.zeros(b))
 

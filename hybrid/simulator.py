@@ -3,7 +3,8 @@
 One step of one episode (``_scene_step`` then a driver update):
 
 1. the sensor measures every neighbour within range (position and velocity, noise, missed detections);
-2. one Kalman filter per neighbour updates its track (``estimation.track_step``);
+2. one Kalman filter per neighbour updates its track (constant velocity, measured whole: the closed-form
+   per-axis update ``estimation.axis_track_step``, the same filter as ``estimation.track_step`` for this model);
 3. the features and the driving context are computed from the tracks, not from the truth;
 4. the mode's controller sets steering and acceleration (plus the driver's noise) and the vehicle model steps;
 5. the driver's guard draws the next mode from the features (``jax.random.categorical``; a rule driver decides
@@ -14,7 +15,8 @@ One step of one episode (``_scene_step`` then a driver update):
 This is the frame convention of the hybrid model: the mode recorded at frame k drives the step from k to k+1,
 and the guard at frame k (features z_k) gives the mode of frame k+1. ``lax.scan`` runs over time, ``vmap`` over
 episodes; ``simulate_batch`` splits the episode axis over ``jax.devices()``. Every random draw comes from
-``fold_in(key, episode_index)``, so results do not depend on the batch size or on the device count.
+``fold_in(key, episode_index)`` (in the time loop by counter: frame and stream, ``hybrid.counter_random``), so
+results do not depend on which episodes share a batch or on the device count.
 ``simulate_model_batch`` rolls out a fitted ``HybridModel`` in the same scenes.
 """
 
@@ -38,6 +40,7 @@ from estimation.motion_models import constant_velocity
 from estimation.sensors import measurements_from_draws, position_velocity_sensor
 from estimation.tracks import AxisTrackCarry, TrackerParams, axis_track_step, initial_axis_track_carry, split_axes
 
+from . import counter_random
 from .drivers import GAP_ACCEPTANCE, DriverParams, select_driver
 from .environment import environment
 from .features import FeatureSpec, features, lane_geometry
@@ -147,12 +150,15 @@ def _loop_sensing(config: SimulatorConfig, dtype=None) -> tuple:
 
 
 BLOCK_STEPS = 60
-"""Steps whose random draws are made at once, at the top of each block of the time loop (one call per block
-instead of several small draws per step, which on a CPU cost more than the step's arithmetic)."""
+"""Steps whose random draws are made at once, at the top of each block of the time loop."""
+
+_SENSOR_WORDS = MAX_NEIGHBOURS * 5
+"""Random words of a frame for the sensor (4 noise components and a miss draw per neighbour); the ego's follow
+(its noise, then the Gumbel draws of the mode, each starting at an even word)."""
 
 
 class _EgoDraws(NamedTuple):
-    """One step's random draws for the ego of one episode (``[S, ...]`` for a block of steps).
+    """One step's random draws for the ego of one episode (``[S, B, ...]`` for a block of steps of a batch).
 
     Attributes:
         noise: ``[n]`` standard normal, the ego's noise (steering and acceleration for a population driver).
@@ -165,35 +171,42 @@ class _EgoDraws(NamedTuple):
 
 
 class _SensorDraws(NamedTuple):
-    """One step's sensor draws for one episode: ``noise [M, 4]`` standard normal, ``uniform [M]`` in [0, 1)."""
+    """One frame's sensor draws for one episode: ``noise [M, 4]`` standard normal, ``uniform [M]`` in [0, 1)."""
 
     noise: jnp.ndarray
     uniform: jnp.ndarray
 
 
-class _DrawKeys(NamedTuple):
-    """Keys of an episode's draws: the ego's and the sensor's per block of steps, and the sensor's first step."""
+def _block_words(key_words, frames, n: int, first: int, convert) -> jnp.ndarray:
+    """``convert`` of random words ``first ... first + n - 1`` of ``frames [S]`` for keys ``key_words [B, 2]``,
+    as ``[S, B, n]``.
 
-    ego: jax.Array
-    sensor: jax.Array
-    first: jax.Array
-
-
-def _draw_keys(key) -> _DrawKeys:
-    return _DrawKeys(*jax.random.split(key, 3))
-
-
-def _ego_draws(key, block, n_steps: int, n_noise: int, n_modes: int, dtype) -> _EgoDraws:
-    """Ego draws of steps ``block * n_steps ...`` of one episode, from ``fold_in(key, block)``."""
-    k_noise, k_mode = jax.random.split(jax.random.fold_in(key, block))
-    return _EgoDraws(jax.random.normal(k_noise, (n_steps, n_noise), dtype),
-                     jax.random.gumbel(k_mode, (n_steps, n_modes), dtype))
+    The hash and the conversion run with the episodes along the last axis (``[S, n, B]``), where every operand
+    broadcast into XLA's fused loop is contiguous or constant along it and the loop vectorises (with the
+    small word axis last it was about 15x slower); one transpose at the end.
+    """
+    pairs = jnp.arange(first // 2, first // 2 + (n + 1) // 2, dtype=jnp.uint32)
+    a, b = counter_random.threefry2x32(key_words[None, None, :, 0], key_words[None, None, :, 1],
+                                       frames.astype(jnp.uint32)[:, None, None], pairs[None, :, None])
+    words = jnp.stack([a, b], axis=2).reshape(frames.shape[0], 2 * pairs.shape[0], key_words.shape[0])[:, :n]
+    return jnp.moveaxis(convert(words), 1, 2)
 
 
-def _sensor_draws(key, shape: tuple, dtype) -> _SensorDraws:
-    k_noise, k_miss = jax.random.split(key)
-    return _SensorDraws(jax.random.normal(k_noise, (*shape, MAX_NEIGHBOURS, 4), dtype),
-                        jax.random.uniform(k_miss, (*shape, MAX_NEIGHBOURS), dtype))
+def _ego_draws(key_words, frames, n_noise: int, n_modes: int, dtype) -> _EgoDraws:
+    """Ego draws ``[S, B, ...]`` of ``frames [S]`` for episodes with keys ``key_words [B, 2]``."""
+    first = _SENSOR_WORDS + 1
+    return _EgoDraws(_block_words(key_words, frames, n_noise, first, lambda w: counter_random.normal(w, dtype)),
+                     _block_words(key_words, frames, n_modes, first + n_noise + n_noise % 2,
+                                  lambda w: counter_random.gumbel(w, dtype)))
+
+
+def _sensor_draws(key_words, frames, dtype) -> _SensorDraws:
+    """Sensor draws ``[S, B, ...]`` of ``frames [S]`` for episodes with keys ``key_words [B, 2]``."""
+    n_noise = 4 * MAX_NEIGHBOURS
+    noise = _block_words(key_words, frames, n_noise, 0, lambda w: counter_random.normal(w, dtype))
+    return _SensorDraws(noise.reshape(*noise.shape[:-1], MAX_NEIGHBOURS, 4),
+                        _block_words(key_words, frames, MAX_NEIGHBOURS, n_noise,
+                                     lambda w: counter_random.uniform(w, dtype)))
 
 
 class _Scene(NamedTuple):
@@ -208,13 +221,17 @@ class _Scene(NamedTuple):
     tracked: jnp.ndarray  # [M]
 
 
-def _sense(x, scenario, position, speed, tracks: AxisTrackCarry, draws: _SensorDraws, sensing, road):
-    """Measure the neighbours and update one per-axis Kalman track each: ``(tracks, measurements, detected)``."""
-    sensor, noise_factor, tracker = sensing
+def _sense(x, scenario, position, speed, tracks: AxisTrackCarry, draws: _SensorDraws, sensing, tracker, road):
+    """Measure the neighbours and update one per-axis Kalman track each: ``(tracks, measurements, detected)``.
+
+    ``tracker`` is the ``AxisTrackerParams`` broadcast to one copy per neighbour (``[M, A]`` fields): operands of
+    one shape keep XLA's fused update a plain vectorised loop (a ``[A]`` parameter broadcast inside it is not).
+    """
+    sensor, noise_factor, _ = sensing
     truth = jnp.stack([position, lane_centre(road, scenario.lane).astype(position.dtype), speed,
                        jnp.zeros_like(speed)], axis=-1)
     meas = measurements_from_draws(sensor, noise_factor, truth, scenario.present, x[:2], draws.noise, draws.uniform)
-    tracks, _ = jax.vmap(axis_track_step, in_axes=(None, 0, 0, 0))(tracker, tracks, meas.values, meas.detected)
+    tracks, _ = jax.vmap(axis_track_step)(tracker, tracks, meas.values, meas.detected)
     return tracks, meas.values, meas.detected
 
 
@@ -365,25 +382,29 @@ def _rollout(keys, scenarios: Scenario, x0, config: SimulatorConfig, vehicle: Ve
     quantity with the episodes along it (the ego state as 8 such arrays, not ``[B, 8]``, which XLA would fill by
     recomputing the step for each component). The measurement and track update of frame k+1 run at the end of
     step k and travel in the carry: read from memory by their many consumers (slots, features, context,
-    hazards) instead of being fused into, and so recomputed in, each of them. Random draws are made per block of
-    ``BLOCK_STEPS`` steps.
+    hazards) instead of being fused into, and so recomputed in, each of them. Random draws come from the
+    episode's key by counter (``hybrid.counter_random``: frame, stream), made per block of ``BLOCK_STEPS`` steps.
     """
     dtype = x0.dtype
     n_steps = config.n_steps
     block = min(BLOCK_STEPS, n_steps)
     n_blocks = -(-n_steps // block)
     batch = x0.shape[0]
-    draw_keys = jax.vmap(_draw_keys)(keys)
+    key_words = jax.vmap(jax.random.key_data)(keys)
     position0 = scenarios.position.astype(dtype)
     speed0 = scenarios.initial_speed.astype(dtype)
     tracks0 = jax.tree_util.tree_map(lambda a: jnp.broadcast_to(a, (batch, MAX_NEIGHBOURS, *jnp.shape(a))),
                                      initial_axis_track_carry(sensing[2]))
-    first = jax.vmap(_sensor_draws, in_axes=(0, None, None))(draw_keys.first, (), dtype)
-    tracks0, meas0, detected0 = jax.vmap(_sense, in_axes=(0, 0, 0, 0, 0, 0, None, None))(
-        x0, scenarios, position0, speed0, tracks0, first, sensing, config.road)
+    first = jax.tree_util.tree_map(lambda a: a[0], _sensor_draws(key_words, jnp.zeros(1, jnp.int32), dtype))
+    axes = sensing[2].m0_p.shape[0]
+    tracker = jax.tree_util.tree_map(
+        lambda a: jnp.broadcast_to(a, (batch, MAX_NEIGHBOURS, axes) if jnp.ndim(a) else (batch, MAX_NEIGHBOURS)),
+        sensing[2])
+    tracks0, meas0, detected0 = jax.vmap(_sense, in_axes=(0, 0, 0, 0, 0, 0, None, 0, None))(
+        x0, scenarios, position0, speed0, tracks0, first, sensing, tracker, config.road)
     init = (tuple(x0[:, i] for i in range(x0.shape[1])), position0, speed0, tracks0, meas0, detected0, ego_carry)
 
-    def episode_step(carry, k, ego_draws, sensor_draws, scenario, consts):
+    def episode_step(carry, k, ego_draws, sensor_draws, scenario, tracker, consts):
         x_parts, position, speed, tracks, meas, detected, ego = carry
         x = jnp.stack(x_parts)
         scene = _Scene(position, speed, meas, detected, tracks.position, tracks.velocity, tracks.active)
@@ -392,26 +413,25 @@ def _rollout(keys, scenarios: Scenario, x0, config: SimulatorConfig, vehicle: Ve
         collision, off_road = _hazards(x, scene, scenario, config, vehicle)
         next_position, next_speed = _move_neighbours(scenario, position, speed, x, k * config.dt, config, vehicle)
         next_tracks, next_meas, next_detected = _sense(x_next, scenario, next_position, next_speed, tracks,
-                                                       sensor_draws, sensing, config.road)
+                                                       sensor_draws, sensing, tracker, config.road)
         out = _StepRecord(x_parts, (u[0], u[1]), mode, position, speed, meas, detected, tracks.position,
                           tracks.velocity, tracks.active, collision, off_road)
         x_next_parts = tuple(x_next[i] for i in range(x_next.shape[0]))
         return (x_next_parts, next_position, next_speed, next_tracks, next_meas, next_detected, ego), out
 
-    batched_step = jax.vmap(episode_step, in_axes=(0, None, 0, 0, 0, 0))
+    batched_step = jax.vmap(episode_step, in_axes=(0, None, 0, 0, 0, 0, 0))
 
     def block_step(carry, b):
-        ego_draws = jax.vmap(_ego_draws, in_axes=(0, None, None, None, None, None))(
-            draw_keys.ego, b, block, n_ego_noise, n_modes, dtype)
-        # The sensor draws of block b serve frames b * block + 1 ... (b + 1) * block (frame 0 has its own).
-        sensor_draws = jax.vmap(lambda k: _sensor_draws(jax.random.fold_in(k, b), (block,), dtype))(draw_keys.sensor)
-        draws = jax.tree_util.tree_map(lambda a: jnp.moveaxis(a, 1, 0), (ego_draws, sensor_draws))
+        frames = b * block + jnp.arange(block, dtype=jnp.int32)
+        # Step k draws the ego's noise of frame k and the sensor's of frame k + 1 (it measures frame k + 1).
+        draws = (_ego_draws(key_words, frames, n_ego_noise, n_modes, dtype), _sensor_draws(key_words, frames + 1,
+                                                                                            dtype))
 
         def inner(c, step_inputs):
             k, (e, s) = step_inputs
-            return batched_step(c, k, e, s, scenarios, episode_consts)
+            return batched_step(c, k, e, s, scenarios, tracker, episode_consts)
 
-        return jax.lax.scan(inner, carry, (b * block + jnp.arange(block, dtype=jnp.int32), draws))
+        return jax.lax.scan(inner, carry, (frames, draws))
 
     _, out = jax.lax.scan(block_step, init, jnp.arange(n_blocks, dtype=jnp.int32))
     return jax.tree_util.tree_map(lambda a: jnp.moveaxis(a.reshape(n_blocks * block, *a.shape[2:])[:n_steps], 0, 1),
@@ -558,9 +578,11 @@ def simulate_model_batch(key, episode_indices, model, config: SimulatorConfig = 
     return _gather(_run_blocks(run, np.asarray(episode_indices, np.int32), None, devices, per_device_batch, args))
 
 
-PER_DEVICE_BATCH = 32
+PER_DEVICE_BATCH = 128
 """Episodes each device simulates per call. Every call gives each device exactly this many, so the compiled
-per-device program, and with it every floating-point result, is the same whatever the device count."""
+per-device program, and with it every floating-point result, is the same whatever the device count. 128 keeps
+one step's working set (a few hundred ``[128]`` arrays) in a core's cache while amortising the fixed cost of each
+of the ~100 fused kernels a step runs (benchmarks/RESULTS.md, "Batch simulator")."""
 
 
 def _run_blocks(run, episode_indices, driver_ids, devices, per_device: int, args: tuple):

@@ -1,0 +1,81 @@
+"""Counter-based random numbers for the simulator's time loop: Threefry-2x32 written out in ``jax.numpy``.
+
+``jax.random`` hashes with Threefry-2x32 too, but on a CPU it lowers the hash to a rolled loop of small kernels,
+about 25 ns per number, which is more than the rest of a simulator step costs. The same hash written out here is
+plain elementwise integer arithmetic that XLA fuses and vectorises. A draw is a pure function of a key (two uint32
+words, ``jax.random.key_data`` of a ``jax.random`` key) and two counters, so every number an episode uses is
+addressed by (its key, the frame, the stream within the frame): independent of batching, devices and order.
+
+Conversions follow ``jax.random``: 23 random mantissa bits give a uniform in [0, 1); a normal is
+``sqrt(2) erfinv(2u - 1)``; a Gumbel ``-log(-log u)`` (``u`` floored at the smallest normal float).
+"""
+
+from __future__ import annotations
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+_ROTATIONS = ((13, 15, 26, 6), (17, 29, 16, 24))
+_PARITY = np.uint32(0x1BD11BDA)
+
+
+def _rotate_left(x, bits: int):
+    return (x << np.uint32(bits)) | (x >> np.uint32(32 - bits))
+
+
+def threefry2x32(key0, key1, count0, count1):
+    """Threefry-2x32 with 20 rounds (Salmon et al. 2011), elementwise on broadcastable uint32 arrays.
+
+    The same function as ``jax.extend.random.threefry_2x32``: ``(key0, key1)`` is the key, ``(count0, count1)``
+    the counter; returns two uint32 arrays of random bits.
+    """
+    key0, key1 = jnp.asarray(key0, jnp.uint32), jnp.asarray(key1, jnp.uint32)
+    ks = (key0, key1, key0 ^ key1 ^ _PARITY)
+    x0 = jnp.asarray(count0, jnp.uint32) + ks[0]
+    x1 = jnp.asarray(count1, jnp.uint32) + ks[1]
+    for i in range(5):
+        for r in _ROTATIONS[i % 2]:
+            x0 = x0 + x1
+            x1 = _rotate_left(x1, r) ^ x0
+        x0 = x0 + ks[(i + 1) % 3]
+        x1 = x1 + ks[(i + 2) % 3] + np.uint32(i + 1)
+    return x0, x1
+
+
+def random_words(key_words, frame, n: int, first: int = 0):
+    """``[..., n]`` uint32 random words ``first ... first + n - 1`` of frame(s) ``frame`` under key ``key_words``.
+
+    Args:
+        key_words: ``[..., 2]`` uint32 key (broadcast against ``frame``).
+        frame: int array ``[...]``, the frame (or any first counter).
+        n: number of words; ``first``: index of the first, even (words come in pairs, one hash per pair).
+
+    Word ``j`` of a frame depends only on the key, the frame and ``j``.
+    """
+    if first % 2:
+        raise ValueError(f"first must be even, got {first}")
+    key_words = jnp.asarray(key_words, jnp.uint32)
+    frame = jnp.asarray(frame, jnp.uint32)[..., None]
+    pairs = jnp.arange(first // 2, first // 2 + (n + 1) // 2, dtype=jnp.uint32)
+    a, b = threefry2x32(key_words[..., 0:1], key_words[..., 1:2], frame, pairs)
+    return jnp.stack([a, b], axis=-1).reshape(*a.shape[:-1], 2 * pairs.shape[0])[..., :n]
+
+
+def uniform(words, dtype=jnp.float32):
+    """Uniform in [0, 1) from uint32 ``words`` (the top 23 bits become the mantissa)."""
+    mantissa = (words >> np.uint32(9)) | np.uint32(0x3F800000)
+    return jax.lax.bitcast_convert_type(mantissa, jnp.float32).astype(dtype) - 1.0
+
+
+def normal(words, dtype=jnp.float32):
+    """Standard normal from uint32 ``words``, by the inverse error function as ``jax.random.normal``."""
+    lowest = np.nextafter(np.float32(-1.0), np.float32(0.0))
+    centred = jnp.maximum(2.0 * uniform(words, jnp.float32) - 1.0, lowest)
+    return (np.float32(np.sqrt(2.0)) * jax.lax.erf_inv(centred)).astype(dtype)
+
+
+def gumbel(words, dtype=jnp.float32):
+    """Standard Gumbel from uint32 ``words``: ``argmax(logits + gumbel)`` is a categorical draw."""
+    u = jnp.maximum(uniform(words, jnp.float32), np.finfo(np.float32).tiny)
+    return (-jnp.log(-jnp.log(u))).astype(dtype)
