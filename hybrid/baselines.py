@@ -3,8 +3,10 @@
 As in the study, hyper-parameters come from cross-validation on the training session alone; the folds here are
 whole episodes (``GroupKFold``), because frames 1/60 s apart are nearly copies of each other and a random-frame
 split would leak. Frames are subsampled for training by a fixed stride within the training session (every
-``stride``-th frame, so every episode and every lane change keeps its share), and the RBF SVM, whose training cost
-grows about quadratically in the number of frames, is capped at ``svm_max_frames`` by a larger stride.
+``stride``-th frame, so every episode and every lane change keeps its share), and each model is capped at a number
+of training frames by a larger stride: the RBF SVM, whose training cost grows about quadratically in the number of
+frames and whose prediction cost grows with its support vectors, at ``svm_max_frames``; the forest at
+``rf_max_frames``; the logistic regression at ``lr_max_frames``.
 Predictions are always made on every test frame.
 """
 
@@ -32,7 +34,8 @@ class BaselineConfig(NamedTuple):
 
     Attributes:
         stride: train on every ``stride``-th frame of the training session (6: 10 Hz from 60 Hz).
-        svm_max_frames: the SVM trains on at most this many frames (a larger stride when needed).
+        svm_max_frames, rf_max_frames, lr_max_frames: each model trains on at most this many frames (a larger
+            stride when needed).
         cv_folds: folds of the cross-validation over training episodes.
         scoring: scikit-learn scorer the cross-validation maximises.
         lr_c: grid of the logistic regression's inverse L2 strength.
@@ -43,6 +46,8 @@ class BaselineConfig(NamedTuple):
 
     stride: int = 6
     svm_max_frames: int = 4000
+    rf_max_frames: int = 20000
+    lr_max_frames: int = 50000
     cv_folds: int = 3
     scoring: str = "balanced_accuracy"
     lr_c: tuple = (0.1, 1.0, 10.0)
@@ -53,7 +58,7 @@ class BaselineConfig(NamedTuple):
     n_jobs: int = 2
 
     def check(self) -> BaselineConfig:
-        for name in ("stride", "svm_max_frames", "cv_folds", "rf_trees", "n_jobs"):
+        for name in ("stride", "svm_max_frames", "rf_max_frames", "lr_max_frames", "cv_folds", "rf_trees", "n_jobs"):
             value = getattr(self, name)
             if not (isinstance(value, int | np.integer) and value >= 1):
                 raise ValueError(f"BaselineConfig.{name} must be an int >= 1, got {value!r}")
@@ -102,10 +107,10 @@ def baseline_search(name: str, config: BaselineConfig = BaselineConfig(), seed: 
 
 def training_stride(name: str, n_frames: int, config: BaselineConfig = BaselineConfig()) -> int:
     """The subsampling stride of baseline ``name`` for a training set of ``n_frames`` frames."""
-    stride = config.stride
-    if name == SVM:
-        stride = max(stride, -(-n_frames // config.svm_max_frames))
-    return int(stride)
+    cap = {SVM: config.svm_max_frames, RANDOM_FOREST: config.rf_max_frames, LOGISTIC_REGRESSION: config.lr_max_frames}
+    if name not in cap:
+        raise ValueError(f"name must be one of {BASELINES}, got {name!r}")
+    return int(max(config.stride, -(-n_frames // cap[name])))
 
 
 def _checked(features, labels, groups):

@@ -26,7 +26,14 @@ import pandas as pd
 
 from dynamics.params import VehicleParams
 
-from .baselines import BASELINES, BaselineConfig, fit_baseline, svm_subsample_cost
+from .baselines import (
+    BASELINES,
+    LOGISTIC_REGRESSION,
+    RANDOM_FOREST,
+    BaselineConfig,
+    fit_baseline,
+    svm_subsample_cost,
+)
 from .classifier import StaticIntentClassifier
 from .dataset import Dataset
 from .drivers import DEFAULT_POPULATION, OUT_OF_FAMILY_POPULATION
@@ -56,6 +63,7 @@ from .timing_table import study_table
 
 GUARD, HYBRID_FILTERED, HYBRID_SMOOTHED = "Guard", "Hybrid (filtered)", "Hybrid (smoothed)"
 MODELS = (*BASELINES, GUARD, HYBRID_FILTERED, HYBRID_SMOOTHED)
+GLOBAL_BASELINES = (RANDOM_FOREST, LOGISTIC_REGRESSION)  # pooled SVM: its prediction on every test frame costs most
 DETECTION_RADIUS = 50.0
 
 
@@ -78,8 +86,8 @@ class StudyScale:
     out_of_family_drivers: int = 2
     session_hours: float = 1.0
     episode_seconds: float = 60.0
-    fit_steps: int = 60
-    polish_steps: int = 20
+    fit_steps: int = 40
+    polish_steps: int = 8
     batch_size: int = 8
     baselines: BaselineConfig = BaselineConfig()
     svm_sizes: tuple = (500, 1000, 2000, 4000, 8000)
@@ -220,7 +228,7 @@ def evaluate_population(dataset: Dataset, scale: StudyScale, seed: int = 0, vehi
     z_train, z_test = features[~is_test], features[is_test]
     ev = Evaluation(_test_frames(test_set))
     n_test = len(ev.frames)
-    for name in (*MODELS, *(f"{m} (global)" for m in (*BASELINES, GUARD))):
+    for name in (*MODELS, *(f"{m} (global)" for m in (*GLOBAL_BASELINES, GUARD))):
         ev.probabilities[name] = np.zeros((n_test, 3))
     train_driver, test_driver = train_set.frames["driver"], test_set.frames["driver"]
     train_labels, train_episode = train_set.frames["label"], train_set.frames["episode"]
@@ -254,7 +262,7 @@ def evaluate_population(dataset: Dataset, scale: StudyScale, seed: int = 0, vehi
                         "fit_seconds": seconds})
     if scale.global_models:
         on_stage("pooled models")
-        for name in BASELINES:
+        for name in GLOBAL_BASELINES:
             fitted = fit_baseline(name, z_train, train_labels, train_episode, scale.baselines, seed)
             add_proba(f"{name} (global)", slice(None), fitted.estimator, z_test)
             ev.fits.append({"model": f"{name} (global)", "driver": -1, "n_train_frames": fitted.n_train_frames,

@@ -62,9 +62,11 @@ def test_logistic_baseline_equals_scikit_learn_at_the_chosen_c():
                                atol=1e-6)
 
 
-def test_svm_stride_caps_its_training_frames():
-    config = BaselineConfig(stride=6, svm_max_frames=4000)
-    assert training_stride(RANDOM_FOREST, 216_000, config) == 6
+def test_strides_cap_the_training_frames():
+    config = BaselineConfig(stride=6, svm_max_frames=4000, rf_max_frames=20_000, lr_max_frames=50_000)
+    assert training_stride(RANDOM_FOREST, 216_000, config) == 11
+    assert training_stride(LOGISTIC_REGRESSION, 216_000, config) == 6
+    assert training_stride(LOGISTIC_REGRESSION, 1_080_000, config) == 22
     assert training_stride(SVM, 216_000, config) == 54
     assert len(range(0, 216_000, 54)) <= 4000
     assert training_stride(SVM, 1000, config) == 6
