@@ -140,11 +140,16 @@ def write_figures(result: StudyResult, out: Path) -> dict:
     rows, exit_time = _example_change(result)
     f = result.default.frames
     time = f["time"].to_numpy()[rows]
-    for name, model in (("logistic_trace", LOGISTIC_REGRESSION), ("hybrid_trace", HYBRID_FILTERED)):
+    probabilities = result.default.probabilities
+    traces = (("logistic_trace", LOGISTIC_REGRESSION, None), ("hybrid_trace", "Hybrid", HYBRID_SMOOTHED))
+    for name, model, secondary in traces:
+        first = HYBRID_FILTERED if model == "Hybrid" else model
         paths[name] = plot_mode_trace(
-            time, result.default.probabilities[model][rows], f["label"].to_numpy()[rows], MODE_NAMES,
-            lane_exit_time=exit_time, title=f"{model}: mode probabilities over a lane change (labels shaded)",
-            path=d / f"{name}.png")
+            time, probabilities[first][rows], f["label"].to_numpy()[rows], MODE_NAMES, lane_exit_time=exit_time,
+            title=f"{model}: mode probabilities over a lane change" + (" (filtered; smoothed dashed)" if secondary
+                                                                       else ""),
+            path=d / f"{name}.png", secondary=None if secondary is None else probabilities[secondary][rows],
+            shade_label="label")
     horizon = {m: c for m, c in t["horizon"].items() if not m.endswith("(global)")}
     paths["horizon_curves"] = figures.plot_horizon_curves(horizon, d / "horizon_curves.png")
     calibration = t["calibration"].set_index("model")["ece_vs_mode"].to_dict()

@@ -48,6 +48,7 @@ def plot_mode_trace(
     ax=None,
     secondary=None,
     secondary_label: str = "smoothed",
+    shade_label: str = "true",
 ):
     """Mode probabilities over time, shaded by the true or recorded mode, with the lane exit marked.
 
@@ -62,6 +63,7 @@ def plot_mode_trace(
         ax: draw into this axes instead of a new figure (then the figure is neither saved nor closed).
         secondary: optional second ``[T, K]`` probabilities, drawn dashed (e.g. the smoother's).
         secondary_label: legend name of ``secondary``.
+        shade_label: legend prefix of the shaded modes (e.g. ``"label"`` for the drivers' button labels).
 
     Raises:
         ValueError: shapes that do not agree, or modes outside ``-1 .. K - 1``.
@@ -107,7 +109,7 @@ def plot_mode_trace(
     for n, t in enumerate(e for e in exits if np.isfinite(e)):
         ax.axvline(t, color="black", lw=1.2, ls=":", label="lane exit" if n == 0 else None)
     handles, _ = ax.get_legend_handles_labels()
-    patches = [matplotlib.patches.Patch(color=shades[j], label=f"true {names[j]}") for j in range(k)
+    patches = [matplotlib.patches.Patch(color=shades[j], label=f"{shade_label} {names[j]}") for j in range(k)
                if np.any(modes == j)]
     ax.legend(handles=handles + patches, loc="center left", bbox_to_anchor=(1.01, 0.5), fontsize=8)
     ax.set_xlim(edges[0], edges[-1])
