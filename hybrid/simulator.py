@@ -528,7 +528,9 @@ def _simulate_model(keys, scenarios: Scenario, params, hybrid_config, normaliser
         next_mode = jnp.argmax(logits + draws.mode_gumbel).astype(jnp.int32)
         return _ModelCarry(next_mode), x_next, jnp.zeros(2, x.dtype)
 
-    initial = jax.vmap(lambda k: jax.random.categorical(jax.random.fold_in(k, -1), params.initial_logits))(keys)
+    # The initial mode from its own key (the time loop's draws use the key's words by counter, not fold_in).
+    initial = jax.vmap(lambda k: jax.random.categorical(jax.random.fold_in(k, 0xFFFFFFFF), params.initial_logits))(
+        keys)
     out = _rollout(keys, scenarios, x0, config, vehicle, sensing, update, _ModelCarry(initial.astype(jnp.int32)),
                    None, int(observed.shape[0]), len(hybrid_config.graph.base_modes))
     batch = out.mode.shape[0]

@@ -231,3 +231,22 @@ def test_gap_acceptance_drivers_prepare_only_after_their_reaction_time():
 def test_json_config_round_trips():
     cfg = SimulatorConfig()
     assert json.loads(json.dumps(cfg.to_json()))["scenario"]["duration"] == 60.0
+
+
+def test_model_rollouts_run_in_the_population_scenes():
+    from hybrid.scenarios import ScenarioConfig
+    from hybrid.simulator import simulate_model_batch
+    from tests.hybrid.scenarios import true_model
+
+    config = SimulatorConfig(scenario=ScenarioConfig(duration=10.0))
+    model = true_model()
+    idx = np.arange(5)
+    scenes, record = simulate_model_batch(jax.random.key(0), idx, model, config, per_device_batch=4)
+    population_scenes, _ = simulate_batch(jax.random.key(0), idx, idx % 5, stack_drivers(DEFAULT_POPULATION), config,
+                                          per_device_batch=4)
+    for a, b in zip(scenes, population_scenes, strict=True):
+        np.testing.assert_array_equal(a, b)
+    assert record.states.shape == (5, config.n_steps, 8) and np.all(np.isfinite(record.states))
+    np.testing.assert_array_equal(record.labels, record.modes)
+    again = simulate_model_batch(jax.random.key(0), idx, model, config, per_device_batch=4)[1]
+    np.testing.assert_array_equal(again.states, record.states)
