@@ -172,10 +172,14 @@ def _reproduce(args) -> int:
     from .study_report import write_study
 
     scale = QUICK_SCALE if args.quick else PAPER_SCALE
-    data = load_dataset(args.data) if args.data is not None else None
-    oof = load_dataset(args.out_of_family_data) if args.out_of_family_data is not None else None
-    start = time.perf_counter()
-    result = run_study(scale, seed=args.seed, data=data, out_of_family_data=oof, progress=not args.no_progress)
+    try:
+        data = load_dataset(args.data) if args.data is not None else None
+        oof = load_dataset(args.out_of_family_data) if args.out_of_family_data is not None else None
+        start = time.perf_counter()
+        result = run_study(scale, seed=args.seed, data=data, out_of_family_data=oof, progress=not args.no_progress)
+    except (FileNotFoundError, ValueError) as err:
+        print(f"hybrid-intent: error: {err}", file=sys.stderr)
+        return 2
     written = write_study(result, args.out)
     headline = result.tables["headline"].set_index("model")
     summary = {

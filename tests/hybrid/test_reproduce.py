@@ -216,3 +216,12 @@ def test_false_alarm_kinds_on_a_hand_made_episode():
     assert alarms.count == 3
     assert false_alarm_kinds(ev, pred, alarms) == {
         "false_alarms_after_change": 1, "false_alarms_with_intent": 1, "false_alarms_plain": 1}
+
+
+def test_reproduce_names_a_missing_data_folder(tmp_path, capsys):
+    from hybrid.cli import main
+
+    missing = tmp_path / "no-such-dataset"
+    assert main(["reproduce", "--quick", "--data", str(missing), "--out", str(tmp_path / "r"), "--no-progress"]) == 2
+    assert str(missing) in capsys.readouterr().err
+    assert not (tmp_path / "r").exists()
