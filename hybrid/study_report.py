@@ -61,7 +61,8 @@ def _long(tables: dict, key: str = "model") -> pd.DataFrame:
 
 def _markdown(table: pd.DataFrame, digits: int = 3) -> str:
     t = table.reset_index() if table.index.name is not None else table
-    return t.to_markdown(index=False, floatfmt=f".{digits}f")
+    # object cells keep their own type, so integer columns are not printed with the float format
+    return t.astype(object).to_markdown(index=False, floatfmt=f".{digits}f")
 
 
 def targets_table(headline: pd.DataFrame) -> pd.DataFrame:
