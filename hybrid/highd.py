@@ -54,13 +54,13 @@ from hybrid.recorded import (
     NEIGHBOUR_SLOTS,
     Column,
     LabelRule,
-    LaneChanges,
     concatenate_columns,
     detect_lane_changes,
+    ego_frame_columns,
     ego_kinematics,
     episode_lane_change_columns,
     episode_starts,
-    lane_change_summary,
+    kept_rows_summary,
     lane_of,
     min_frames,
     neighbour_columns,
@@ -336,28 +336,8 @@ def _read_recording(files, directions, expected_frame_rate, min_duration, rule, 
 
     episode_of_row = recording_id * EPISODE_ID_FACTOR + track_id
     frames = {
-        "episode": episode_of_row,
-        "frame": (np.arange(n) - np.repeat(starts, counts)).astype(np.int32),
-        "time": time,
-        "source_frame": frame,
-        "ego_px": px,
-        "ego_py": py,
-        "ego_psi": kin.psi,
-        "ego_vx": kin.vx,
-        "ego_vy": kin.vy,
-        "ego_r": kin.r,
-        "ego_accel_x": ax.astype(np.float32),
-        "ego_accel_y": ay.astype(np.float32),
-        "ego_lane": lane.astype(np.int8),
-        "source_lane_id": col["laneId"].astype(np.int16),
-        "mode": labels.mode,
-        "label": labels.mode,
-        "driver": np.full(n, recording_id, np.int32),
-        "session": np.full(n, recording_id, np.int32),
-        "lane_change_id": labels.lane_change_id,
-        "lane_change_direction": labels.lane_change_direction,
-        "lane_exit_time": labels.lane_exit_time,
-        "lane_crossing_time": labels.lane_crossing_time,
+        **ego_frame_columns(episode_of_row, starts, counts, time, frame, px, py, kin, ax, ay, lane, col["laneId"],
+                            labels, recording_id),
         "dhw": sentinel(col["dhw"], col["dhw"] == 0),
         "thw": sentinel(col["thw"], col["thw"] == 0),
         "ttc": sentinel(col["ttc"], col["ttc"] == 0),
@@ -389,17 +369,7 @@ def _read_recording(files, directions, expected_frame_rate, min_duration, rule, 
                                   else np.full(len(meta_id), -1)),
         **lane_changes_all,
     }
-    kept_changes = LaneChanges(*(f[keep[changes.row]] for f in changes))
-    summary.update(
-        {
-            "tracks_too_short": int(np.sum(~kept_track)),
-            "rows_too_short": int(np.sum(~keep)),
-            "min_frames": shortest,
-            "episodes": int(np.sum(kept_track)),
-            "rows_kept": int(np.sum(keep)),
-            **lane_change_summary(kept_changes),
-        }
-    )
+    summary.update(kept_rows_summary(kept_track, keep, shortest, changes))
     carriageways = [
         {"recording_id": recording_id, "driving_direction": d, "markings": boundaries[d].tolist(),
          "lane_widths": widths[d].tolist()}

@@ -59,13 +59,13 @@ from hybrid.recorded import (
     NEIGHBOUR_SLOTS,
     Column,
     LabelRule,
-    LaneChanges,
     concatenate_columns,
     detect_lane_changes,
+    ego_frame_columns,
     ego_kinematics,
     episode_gradient,
     episode_lane_change_columns,
-    lane_change_summary,
+    kept_rows_summary,
     min_frames,
     neighbour_columns,
     neighbours_from_positions,
@@ -306,28 +306,8 @@ def _read_file(path, session, options):
     dhw = optional("Space_Headway", FEET)
     thw = optional("Time_Headway")
     frames = {
-        "episode": episode_of_row,
-        "frame": (np.arange(n) - np.repeat(starts, counts)).astype(np.int32),
-        "time": time,
-        "source_frame": col["Frame_ID"],
-        "ego_px": px,
-        "ego_py": py,
-        "ego_psi": kin.psi,
-        "ego_vx": kin.vx,
-        "ego_vy": kin.vy,
-        "ego_r": kin.r,
-        "ego_accel_x": ax.astype(np.float32),
-        "ego_accel_y": ay.astype(np.float32),
-        "ego_lane": lane.astype(np.int8),
-        "source_lane_id": lane_id[mainline].astype(np.int16),
-        "mode": labels.mode,
-        "label": labels.mode,
-        "driver": np.full(n, session, np.int32),
-        "session": np.full(n, session, np.int32),
-        "lane_change_id": labels.lane_change_id,
-        "lane_change_direction": labels.lane_change_direction,
-        "lane_exit_time": labels.lane_exit_time,
-        "lane_crossing_time": labels.lane_crossing_time,
+        **ego_frame_columns(episode_of_row, starts, counts, time, col["Frame_ID"], px, py, kin, ax, ay, lane,
+                            lane_id[mainline], labels, session),
         "recorded_speed": optional("v_Vel", FEET),
         "recorded_accel": optional("v_Acc", FEET),
         "dhw": np.where(dhw > 0, dhw, np.nan).astype(np.float32),
@@ -352,17 +332,7 @@ def _read_file(path, session, options):
         "location": np.full(len(starts), "" if location is None else location),
         **episode_lane_change_columns(changes, starts, n),
     }
-    kept_changes = LaneChanges(*(f[keep[changes.row]] for f in changes))
-    summary.update(
-        {
-            "tracks_too_short": int(np.sum(~kept_track)),
-            "rows_too_short": int(np.sum(~keep)),
-            "min_frames": shortest,
-            "episodes": int(np.sum(kept_track)),
-            "rows_kept": int(np.sum(keep)),
-            **lane_change_summary(kept_changes),
-        }
-    )
+    summary.update(kept_rows_summary(kept_track, keep, shortest, changes))
     return {
         "frames": {**select_rows(frames, keep), **neighbour_columns(neighbour_rows[keep], px, py, vx, vy, vehicle)},
         "episodes": {k: v[kept_track] for k, v in episodes.items()},

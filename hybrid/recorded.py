@@ -511,6 +511,52 @@ def detect_lane_changes(
     return changes, LaneChangeFrames(mode, change_id, change_direction, frame_exit, frame_crossing)
 
 
+def kept_rows_summary(kept_track: np.ndarray, keep: np.ndarray, shortest: int, changes: LaneChanges) -> dict:
+    """What the minimum-duration rule left out and kept: ``kept_track [E]`` per track, ``keep [N]`` per row,
+    ``shortest`` the minimum frames, and the lane changes of the rows kept (``lane_change_summary``)."""
+    kept_changes = LaneChanges(*(f[keep[changes.row]] for f in changes))
+    return {
+        "tracks_too_short": int(np.sum(~kept_track)),
+        "rows_too_short": int(np.sum(~keep)),
+        "min_frames": shortest,
+        "episodes": int(np.sum(kept_track)),
+        "rows_kept": int(np.sum(keep)),
+        **lane_change_summary(kept_changes),
+    }
+
+
+def ego_frame_columns(episode_of_row, starts, counts, time, source_frame, px, py, kin: Kinematics, ax, ay, lane,
+                      source_lane_id, labels: LaneChangeFrames, group) -> dict:
+    """The frame columns every importer writes for the ego vehicle, each ``[N]``: ids and time, road-frame
+    position, kinematics and acceleration, lane, the recorded-lane-change labels (``mode`` and ``label`` alike:
+    nobody pressed a button) and ``group`` as both ``driver`` and ``session`` (a recording or a file)."""
+    n = len(episode_of_row)
+    return {
+        "episode": episode_of_row,
+        "frame": (np.arange(n) - np.repeat(starts, counts)).astype(np.int32),
+        "time": time,
+        "source_frame": source_frame,
+        "ego_px": px,
+        "ego_py": py,
+        "ego_psi": kin.psi,
+        "ego_vx": kin.vx,
+        "ego_vy": kin.vy,
+        "ego_r": kin.r,
+        "ego_accel_x": np.asarray(ax).astype(np.float32),
+        "ego_accel_y": np.asarray(ay).astype(np.float32),
+        "ego_lane": np.asarray(lane).astype(np.int8),
+        "source_lane_id": np.asarray(source_lane_id).astype(np.int16),
+        "mode": labels.mode,
+        "label": labels.mode,
+        "driver": np.full(n, group, np.int32),
+        "session": np.full(n, group, np.int32),
+        "lane_change_id": labels.lane_change_id,
+        "lane_change_direction": labels.lane_change_direction,
+        "lane_exit_time": labels.lane_exit_time,
+        "lane_crossing_time": labels.lane_crossing_time,
+    }
+
+
 def episode_lane_change_columns(changes: LaneChanges, starts: np.ndarray, n: int) -> dict:
     """Episode columns ``n_lane_changes, first_lane_exit_time, first_lane_crossing_time,
     first_lane_change_direction`` ``[E]`` for the episodes starting at ``starts``."""
