@@ -764,32 +764,13 @@ def feature_inputs(dataset, episode: int | None = None, source: str = "tracks"):
     Returns:
         ``(ego_states [T, 8], positions [T, M, 2], velocities [T, M, 2], present [T, M])``, float32 / bool.
     """
-    if source not in ("tracks", "truth"):
-        raise ValueError(f"source must be 'tracks' or 'truth', got {source!r}")
     rows = _rows_of(dataset, episode)
-    frames = dataset.frames
-    t = rows.stop - rows.start
-    ego = np.zeros((t, len(STATE_NAMES)), np.float32)
+    positions, velocities, present = dataset.neighbours(source)
+    ego = dataset.ego_states()[rows].astype(np.float32)
     for i, name in enumerate(STATE_NAMES):
-        column = frames.get(f"ego_{name}")
-        if column is not None:
-            ego[:, i] = column[rows]
-    names = ("tracked", "track_x", "track_y", "track_vx", "track_vy") if source == "tracks" else (
-        "present", "x", "y", "vx", "vy")
-    m = dataset.n_neighbours
-    present = np.zeros((t, m), bool)
-    positions = np.zeros((t, m, 2), np.float32)
-    velocities = np.zeros((t, m, 2), np.float32)
-    for i in range(m):
-        flag = f"nb{i}_{names[0]}"
-        if flag not in frames:
-            raise ValueError(f"this dataset has no {source} for neighbour slot {i} (column {flag!r} missing)")
-        p = frames[flag][rows]
-        present[:, i] = p
-        for target, (a, b) in ((positions, names[1:3]), (velocities, names[3:5])):
-            target[:, i, 0] = np.where(p, frames[f"nb{i}_{a}"][rows], 0.0)
-            target[:, i, 1] = np.where(p, frames[f"nb{i}_{b}"][rows], 0.0)
-    return ego, positions, velocities, present
+        if f"ego_{name}" not in dataset.frames:
+            ego[:, i] = 0.0
+    return ego, positions[rows], velocities[rows], present[rows]
 
 
 def dataset_features(dataset, spec=None, source: str = "tracks", chunk_size: int = 1 << 16) -> np.ndarray:
