@@ -126,7 +126,7 @@ class Evaluation:
         frames: ``DataFrame`` of the test frames: ``episode, time, driver, mode, label, scenario, lateral_offset``.
         probabilities: ``{model: [N, 3]}`` mode probabilities; ``predictions``: ``{model: [N]}`` modes.
         exits: lane changes of the test frames (``hybrid.metrics.lane_changes``, with ``episode``).
-        features: ``[N, F]`` features of the test frames.
+        features: ``[N, F]`` features of the test frames; ``all_features`` those of every frame of the dataset.
         fits: one row per fitted model and driver: ``model, driver, n_train_frames, fit_seconds, ...``.
     """
 
@@ -136,6 +136,7 @@ class Evaluation:
     exits: pd.DataFrame | None = None
     fits: list = field(default_factory=list)
     features: np.ndarray | None = None
+    all_features: np.ndarray | None = None
 
 
 def scenario_of_frames(dataset: Dataset, radius: float = DETECTION_RADIUS) -> np.ndarray:
@@ -278,7 +279,7 @@ def evaluate_population(dataset: Dataset, scale: StudyScale, seed: int = 0, vehi
     f = test_set.frames
     ev.exits = lane_changes(f["time"], f["ego_py"], f["ego_psi"], test_set.road, vehicle.length, vehicle.width,
                             episode=f["episode"])
-    ev.features = z_test
+    ev.features, ev.all_features = z_test, features
     return ev
 
 
@@ -435,8 +436,9 @@ def headline_table(tables: dict, prefix: str = "") -> pd.DataFrame:
 
 
 def svm_cost_table(dataset: Dataset, ev: Evaluation, scale: StudyScale) -> pd.DataFrame:
-    """What subsampling costs the RBF SVM on the first driver: time and scores against training size."""
-    features = dataset_features(dataset, FeatureSpec(), source="tracks")
+    """What subsampling costs the RBF SVM on the first driver: time and scores against training size
+    (``ev``: the evaluation of ``dataset``, whose features it reuses)."""
+    features = ev.all_features
     f = dataset.frames
     driver = np.min(f["driver"])
     first = np.min(f["session"])
