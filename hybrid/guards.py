@@ -57,6 +57,17 @@ def guard_log_probs(params: GuardParams, z, allowed):
     return jax.nn.log_softmax(jnp.where(allowed, logits, -jnp.inf), axis=1)
 
 
+def guard_row_log_probs(params: GuardParams, z, allowed, mode):
+    """``[K]`` row ``mode`` of ``guard_log_probs``: log P(q_{k+1} = j | q_k = mode, z_k), forbidden targets ``-inf``.
+
+    Only the current mode's row, as elementwise products summed over the ``F`` features: what a simulator needs
+    per step (under ``vmap`` this is a cheap reduction instead of a batched matrix product of all ``K`` rows).
+    """
+    allowed = jnp.asarray(allowed, dtype=bool)
+    logits = params.bias[mode] + jnp.sum(params.weights[mode] * z, axis=-1)
+    return jax.nn.log_softmax(jnp.where(allowed[mode], logits, -jnp.inf))
+
+
 def transition_log_matrices(params: GuardParams, features, allowed):
     """``[T, K, K]`` log transition matrices from ``[T, F]`` features (row k governs step k -> k+1)."""
     return jax.vmap(guard_log_probs, in_axes=(None, 0, None))(params, features, allowed)

@@ -44,7 +44,7 @@ from . import counter_random
 from .drivers import GAP_ACCEPTANCE, DriverParams, select_driver
 from .environment import environment
 from .features import FeatureSpec, features, lane_geometry
-from .guards import guard_log_probs
+from .guards import guard_row_log_probs
 from .labelling import LabelEvents, human_labels
 from .modes import three_mode_graph
 from .scenarios import MAX_NEIGHBOURS, Scenario, ScenarioConfig, sample_scenario
@@ -158,7 +158,7 @@ _SENSOR_WORDS = MAX_NEIGHBOURS * 5
 
 
 class _EgoDraws(NamedTuple):
-    """One step's random draws for the ego of one episode (``[S, B, ...]`` for a block of steps of a batch).
+    """One step's random draws for the ego of one episode (``[S, ..., B]`` for a block of steps of a batch).
 
     Attributes:
         noise: ``[n]`` standard normal, the ego's noise (steering and acceleration for a population driver).
@@ -179,21 +179,20 @@ class _SensorDraws(NamedTuple):
 
 def _block_words(key_words, frames, n: int, first: int, convert) -> jnp.ndarray:
     """``convert`` of random words ``first ... first + n - 1`` of ``frames [S]`` for keys ``key_words [B, 2]``,
-    as ``[S, B, n]``.
-
-    The hash and the conversion run with the episodes along the last axis (``[S, n, B]``), where every operand
-    broadcast into XLA's fused loop is contiguous or constant along it and the loop vectorises (with the
-    small word axis last it was about 15x slower); one transpose at the end.
+    as ``[S, n, B]``: the episodes along the last axis, where every operand broadcast into XLA's fused loop is
+    contiguous or constant along it and the loop vectorises (with the small word axis last it was about 15x
+    slower). The time loop reads them in this layout (``vmap`` over the last axis): transposed to ``[S, B, n]``
+    here, XLA fused the transpose into the hash and lost the vectorisation again.
     """
     pairs = jnp.arange(first // 2, first // 2 + (n + 1) // 2, dtype=jnp.uint32)
     a, b = counter_random.threefry2x32(key_words[None, None, :, 0], key_words[None, None, :, 1],
                                        frames.astype(jnp.uint32)[:, None, None], pairs[None, :, None])
     words = jnp.stack([a, b], axis=2).reshape(frames.shape[0], 2 * pairs.shape[0], key_words.shape[0])[:, :n]
-    return jnp.moveaxis(convert(words), 1, 2)
+    return convert(words)
 
 
 def _ego_draws(key_words, frames, n_noise: int, n_modes: int, dtype) -> _EgoDraws:
-    """Ego draws ``[S, B, ...]`` of ``frames [S]`` for episodes with keys ``key_words [B, 2]``."""
+    """Ego draws ``[S, ..., B]`` of ``frames [S]`` for episodes with keys ``key_words [B, 2]``."""
     first = _SENSOR_WORDS + 1
     return _EgoDraws(_block_words(key_words, frames, n_noise, first, lambda w: counter_random.normal(w, dtype)),
                      _block_words(key_words, frames, n_modes, first + n_noise + n_noise % 2,
@@ -201,10 +200,10 @@ def _ego_draws(key_words, frames, n_noise: int, n_modes: int, dtype) -> _EgoDraw
 
 
 def _sensor_draws(key_words, frames, dtype) -> _SensorDraws:
-    """Sensor draws ``[S, B, ...]`` of ``frames [S]`` for episodes with keys ``key_words [B, 2]``."""
+    """Sensor draws ``[S, ..., B]`` of ``frames [S]`` for episodes with keys ``key_words [B, 2]``."""
     n_noise = 4 * MAX_NEIGHBOURS
     noise = _block_words(key_words, frames, n_noise, 0, lambda w: counter_random.normal(w, dtype))
-    return _SensorDraws(noise.reshape(*noise.shape[:-1], MAX_NEIGHBOURS, 4),
+    return _SensorDraws(noise.reshape(noise.shape[0], MAX_NEIGHBOURS, 4, noise.shape[-1]),
                         _block_words(key_words, frames, MAX_NEIGHBOURS, n_noise,
                                      lambda w: counter_random.uniform(w, dtype)))
 
@@ -330,7 +329,7 @@ def _driver_step(driver: DriverParams, carry: _DriverCarry, x, scene: _Scene, dr
     u = u + jnp.stack([steer_noise, driver.accel_noise_std * draws.noise[1]])
     x_next = rk4_step(x, u, vehicle, config.dt)
 
-    log_probs = guard_log_probs(driver.guard, z, _ALLOWED)[carry.mode]
+    log_probs = guard_row_log_probs(driver.guard, z, _ALLOWED, carry.mode)
     logistic_mode = jnp.argmax(log_probs + draws.mode_gumbel).astype(jnp.int32)
     rule_mode, hold = _rule_next_mode(driver, carry, x, z, config)
     next_mode = jnp.where(driver.kind == GAP_ACCEPTANCE, rule_mode, logistic_mode)
@@ -395,7 +394,8 @@ def _rollout(keys, scenarios: Scenario, x0, config: SimulatorConfig, vehicle: Ve
     speed0 = scenarios.initial_speed.astype(dtype)
     tracks0 = jax.tree_util.tree_map(lambda a: jnp.broadcast_to(a, (batch, MAX_NEIGHBOURS, *jnp.shape(a))),
                                      initial_axis_track_carry(sensing[2]))
-    first = jax.tree_util.tree_map(lambda a: a[0], _sensor_draws(key_words, jnp.zeros(1, jnp.int32), dtype))
+    first = jax.tree_util.tree_map(lambda a: jnp.moveaxis(a[0], -1, 0),
+                                   _sensor_draws(key_words, jnp.zeros(1, jnp.int32), dtype))
     axes = sensing[2].m0_p.shape[0]
     tracker = jax.tree_util.tree_map(
         lambda a: jnp.broadcast_to(a, (batch, MAX_NEIGHBOURS, axes) if jnp.ndim(a) else (batch, MAX_NEIGHBOURS)),
@@ -419,7 +419,7 @@ def _rollout(keys, scenarios: Scenario, x0, config: SimulatorConfig, vehicle: Ve
         x_next_parts = tuple(x_next[i] for i in range(x_next.shape[0]))
         return (x_next_parts, next_position, next_speed, next_tracks, next_meas, next_detected, ego), out
 
-    batched_step = jax.vmap(episode_step, in_axes=(0, None, 0, 0, 0, 0, 0))
+    batched_step = jax.vmap(episode_step, in_axes=(0, None, -1, -1, 0, 0, 0))
 
     def block_step(carry, b):
         frames = b * block + jnp.arange(block, dtype=jnp.int32)
@@ -524,7 +524,7 @@ def _simulate_model(keys, scenarios: Scenario, params, hybrid_config, normaliser
         mean = mode_step(base[c.mode], x, ctx, params.dynamics, vehicle, hybrid_config.road, hybrid_config.dt)
         std = jnp.exp(params.dynamics.log_noise_std[c.mode])
         x_next = mean.at[observed].add(std * draws.noise)
-        logits = guard_log_probs(params.guard, normaliser(z), allowed)[c.mode]
+        logits = guard_row_log_probs(params.guard, normaliser(z), allowed, c.mode)
         next_mode = jnp.argmax(logits + draws.mode_gumbel).astype(jnp.int32)
         return _ModelCarry(next_mode), x_next, jnp.zeros(2, x.dtype)
 
@@ -633,7 +633,9 @@ def _population_episodes(key, episode_indices, driver_ids, population, vehicle, 
 
 @lru_cache(maxsize=16)
 def _compiled(function, **static):
-    return jax.jit(partial(function, **static))
+    # XLA:CPU's XNNPACK fusions took the per-episode guard products as tiny batched matrix products, 2 to 3 times
+    # slower than XLA's own fused loops in the time loop (benchmarks/RESULTS.md); other backends ignore the option.
+    return jax.jit(partial(function, **static), compiler_options={"xla_cpu_experimental_ynn_fusion_type": ""})
 
 
 def simulate_batch(key, episode_indices, driver_ids, population: DriverParams,

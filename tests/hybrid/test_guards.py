@@ -14,6 +14,7 @@ from hybrid.guards import (
     GuardParams,
     guard_in_raw_units,
     guard_log_probs,
+    guard_row_log_probs,
     init_guard,
     static_log_probs,
     transition_log_matrices,
@@ -27,6 +28,26 @@ GRAPH = three_mode_graph()
 def random_guard(key, n_features=5, k=3):
     kb, kw = jax.random.split(key)
     return GuardParams(jax.random.normal(kb, (k, k)), jax.random.normal(kw, (k, k, n_features)))
+
+
+@pytest.mark.parametrize("graph", [three_mode_graph(), six_mode_graph()], ids=["three", "six"])
+def test_row_log_probs_are_the_rows_of_the_transition_matrix(graph):
+    k = graph.n_modes
+    params = random_guard(jax.random.key(7), n_features=29, k=k)
+    for z in jax.random.normal(jax.random.key(8), (4, 29)):
+        full = np.asarray(guard_log_probs(params, z, graph.allowed))
+        for mode in range(k):
+            row = np.asarray(guard_row_log_probs(params, z, graph.allowed, mode))
+            np.testing.assert_array_equal(np.isinf(row), ~graph.allowed[mode])
+            np.testing.assert_allclose(row[graph.allowed[mode]], full[mode][graph.allowed[mode]], rtol=1e-5,
+                                       atol=1e-5)
+    # under vmap, with a batched mode, as the simulator calls it
+    modes = jnp.arange(8) % k
+    zs = jax.random.normal(jax.random.key(9), (8, 29))
+    rows = jax.vmap(guard_row_log_probs, in_axes=(None, 0, None, 0))(params, zs, graph.allowed, modes)
+    full = jax.vmap(guard_log_probs, in_axes=(None, 0, None))(params, zs, graph.allowed)
+    np.testing.assert_allclose(np.asarray(rows), np.asarray(full)[np.arange(8), np.asarray(modes)], rtol=1e-5,
+                               atol=1e-5)
 
 
 def test_mode_graphs():
