@@ -57,10 +57,37 @@ def _drive(args) -> int:
     return 0 if summary["finite"] else 1
 
 
+def use_host_devices(count: int | None = None) -> int:
+    """Give JAX ``count`` CPU devices (default: one per core this process may run on); returns the count in use.
+
+    JAX finds a single CPU device, which runs one batch of episodes at a time on one core (a second core then
+    adds next to nothing: benchmarks/RESULTS.md); the simulator shards its episodes over every device, so one
+    device per core is what makes a CPU's cores work together. Call before JAX runs anything: afterwards the
+    device count is fixed, and a different ``count`` is reported on stderr and ignored.
+    """
+    import jax
+
+    if count is None and "xla_force_host_platform_device_count" in os.environ.get("XLA_FLAGS", ""):
+        return len(jax.devices("cpu"))
+    wanted = len(os.sched_getaffinity(0)) if count is None else int(count)
+    try:
+        jax.config.update("jax_num_cpu_devices", wanted)
+    except RuntimeError:
+        have = len(jax.devices("cpu"))
+        if count is not None and have != wanted:
+            print(f"hybrid-intent: warning: --devices {wanted} ignored: JAX already runs with {have} CPU "
+                  "device(s)", file=sys.stderr)
+        return have
+    return wanted
+
+
+def _device_count() -> int:
+    import jax
+
+    return len(jax.devices())
+
+
 def _simulate(args) -> int:
-    if args.devices:
-        flag = f"--xla_force_host_platform_device_count={args.devices}"
-        os.environ["XLA_FLAGS"] = (os.environ.get("XLA_FLAGS", "") + " " + flag).strip()
     from .drivers import DEFAULT_POPULATION, OUT_OF_FAMILY_POPULATION, population_table
     from .generate import generate_dataset, session_plan
 
@@ -91,7 +118,7 @@ def _simulate(args) -> int:
     names = [d.name for d in drivers]
     lines = [
         f"{summary['episodes']} episodes, {summary['hours']:.2f} h at {1 / config.dt:g} Hz in {args.out} "
-        f"({summary['seconds']:.1f} s, {summary['chunks_resumed']} chunks resumed)",
+        f"({summary['seconds']:.1f} s on {_device_count()} device(s), {summary['chunks_resumed']} chunks resumed)",
         f"lane changes: {summary['lane_changes']}; episodes with a collision: {summary['episodes_with_collision']} "
         f"(collision-free {100 * summary['collision_free_fraction']:.2f} %); off the road: "
         f"{summary['episodes_off_road']}",
@@ -232,7 +259,7 @@ def build_parser() -> argparse.ArgumentParser:
     simulate.add_argument("--seed", type=int, default=0, help="seed of the whole run")
     simulate.add_argument("--chunk-episodes", type=_positive(int), default=256, help="episodes per Parquet chunk")
     simulate.add_argument("--devices", type=_positive(int), default=None,
-                          help="host devices to shard episodes over on a CPU (default: what JAX finds)")
+                          help="CPU devices to shard episodes over (default: one per core)")
     simulate.add_argument("--no-resume", dest="restart_forbidden", action="store_true",
                           help="fail instead of resuming when --out already holds chunks")
     simulate.add_argument("--table", action="store_true", help="print the study's Table I of the data")
@@ -286,6 +313,8 @@ def build_parser() -> argparse.ArgumentParser:
     reproduce.add_argument("--out-of-family-data", type=Path, default=None,
                            help="a dataset folder of out-of-family drivers to use instead of simulating")
     reproduce.add_argument("--no-progress", action="store_true", help="no progress bar")
+    reproduce.add_argument("--devices", type=_positive(int), default=None,
+                           help="CPU devices to shard the simulation over (default: one per core)")
     reproduce.set_defaults(run=_reproduce)
     return parser
 
@@ -307,6 +336,8 @@ def enable_compilation_cache() -> None:
 def main(argv: list[str] | None = None) -> int:
     """Entry point of the ``hybrid-intent`` console command."""
     args = build_parser().parse_args(argv)
+    if args.command in ("simulate", "reproduce"):
+        use_host_devices(args.devices)
     enable_compilation_cache()
     if args.command == "drive" and args.out.suffix.lower() != ".png":
         print(

@@ -53,3 +53,37 @@ def test_scheduled_drive_goes_through_the_modes():
     assert x.shape == (481, 8) and np.all(np.isfinite(x))
     assert abs(x[-1, PY] - 1.5 * 3.7) < 0.1 and abs(x[-1, PSI]) < np.radians(0.5)
     assert x[110, PY] > 1.85 + 0.2  # PREPARE drifted toward the left lane before the change
+
+
+def _simulate_command(out, *extra):
+    return [sys.executable, "-m", "hybrid", "simulate", "--drivers", "2", "--hours", "0.01", "--sessions", "1",
+            "--episode-seconds", "9", "--chunk-episodes", "2", "--out", str(out), *extra]
+
+
+def test_simulate_command_writes_a_dataset_sharded_over_the_cores_and_resumes(tmp_path):
+    from hybrid.dataset_io import load_dataset
+
+    env = {k: v for k, v in os.environ.items() if k != "XLA_FLAGS"}
+    env["HYBRID_INTENT_JAX_CACHE"] = str(tmp_path / "cache")
+    out = tmp_path / "data"
+    res = subprocess.run(_simulate_command(out, "--devices", "3"), capture_output=True, text=True, env=env)
+    assert res.returncode == 0, res.stderr
+    # 0.01 h per driver in 9-s episodes: 4 episodes each, 8 in all, in chunks of 2
+    assert "8 episodes" in res.stdout and "on 3 device(s)" in res.stdout and "0 chunks resumed" in res.stdout
+    assert "driver 0 (" in res.stdout and "driver 1 (" in res.stdout
+    data = load_dataset(out)
+    assert data.n_episodes == 8 and list(data.drivers()) == [0, 1]
+
+    # Default: one device per core this process may use; the finished run is resumed, not redone.
+    res = subprocess.run(_simulate_command(out), capture_output=True, text=True, env=env)
+    assert res.returncode == 0, res.stderr
+    assert f"on {len(os.sched_getaffinity(0))} device(s)" in res.stdout and "4 chunks resumed" in res.stdout
+
+    res = subprocess.run(_simulate_command(out, "--no-resume"), capture_output=True, text=True, env=env)
+    assert res.returncode == 2 and res.stderr.startswith("hybrid-intent: error:")
+
+
+def test_simulate_command_names_a_bad_driver_count(tmp_path):
+    res = subprocess.run(_simulate_command(tmp_path / "d", "--drivers", "9"), capture_output=True, text=True)
+    assert res.returncode == 2
+    assert "--drivers 9 exceeds the 5 drivers of the 'default' population" in res.stderr
