@@ -6,8 +6,16 @@ plain elementwise integer arithmetic that XLA fuses and vectorises. A draw is a 
 words, ``jax.random.key_data`` of a ``jax.random`` key) and two counters, so every number an episode uses is
 addressed by (its key, the frame, the stream within the frame): independent of batching, devices and order.
 
-Conversions follow ``jax.random``: 23 random mantissa bits give a uniform in [0, 1); a normal is
-``sqrt(2) erfinv(2u - 1)``; a Gumbel ``-log(-log u)`` (``u`` floored at the smallest normal float).
+Word ``j`` of a frame is the first output word of the hash of the counter (frame, j). The hash's second word is
+left unused on purpose: an array that interleaves both words is a gather of two outputs of one computation,
+which XLA:CPU evaluates element by element without vectorising (about 10 ns a word on a 2-core AMD CPU, against
+1.6 ns for one hash per word; benchmarks/RESULTS.md).
+
+Conversions: 23 random mantissa bits give a uniform in [0, 1) (as ``jax.random.uniform``); a normal is
+``sqrt(2) erfinv(2u - 1)`` (as ``jax.random.normal``), with the inverse error function as Giles' single-precision
+polynomials written in ``jax.numpy`` (``lax.erf_inv`` calls a scalar ``log1p`` on a CPU, 15 ns a number;
+this agrees with it to a few float32 ulps); a Gumbel is ``-log(-log u)`` (``u`` floored at the smallest
+normal float).
 """
 
 from __future__ import annotations
@@ -49,17 +57,16 @@ def random_words(key_words, frame, n: int, first: int = 0):
     Args:
         key_words: ``[..., 2]`` uint32 key (broadcast against ``frame``).
         frame: int array ``[...]``, the frame (or any first counter).
-        n: number of words; ``first``: index of the first, even (words come in pairs, one hash per pair).
+        n: number of words; ``first``: index of the first.
 
-    Word ``j`` of a frame depends only on the key, the frame and ``j``.
+    Word ``j`` of a frame depends only on the key, the frame and ``j``: the first word of the hash of the counter
+    ``(frame, j)``.
     """
-    if first % 2:
-        raise ValueError(f"first must be even, got {first}")
     key_words = jnp.asarray(key_words, jnp.uint32)
     frame = jnp.asarray(frame, jnp.uint32)[..., None]
-    pairs = jnp.arange(first // 2, first // 2 + (n + 1) // 2, dtype=jnp.uint32)
-    a, b = threefry2x32(key_words[..., 0:1], key_words[..., 1:2], frame, pairs)
-    return jnp.stack([a, b], axis=-1).reshape(*a.shape[:-1], 2 * pairs.shape[0])[..., :n]
+    streams = jnp.arange(first, first + n, dtype=jnp.uint32)
+    word, _ = threefry2x32(key_words[..., 0:1], key_words[..., 1:2], frame, streams)
+    return word
 
 
 def uniform(words, dtype=jnp.float32):
@@ -68,11 +75,35 @@ def uniform(words, dtype=jnp.float32):
     return jax.lax.bitcast_convert_type(mantissa, jnp.float32).astype(dtype) - 1.0
 
 
+# Giles (2010), "Approximating the erfinv function", single precision: two polynomials in w = -log(1 - x^2).
+_ERFINV_CENTRAL = (2.81022636e-08, 3.43273939e-07, -3.5233877e-06, -4.39150654e-06, 0.00021858087,
+                   -0.00125372503, -0.00417768164, 0.246640727, 1.50140941)
+_ERFINV_TAIL = (-0.000200214257, 0.000100950558, 0.00134934322, -0.00367342844, 0.00573950773, -0.0076224613,
+                0.00943887047, 1.00167406, 2.83297682)
+
+
+def _polynomial(coefficients, t):
+    value = jnp.full_like(t, coefficients[0])
+    for c in coefficients[1:]:
+        value = value * t + np.float32(c)
+    return value
+
+
+def erfinv(x):
+    """Inverse error function of float32 ``x`` in (-1, 1), elementwise: Giles' polynomials (relative error
+    about 1e-6 against ``jax.lax.erf_inv``, which uses the same ones) with ``log`` instead of a scalar ``log1p``.
+    ``1 - x^2`` is formed as ``(1 - x)(1 + x)``, exact enough where ``|x|`` nears 1 (the tails)."""
+    w = -jnp.log((1.0 - x) * (1.0 + x))
+    central = _polynomial(_ERFINV_CENTRAL, w - 2.5)
+    tail = _polynomial(_ERFINV_TAIL, jnp.sqrt(w) - 3.0)
+    return jnp.where(w < 5.0, central, tail) * x
+
+
 def normal(words, dtype=jnp.float32):
-    """Standard normal from uint32 ``words``, by the inverse error function as ``jax.random.normal``."""
+    """Standard normal from uint32 ``words``: ``sqrt(2) erfinv(2u - 1)``, as ``jax.random.normal``."""
     lowest = np.nextafter(np.float32(-1.0), np.float32(0.0))
     centred = jnp.maximum(2.0 * uniform(words, jnp.float32) - 1.0, lowest)
-    return (np.float32(np.sqrt(2.0)) * jax.lax.erf_inv(centred)).astype(dtype)
+    return (np.float32(np.sqrt(2.0)) * erfinv(centred)).astype(dtype)
 
 
 def gumbel(words, dtype=jnp.float32):

@@ -154,7 +154,7 @@ BLOCK_STEPS = 60
 
 _SENSOR_WORDS = MAX_NEIGHBOURS * 5
 """Random words of a frame for the sensor (4 noise components and a miss draw per neighbour); the ego's follow
-(its noise, then the Gumbel draws of the mode, each starting at an even word)."""
+(its noise, then the Gumbel draws of the mode)."""
 
 
 class _EgoDraws(NamedTuple):
@@ -184,18 +184,17 @@ def _block_words(key_words, frames, n: int, first: int, convert) -> jnp.ndarray:
     slower). The time loop reads them in this layout (``vmap`` over the last axis): transposed to ``[S, B, n]``
     here, XLA fused the transpose into the hash and lost the vectorisation again.
     """
-    pairs = jnp.arange(first // 2, first // 2 + (n + 1) // 2, dtype=jnp.uint32)
-    a, b = counter_random.threefry2x32(key_words[None, None, :, 0], key_words[None, None, :, 1],
-                                       frames.astype(jnp.uint32)[:, None, None], pairs[None, :, None])
-    words = jnp.stack([a, b], axis=2).reshape(frames.shape[0], 2 * pairs.shape[0], key_words.shape[0])[:, :n]
+    streams = jnp.arange(first, first + n, dtype=jnp.uint32)
+    words, _ = counter_random.threefry2x32(key_words[None, None, :, 0], key_words[None, None, :, 1],
+                                           frames.astype(jnp.uint32)[:, None, None], streams[None, :, None])
     return convert(words)
 
 
 def _ego_draws(key_words, frames, n_noise: int, n_modes: int, dtype) -> _EgoDraws:
     """Ego draws ``[S, ..., B]`` of ``frames [S]`` for episodes with keys ``key_words [B, 2]``."""
-    first = _SENSOR_WORDS + 1
+    first = _SENSOR_WORDS
     return _EgoDraws(_block_words(key_words, frames, n_noise, first, lambda w: counter_random.normal(w, dtype)),
-                     _block_words(key_words, frames, n_modes, first + n_noise + n_noise % 2,
+                     _block_words(key_words, frames, n_modes, first + n_noise,
                                   lambda w: counter_random.gumbel(w, dtype)))
 
 
