@@ -43,12 +43,16 @@ def measure_simulator(n_episodes: int) -> dict:
     simulate_batch(jax.random.key(0), idx[: n_dev * PER_DEVICE_BATCH], drivers[: n_dev * PER_DEVICE_BATCH],
                    population, config)
     first = time.perf_counter() - t0
-    t0 = time.perf_counter()
-    simulate_batch(jax.random.key(1), idx, drivers, population, config)
-    run = time.perf_counter() - t0
+    runs = []
+    for repeat in range(3):
+        t0 = time.perf_counter()
+        simulate_batch(jax.random.key(1 + repeat), idx, drivers, population, config)
+        runs.append(time.perf_counter() - t0)
+    run = float(np.median(runs))
     steps = n_episodes * config.n_steps
     return {"devices": n_dev, "episodes": n_episodes, "episode_steps": steps, "seconds": run,
-            "first_call_seconds": first, "episode_steps_per_s": steps / run}
+            "seconds_per_repeat": runs, "first_call_seconds": first, "episode_steps_per_s": steps / run,
+            "episode_steps_per_s_first_repeat": steps / runs[0]}
 
 
 def measure_highway_env(seconds: float = 10.0) -> dict | None:
@@ -118,7 +122,8 @@ def main() -> None:
                "targets": {"sharded_episode_steps_per_s": 5e6, "ratio_to_highway_env": 1e4, "stream_peak_gb": 2}}
     write_json("bench_simulator", payload)
     rows = [[f"simulator, {n} device(s), {r['episodes']} episodes x 60 s", f"{r['episode_steps_per_s'] / 1e6:.3f} M",
-             f"{r['first_call_seconds']:.1f} s"] for n, r in runs.items()]
+             f"median of 3 runs; first run {r['episode_steps_per_s_first_repeat'] / 1e6:.3f} M; compile and first "
+             f"call {r['first_call_seconds']:.1f} s"] for n, r in runs.items()]
     if highway and "vehicle_steps_per_s" in highway:
         best = max(r["episode_steps_per_s"] for r in runs.values())
         rows.append(["highway-env highway-fast-v0 (vehicle-steps/s)", f"{highway['vehicle_steps_per_s'] / 1e6:.4f} M",
