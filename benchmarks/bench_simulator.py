@@ -85,11 +85,16 @@ def measure_stream(n_episodes: int) -> dict:
     plan = session_plan(5, 1, n_episodes / 5 / 60)
     with tempfile.TemporaryDirectory() as tmp:
         t0 = time.perf_counter()
+        generate_dataset(Path(tmp) / "warm-up", 0, session_plan(5, 1, 1 / 60), episodes_per_chunk=256,
+                         progress=False)  # compiles the block program; the stream below is timed without it
+        compile_seconds = time.perf_counter() - t0
+        t0 = time.perf_counter()
         summary = generate_dataset(Path(tmp) / "d", 0, plan, episodes_per_chunk=256, progress=False)
         seconds = time.perf_counter() - t0
-        size = sum(p.stat().st_size for p in Path(tmp).rglob("*.parquet"))
+        size = sum(p.stat().st_size for p in (Path(tmp) / "d").rglob("*.parquet"))
     peak = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
     return {"episodes": summary["episodes"], "frames": summary["frames"], "seconds": seconds,
+            "warm_up_seconds": compile_seconds,
             "peak_rss_mib": peak, "parquet_mib": size / 2**20, "collision_free": summary["collision_free_fraction"]}
 
 
@@ -133,7 +138,8 @@ def main() -> None:
     stream_rate = stream["frames"] / stream["seconds"] / 1e6
     rows.append([f"stream {stream['episodes']} episodes to Parquet ({cores} devices, chunks of 256)",
                  f"{stream_rate:.3f} M",
-                 f"peak RSS {stream['peak_rss_mib']:.0f} MiB, {stream['parquet_mib']:.0f} MiB on disk"])
+                 f"peak RSS {stream['peak_rss_mib']:.0f} MiB, {stream['parquet_mib']:.0f} MiB on disk; compile "
+                 f"apart ({stream['warm_up_seconds']:.1f} s)"])
     table = markdown_table(["what", "episode-steps/s", "notes"], rows)
     append_results("Batch simulator", machine, table,
                    "Targets: >= 5 M episode-steps/s sharded, >= 10 000x highway-env per vehicle-step, streaming 1e8 "

@@ -9,6 +9,9 @@ seed and ``e``, so chunking, resuming and the device count leave the data unchan
 
 from __future__ import annotations
 
+import contextlib
+import ctypes
+import ctypes.util
 import time
 from typing import NamedTuple
 
@@ -172,6 +175,16 @@ def summarise(dataset: Dataset) -> dict:
     return _summary(dataset.episodes_frame(), dataset.n_frames, dataset.dt)
 
 
+def _return_freed_memory() -> None:
+    """Hand the heap's freed pages back to the system (glibc's ``malloc_trim``; elsewhere nothing).
+
+    glibc keeps the pages of a chunk's freed arrays in its per-thread arenas, so between chunks the process held
+    about 400 MB it no longer used, and the peak resident memory of a stream was that much higher.
+    """
+    with contextlib.suppress(OSError, AttributeError, TypeError):
+        ctypes.CDLL(ctypes.util.find_library("c")).malloc_trim(0)
+
+
 def generate_dataset(root, seed: int, plan: SessionPlan, drivers: tuple = DEFAULT_POPULATION,
                      config: SimulatorConfig = SimulatorConfig(), vehicle: VehicleParams | None = None,
                      episodes_per_chunk: int = 256, devices=None, progress: bool = True, resume: bool = True) -> dict:
@@ -198,7 +211,12 @@ def generate_dataset(root, seed: int, plan: SessionPlan, drivers: tuple = DEFAUL
     todo = [(i, part) for i, part in chunks if i not in writer.done]
     for index, part in _progress(todo, progress, "simulating"):
         scenarios, records = simulate_batch(key, part.episode, part.driver, population, config, vehicle, devices)
-        writer.write_chunk(index, records_to_dataset(part, scenarios, records, config, drivers))
+        _return_freed_memory()  # what the first call's compilation left
+        chunk = records_to_dataset(part, scenarios, records, config, drivers)
+        del scenarios, records  # the simulator's arrays go before the Parquet writer's buffers come
+        writer.write_chunk(index, chunk)
+        del chunk
+        _return_freed_memory()
     summary = summarise_folder(root)
     summary["seconds"] = time.perf_counter() - started
     summary["chunks_resumed"] = len(chunks) - len(todo)
