@@ -111,7 +111,8 @@ def _simulate(args) -> int:
     print(population_table(drivers))
     try:
         summary = generate_dataset(args.out, args.seed, plan, drivers, config,
-                                   episodes_per_chunk=args.chunk_episodes, resume=not args.restart_forbidden)
+                                   episodes_per_chunk=args.chunk_episodes, resume=not args.restart_forbidden,
+                                   progress=not args.no_progress)
     except (FileExistsError, ValueError) as err:
         print(f"hybrid-intent: error: {err}", file=sys.stderr)
         return 2
@@ -263,6 +264,7 @@ def build_parser() -> argparse.ArgumentParser:
     simulate.add_argument("--no-resume", dest="restart_forbidden", action="store_true",
                           help="fail instead of resuming when --out already holds chunks")
     simulate.add_argument("--table", action="store_true", help="print the study's Table I of the data")
+    simulate.add_argument("--no-progress", action="store_true", help="no progress bar")
     simulate.set_defaults(run=_simulate)
 
     recorded = sub.add_parser(

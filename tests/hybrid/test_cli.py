@@ -68,6 +68,7 @@ def test_simulate_command_writes_a_dataset_sharded_over_the_cores_and_resumes(tm
     out = tmp_path / "data"
     res = subprocess.run(_simulate_command(out, "--devices", "3"), capture_output=True, text=True, env=env)
     assert res.returncode == 0, res.stderr
+    assert "simulating" in res.stderr  # the progress bar
     # 0.01 h per driver in 9-s episodes: 4 episodes each, 8 in all, in chunks of 2
     assert "8 episodes" in res.stdout and "on 3 device(s)" in res.stdout and "0 chunks resumed" in res.stdout
     assert "driver 0 (" in res.stdout and "driver 1 (" in res.stdout
@@ -75,8 +76,9 @@ def test_simulate_command_writes_a_dataset_sharded_over_the_cores_and_resumes(tm
     assert data.n_episodes == 8 and list(data.drivers()) == [0, 1]
 
     # Default: one device per core this process may use; the finished run is resumed, not redone.
-    res = subprocess.run(_simulate_command(out), capture_output=True, text=True, env=env)
+    res = subprocess.run(_simulate_command(out, "--no-progress"), capture_output=True, text=True, env=env)
     assert res.returncode == 0, res.stderr
+    assert "simulating" not in res.stderr
     assert f"on {len(os.sched_getaffinity(0))} device(s)" in res.stdout and "4 chunks resumed" in res.stdout
 
     res = subprocess.run(_simulate_command(out, "--no-resume"), capture_output=True, text=True, env=env)
