@@ -46,7 +46,7 @@ def test_uniform_normal_and_gumbel_have_their_distributions():
         assert stats.kstest(sample, dist.cdf).pvalue > 1e-3
 
 
-def test_erfinv_and_normal_agree_with_jax():
+def test_erfinv_and_normal_against_float64_scipy_and_jax():
     x = np.concatenate([np.linspace(-0.999999, 0.999999, 20001, dtype=np.float32),
                         np.float32([0.0, 1e-8, -1e-6, 0.5, 0.99999994, -0.99999994])])
     exact = special.erfinv(x.astype(np.float64))
