@@ -16,7 +16,7 @@
 * ``metrics``: per-frame, per-manoeuvre, calibration and driver-behaviour metrics.
 * ``baselines``, ``study``, ``study_figures``, ``study_report``: the study's SVM / RF / LR baselines, the whole
   study on synthetic drivers (``hybrid-intent reproduce``), its figures, and its tables, figures and report on disk.
-* ``files``: atomic writes and JSON-safe values.
+* ``files``: atomic writes and JSON-safe values; ``devices``: one JAX CPU device per core.
 * ``scheduled_drive``, ``plots``, ``trace_plots``, ``recorded_report``, ``cli``: the closed-loop drive, figures
   (posterior traces, anticipation), the files of a fit on recorded data, and the command line.
 """

@@ -57,30 +57,6 @@ def _drive(args) -> int:
     return 0 if summary["finite"] else 1
 
 
-def use_host_devices(count: int | None = None) -> int:
-    """Give JAX ``count`` CPU devices (default: one per core this process may run on); returns the count in use.
-
-    JAX finds a single CPU device, which runs one batch of episodes at a time on one core (a second core then
-    adds next to nothing: benchmarks/RESULTS.md); the simulator shards its episodes over every device, so one
-    device per core is what makes a CPU's cores work together. Call before JAX runs anything: afterwards the
-    device count is fixed, and a different ``count`` is reported on stderr and ignored.
-    """
-    import jax
-
-    if count is None and "xla_force_host_platform_device_count" in os.environ.get("XLA_FLAGS", ""):
-        return len(jax.devices("cpu"))
-    wanted = len(os.sched_getaffinity(0)) if count is None else int(count)
-    try:
-        jax.config.update("jax_num_cpu_devices", wanted)
-    except RuntimeError:
-        have = len(jax.devices("cpu"))
-        if count is not None and have != wanted:
-            print(f"hybrid-intent: warning: --devices {wanted} ignored: JAX already runs with {have} CPU "
-                  "device(s)", file=sys.stderr)
-        return have
-    return wanted
-
-
 def _device_count() -> int:
     import jax
 
@@ -339,6 +315,8 @@ def main(argv: list[str] | None = None) -> int:
     """Entry point of the ``hybrid-intent`` console command."""
     args = build_parser().parse_args(argv)
     if args.command in ("simulate", "reproduce"):
+        from .devices import use_host_devices
+
         use_host_devices(args.devices)
     enable_compilation_cache()
     if args.command == "drive" and args.out.suffix.lower() != ".png":
