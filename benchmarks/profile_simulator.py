@@ -14,6 +14,7 @@ from __future__ import annotations
 import argparse
 import sys
 import time
+from functools import partial
 from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
@@ -37,7 +38,7 @@ def main() -> None:
     from hybrid.drivers import DEFAULT_POPULATION, select_driver, stack_drivers
     from hybrid.environment import environment
     from hybrid.features import features
-    from hybrid.guards import guard_log_probs
+    from hybrid.guards import guard_row_log_probs
     from hybrid.scenarios import MAX_NEIGHBOURS, ScenarioConfig
 
     b, t = args.batch, args.steps
@@ -69,7 +70,7 @@ def main() -> None:
         """``step(carry, inputs) -> carry`` for ONE episode, vmapped over B inside a scan over T."""
         batched = jax.vmap(step)
 
-        @jax.jit
+        @partial(jax.jit, compiler_options=sim.COMPILER_OPTIONS)
         def run(inputs, c0):
             return jax.lax.scan(lambda c, i: (batched(c, i), None), c0, inputs)[0]
 
@@ -98,14 +99,15 @@ def main() -> None:
     block = sim.BLOCK_STEPS
     n_blocks = t // block  # n_blocks iterations of a block's draws: the time per B * T is the cost per step
 
-    @jax.jit
+    @partial(jax.jit, compiler_options=sim.COMPILER_OPTIONS)
     def all_draws(words):
         def one_block(c, k):
             frames = k * block + jnp.arange(block, dtype=jnp.int32)
             e = sim._ego_draws(words, frames, 2, 3, jnp.float32)
             s = sim._sensor_draws(words, frames + 1, jnp.float32)
-            return c + e.noise.sum(0)[:, 0] + e.mode_gumbel.sum(0)[:, 0] + s.noise.sum(0)[:, 0, 0] + s.uniform.sum(
-                0)[:, 0], None
+            # every draw is [S, ..., B]: sum all but the episodes
+            return c + e.noise.sum((0, 1)) + e.mode_gumbel.sum((0, 1)) + s.noise.sum((0, 1, 2)) + s.uniform.sum(
+                (0, 1)), None
         return jax.lax.scan(one_block, jnp.zeros(b), jnp.arange(n_blocks))[0]
 
     t0 = time.perf_counter()
@@ -120,7 +122,8 @@ def main() -> None:
     tracker = jax.tree_util.tree_map(
         lambda a: jnp.broadcast_to(a, (t, b, MAX_NEIGHBOURS, 2) if jnp.ndim(a) else (t, b, MAX_NEIGHBOURS)),
         sensing[2])
-    sensor_draws = sim._sensor_draws(key_words, jnp.arange(t, dtype=jnp.int32), jnp.float32)
+    sensor_draws = jax.tree_util.tree_map(lambda a: jnp.moveaxis(a, -1, 1),  # [T, ..., B] -> [T, B, ...]
+                                          sim._sensor_draws(key_words, jnp.arange(t, dtype=jnp.int32), jnp.float32))
 
     def sense_step(c, inputs):
         ego, sc, pos, speed, d, tr = inputs
@@ -166,7 +169,7 @@ def main() -> None:
 
     def guard_step(c, inputs):
         zk, q, g, drv = inputs
-        return c + jnp.argmax(guard_log_probs(drv.guard, zk, sim._ALLOWED)[q] + g)
+        return c + jnp.argmax(guard_row_log_probs(drv.guard, zk, sim._ALLOWED, q) + g)
 
     timeit("guard log-probabilities + mode draw", guard_step, (z, mode, gumbel, per_step(drivers)),
            jnp.zeros(b, jnp.int32))

@@ -13,8 +13,8 @@ which XLA:CPU evaluates element by element without vectorising (about 10 ns a wo
 
 Conversions: 23 random mantissa bits give a uniform in [0, 1) (as ``jax.random.uniform``); a normal is
 ``sqrt(2) erfinv(2u - 1)`` (as ``jax.random.normal``), with the inverse error function as Giles' single-precision
-polynomials written in ``jax.numpy`` (``lax.erf_inv`` calls a scalar ``log1p`` on a CPU, 15 ns a number;
-this agrees with it to a few float32 ulps); a Gumbel is ``-log(-log u)`` (``u`` floored at the smallest
+polynomials written in ``jax.numpy`` (``lax.erf_inv`` calls a scalar ``log1p`` on a CPU, 15 ns a number);
+a Gumbel is ``-log(-log u)`` (``u`` floored at the smallest
 normal float).
 """
 
@@ -90,9 +90,10 @@ def _polynomial(coefficients, t):
 
 
 def erfinv(x):
-    """Inverse error function of float32 ``x`` in (-1, 1), elementwise: Giles' polynomials (relative error
-    about 1e-6 against ``jax.lax.erf_inv``, which uses the same ones) with ``log`` instead of a scalar ``log1p``.
-    ``1 - x^2`` is formed as ``(1 - x)(1 + x)``, exact enough where ``|x|`` nears 1 (the tails)."""
+    """Inverse error function of float32 ``x`` in (-1, 1), elementwise: Giles' polynomials, the ones
+    ``jax.lax.erf_inv`` uses, with ``log`` instead of a scalar ``log1p``. ``1 - x^2`` is formed as
+    ``(1 - x)(1 + x)``, which does not cancel where ``|x|`` nears 1: within 3e-7 (relative) of float64 scipy,
+    where ``lax.erf_inv`` is within 6e-6."""
     w = -jnp.log((1.0 - x) * (1.0 + x))
     central = _polynomial(_ERFINV_CENTRAL, w - 2.5)
     tail = _polynomial(_ERFINV_TAIL, jnp.sqrt(w) - 3.0)

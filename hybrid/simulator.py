@@ -7,8 +7,8 @@ One step of one episode (``_scene_step`` then a driver update):
    per-axis update ``estimation.axis_track_step``, the same filter as ``estimation.track_step`` for this model);
 3. the features and the driving context are computed from the tracks, not from the truth;
 4. the mode's controller sets steering and acceleration (plus the driver's noise) and the vehicle model steps;
-5. the driver's guard draws the next mode from the features (``jax.random.categorical``; a rule driver decides
-   by its rules);
+5. the driver's guard draws the next mode from the features (a categorical draw, ``argmax`` of the guard's
+   log-probabilities plus Gumbel noise; a rule driver decides by its rules);
 6. the neighbours move: a scripted speed profile with IDM braking for whoever is ahead, the ego included;
 7. collisions (bounding boxes overlap) and leaving the road are detected.
 
@@ -581,9 +581,9 @@ def simulate_model_batch(key, episode_indices, model, config: SimulatorConfig = 
 
 PER_DEVICE_BATCH = 128
 """Episodes each device simulates per call. Every call gives each device exactly this many, so the compiled
-per-device program, and with it every floating-point result, is the same whatever the device count. 128 keeps
-one step's working set (a few hundred ``[128]`` arrays) in a core's cache while amortising the fixed cost of each
-of the ~100 fused kernels a step runs (benchmarks/RESULTS.md, "Batch simulator")."""
+per-device program, and with it every floating-point result, is the same whatever the device count. On a 2-core
+CPU, 128 to 512 measured alike on one device and 128 was fastest on two (benchmarks/RESULTS.md, "Batch
+simulator")."""
 
 
 def _run_blocks(run, episode_indices, driver_ids, devices, per_device: int, args: tuple):
@@ -630,11 +630,15 @@ def _population_episodes(key, episode_indices, driver_ids, population, vehicle, 
     return scenarios, _simulate_population(run_keys, scenarios, drivers, config, vehicle, sensing)
 
 
+COMPILER_OPTIONS = {"xla_cpu_experimental_ynn_fusion_type": ""}
+"""XLA options of the simulator's programs: no XNNPACK fusions. XLA:CPU handed them the per-episode guard products
+as tiny batched matrix products, several times slower than its own fused loops in the time loop
+(benchmarks/RESULTS.md); other backends ignore the option."""
+
+
 @lru_cache(maxsize=16)
 def _compiled(function, **static):
-    # XLA:CPU's XNNPACK fusions took the per-episode guard products as tiny batched matrix products, 2 to 3 times
-    # slower than XLA's own fused loops in the time loop (benchmarks/RESULTS.md); other backends ignore the option.
-    return jax.jit(partial(function, **static), compiler_options={"xla_cpu_experimental_ynn_fusion_type": ""})
+    return jax.jit(partial(function, **static), compiler_options=COMPILER_OPTIONS)
 
 
 def simulate_batch(key, episode_indices, driver_ids, population: DriverParams,
