@@ -39,7 +39,7 @@ def main() -> None:
     from hybrid.environment import environment
     from hybrid.features import features
     from hybrid.guards import guard_row_log_probs
-    from hybrid.scenarios import MAX_NEIGHBOURS, ScenarioConfig
+    from hybrid.scenarios import ScenarioConfig
 
     b, t = args.batch, args.steps
     config = sim.SimulatorConfig(scenario=ScenarioConfig(duration=t * sim.DT))
@@ -117,21 +117,28 @@ def main() -> None:
     rows.append(("random draws (counter-based Threefry: ego noise, Gumbel, sensor noise and misses)",
                  best / (b * t) * 1e6, compile_s))
 
-    tracks0 = jax.tree_util.tree_map(lambda a: jnp.broadcast_to(a, (b, MAX_NEIGHBOURS, *jnp.shape(a))),
-                                     initial_axis_track_carry(sensing[2]))
-    tracker = jax.tree_util.tree_map(
-        lambda a: jnp.broadcast_to(a, (t, b, MAX_NEIGHBOURS, 2) if jnp.ndim(a) else (t, b, MAX_NEIGHBOURS)),
-        sensing[2])
+    tracker = sim._flat_tracker(sensing[2], b)
+    tracks0 = jax.tree_util.tree_map(lambda a: jnp.broadcast_to(a, tracker.m0_p.shape),
+                                     initial_axis_track_carry(tracker))
     sensor_draws = jax.tree_util.tree_map(lambda a: jnp.moveaxis(a, -1, 1),  # [T, ..., B] -> [T, B, ...]
                                           sim._sensor_draws(key_words, jnp.arange(t, dtype=jnp.int32), jnp.float32))
+    measure = jax.vmap(sim._measure, in_axes=(0, 0, 0, 0, 0, None, None))
 
-    def sense_step(c, inputs):
-        ego, sc, pos, speed, d, tr = inputs
-        c, _, _ = sim._sense(ego, sc, pos[:, 0], speed[:, 0], c, d, sensing, tr, config.road)
-        return c
+    @partial(jax.jit, compiler_options=sim.COMPILER_OPTIONS)
+    def sense(inputs, c0):
+        def step(c, i):  # as the time loop runs it: measured per episode, tracked on the whole batch
+            k, ego, sc, pos, speed, d = i
+            meas, detected = sim._materialise(k, measure(ego, sc, pos[..., 0], speed[..., 0], d, sensing,
+                                                         config.road))
+            return sim._update_tracks(tracker, c, meas, detected), None
+        return jax.lax.scan(step, c0, inputs)[0]
 
-    timeit("sensor + 3 per-axis Kalman track updates", sense_step,
-           (x, per_step(scenarios), positions, speeds, sensor_draws, tracker), tracks0)
+    sense_inputs = (jnp.arange(t), x, per_step(scenarios), positions, speeds, sensor_draws)
+    t0 = time.perf_counter()
+    jax.block_until_ready(sense(sense_inputs, tracks0))
+    compile_s = time.perf_counter() - t0
+    best = min(_timed(lambda: sense(sense_inputs, tracks0)) for _ in range(5))
+    rows.append(("sensor + 3 per-axis Kalman track updates (flat layout)", best / (b * t) * 1e6, compile_s))
 
     def feature_step(c, inputs):
         ego, tm, tr = inputs

@@ -253,7 +253,29 @@ def axis_track_step(params: AxisTrackerParams, carry: AxisTrackCarry, measuremen
 
     Per axis with predicted ``P`` and ``S = P + R``: ``K = P S^-1``, ``m' = m + K (y - m)`` and
     ``P' = K R`` (equal to the Joseph form ``(I - K) P (I - K)^T + K R K^T`` for ``H = I``; this product has no
-    cancellation when the prior is vague), symmetrised. Elementwise only, so it vectorises over a batch.
+    cancellation when the prior is vague), symmetrised. ``axis_track_update`` is the same step elementwise.
+    """
+    a = measurement.shape[-1] // 2
+    return axis_track_update(params, carry, measurement[:a], measurement[a:], detected)
+
+
+def axis_track_update(params: AxisTrackerParams, carry: AxisTrackCarry, position_measurement,
+                      velocity_measurement, detected):
+    """``axis_track_step`` elementwise: every field, measurement and flag broadcasts against the others.
+
+    With every argument of one shape ``[N]`` (``N`` tracks times axes, flags repeated per axis) this is one
+    flat vectorised loop over a whole batch, where a ``vmap`` of ``axis_track_step`` gives ``[..., A]`` arrays
+    whose short minor axis XLA:CPU does not vectorise (about 6x slower, benchmarks/RESULTS.md).
+
+    Args:
+        params: ``AxisTrackerParams``, fields broadcastable to the measurements' shape.
+        carry: ``AxisTrackCarry``, likewise (``active`` and ``misses`` too).
+        position_measurement, velocity_measurement: measured position [m] and velocity [m/s] per axis; ignored
+            (may be NaN) where not ``detected``.
+        detected: boolean, the axis's measurement is observed.
+
+    Returns:
+        ``(new carry, started)`` as ``axis_track_step``, in the broadcast shape.
     """
     c = carry
     # Prediction (a new track starts from the prior instead).
@@ -274,9 +296,8 @@ def axis_track_step(params: AxisTrackerParams, carry: AxisTrackCarry, measuremen
     pv = jnp.where(active, pv, params.p0_pv)
     vv = jnp.where(active, vv, params.p0_vv)
     # Update with the whole measurement of each axis.
-    a = measurement.shape[-1] // 2
-    yp = jnp.where(detected, measurement[:a], mp)
-    yv = jnp.where(detected, measurement[a:], mv)
+    yp = jnp.where(detected, position_measurement, mp)
+    yv = jnp.where(detected, velocity_measurement, mv)
     s_pp, s_pv, s_vv = pp + params.r_pp, pv + params.r_pv, vv + params.r_vv
     inv_det = 1.0 / (s_pp * s_vv - s_pv * s_pv)
     # K = P S^-1 (not symmetric in general).

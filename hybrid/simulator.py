@@ -4,7 +4,8 @@ One step of one episode (``_scene_step`` then a driver update):
 
 1. the sensor measures every neighbour within range (position and velocity, noise, missed detections);
 2. one Kalman filter per neighbour updates its track (constant velocity, measured whole: the closed-form
-   per-axis update ``estimation.axis_track_step``, the same filter as ``estimation.track_step`` for this model);
+   per-axis update ``estimation.axis_track_update``, the same filter as ``estimation.track_step`` for this
+   model, run on all tracks of a batch at once);
 3. the features and the driving context are computed from the tracks, not from the truth;
 4. the mode's controller sets steering and acceleration (plus the driver's noise) and the vehicle model steps;
 5. the driver's guard draws the next mode from the features (a categorical draw, ``argmax`` of the guard's
@@ -38,7 +39,14 @@ from dynamics.traffic import IDMParams, ScriptedSpeed, leaders, scripted_followi
 from estimation.kalman import LinearGaussianSSM
 from estimation.motion_models import constant_velocity
 from estimation.sensors import measurements_from_draws, position_velocity_sensor
-from estimation.tracks import AxisTrackCarry, TrackerParams, axis_track_step, initial_axis_track_carry, split_axes
+from estimation.tracks import (
+    AxisTrackCarry,
+    AxisTrackerParams,
+    TrackerParams,
+    axis_track_update,
+    initial_axis_track_carry,
+    split_axes,
+)
 
 from . import counter_random
 from .drivers import GAP_ACCEPTANCE, DriverParams, select_driver
@@ -219,18 +227,48 @@ class _Scene(NamedTuple):
     tracked: jnp.ndarray  # [M]
 
 
-def _sense(x, scenario, position, speed, tracks: AxisTrackCarry, draws: _SensorDraws, sensing, tracker, road):
-    """Measure the neighbours and update one per-axis Kalman track each: ``(tracks, measurements, detected)``.
-
-    ``tracker`` is the ``AxisTrackerParams`` broadcast to one copy per neighbour (``[M, A]`` fields): operands of
-    one shape keep XLA's fused update a plain vectorised loop (a ``[A]`` parameter broadcast inside it is not).
-    """
+def _measure(x, scenario, position, speed, draws: _SensorDraws, sensing, road):
+    """The sensor's view of the neighbours: ``(measurements [M, 4] NaN where not detected, detected [M])``."""
     sensor, noise_factor, _ = sensing
     truth = jnp.stack([position, lane_centre(road, scenario.lane).astype(position.dtype), speed,
                        jnp.zeros_like(speed)], axis=-1)
     meas = measurements_from_draws(sensor, noise_factor, truth, scenario.present, x[:2], draws.noise, draws.uniform)
-    tracks, _ = jax.vmap(axis_track_step)(tracker, tracks, meas.values, meas.detected)
-    return tracks, meas.values, meas.detected
+    return meas.values, meas.detected
+
+
+def _flat_tracker(tracker: AxisTrackerParams, batch: int) -> AxisTrackerParams:
+    """``tracker`` with each per-axis field repeated to the flat ``[B * M * A]`` track layout (``_update_tracks``)."""
+    return tracker._replace(**{
+        name: jnp.broadcast_to(value, (batch, MAX_NEIGHBOURS, value.shape[0])).reshape(-1)
+        for name, value in tracker._asdict().items() if name != "max_misses"
+    })
+
+
+def _update_tracks(tracker: AxisTrackerParams, tracks: AxisTrackCarry, measurements, detected) -> AxisTrackCarry:
+    """One Kalman update of every track of a batch, on the flat layout.
+
+    ``tracks`` and ``tracker`` (``_flat_tracker``) hold one entry per episode, neighbour and axis (``[B * M * A]``,
+    row-major, ``active`` and ``misses`` repeated per axis); ``measurements [B, M, 2A]`` and ``detected [B, M]``
+    come from ``_measure``. On one-dimensional operands of one shape XLA:CPU's loop vectorises; the same update
+    on ``[B, M, A]`` arrays was 6x slower (benchmarks/RESULTS.md).
+    """
+    batch, n, width = measurements.shape
+    axes = width // 2
+    flags = jnp.broadcast_to(detected[..., None], (batch, n, axes)).reshape(-1)
+    position, velocity = measurements[..., :axes].reshape(-1), measurements[..., axes:].reshape(-1)
+    return axis_track_update(tracker, tracks, position, velocity, flags)[0]
+
+
+def _track_view(tracks: AxisTrackCarry, batch: int) -> tuple:
+    """``(positions [B, M, A], velocities [B, M, A], tracked [B, M])`` of the flat tracks."""
+    shape = (batch, MAX_NEIGHBOURS, -1)
+    return (tracks.position.reshape(shape), tracks.velocity.reshape(shape),
+            tracks.active.reshape(shape)[..., 0])
+
+
+def _materialise(k, tree):
+    """``tree`` as it is, computed into memory: XLA:CPU keeps a conditional, and fuses nothing across it."""
+    return jax.lax.cond(k >= 0, lambda t: t, lambda t: jax.tree_util.tree_map(jnp.zeros_like, t), tree)
 
 
 def _move_neighbours(scenario: Scenario, position, speed, x, t, config: SimulatorConfig, vehicle: VehicleParams):
@@ -380,7 +418,8 @@ def _rollout(keys, scenarios: Scenario, x0, config: SimulatorConfig, vehicle: Ve
     quantity with the episodes along it (the ego state as 8 such arrays, not ``[B, 8]``, which XLA would fill by
     recomputing the step for each component). The measurement and track update of frame k+1 run at the end of
     step k and travel in the carry: read from memory by their many consumers (slots, features, context,
-    hazards) instead of being fused into, and so recomputed in, each of them. Random draws come from the
+    hazards) instead of being fused into, and so recomputed in, each of them. The tracks are updated on the
+    whole batch at once, one flat array per quantity (``_update_tracks``). Random draws come from the
     episode's key by counter (``hybrid.counter_random``: frame, stream), made per block of ``BLOCK_STEPS`` steps.
     """
     dtype = x0.dtype
@@ -391,34 +430,44 @@ def _rollout(keys, scenarios: Scenario, x0, config: SimulatorConfig, vehicle: Ve
     key_words = jax.vmap(jax.random.key_data)(keys)
     position0 = scenarios.position.astype(dtype)
     speed0 = scenarios.initial_speed.astype(dtype)
-    tracks0 = jax.tree_util.tree_map(lambda a: jnp.broadcast_to(a, (batch, MAX_NEIGHBOURS, *jnp.shape(a))),
-                                     initial_axis_track_carry(sensing[2]))
+    tracker = _flat_tracker(sensing[2], batch)
+    tracks0 = jax.tree_util.tree_map(lambda a: jnp.broadcast_to(a, tracker.m0_p.shape),
+                                     initial_axis_track_carry(tracker))
     first = jax.tree_util.tree_map(lambda a: jnp.moveaxis(a[0], -1, 0),
                                    _sensor_draws(key_words, jnp.zeros(1, jnp.int32), dtype))
-    axes = sensing[2].m0_p.shape[0]
-    tracker = jax.tree_util.tree_map(
-        lambda a: jnp.broadcast_to(a, (batch, MAX_NEIGHBOURS, axes) if jnp.ndim(a) else (batch, MAX_NEIGHBOURS)),
-        sensing[2])
-    tracks0, meas0, detected0 = jax.vmap(_sense, in_axes=(0, 0, 0, 0, 0, 0, None, 0, None))(
-        x0, scenarios, position0, speed0, tracks0, first, sensing, tracker, config.road)
+    meas0, detected0 = jax.vmap(_measure, in_axes=(0, 0, 0, 0, 0, None, None))(
+        x0, scenarios, position0, speed0, first, sensing, config.road)
+    tracks0 = _update_tracks(tracker, tracks0, meas0, detected0)
     init = (tuple(x0[:, i] for i in range(x0.shape[1])), position0, speed0, tracks0, meas0, detected0, ego_carry)
 
-    def episode_step(carry, k, ego_draws, sensor_draws, scenario, tracker, consts):
-        x_parts, position, speed, tracks, meas, detected, ego = carry
+    def episode_step(carry, track_view, k, ego_draws, sensor_draws, scenario, consts):
+        x_parts, position, speed, meas, detected, ego = carry
+        track_position, track_velocity, tracked = track_view
         x = jnp.stack(x_parts)
-        scene = _Scene(position, speed, meas, detected, tracks.position, tracks.velocity, tracks.active)
+        scene = _Scene(position, speed, meas, detected, track_position, track_velocity, tracked)
         mode = ego.mode
         ego, x_next, u = ego_update(consts, ego, x, scene, ego_draws)
         collision, off_road = _hazards(x, scene, scenario, config, vehicle)
         next_position, next_speed = _move_neighbours(scenario, position, speed, x, k * config.dt, config, vehicle)
-        next_tracks, next_meas, next_detected = _sense(x_next, scenario, next_position, next_speed, tracks,
-                                                       sensor_draws, sensing, tracker, config.road)
-        out = _StepRecord(x_parts, (u[0], u[1]), mode, position, speed, meas, detected, tracks.position,
-                          tracks.velocity, tracks.active, collision, off_road)
+        next_meas, next_detected = _measure(x_next, scenario, next_position, next_speed, sensor_draws, sensing,
+                                            config.road)
+        out = _StepRecord(x_parts, (u[0], u[1]), mode, position, speed, meas, detected, track_position,
+                          track_velocity, tracked, collision, off_road)
         x_next_parts = tuple(x_next[i] for i in range(x_next.shape[0]))
-        return (x_next_parts, next_position, next_speed, next_tracks, next_meas, next_detected, ego), out
+        return (x_next_parts, next_position, next_speed, next_meas, next_detected, ego), out
 
-    batched_step = jax.vmap(episode_step, in_axes=(0, None, -1, -1, 0, 0, 0))
+    episodes_step = jax.vmap(episode_step, in_axes=(0, 0, None, -1, -1, 0, 0))
+
+    def batched_step(carry, k, ego_draws, sensor_draws):
+        x_parts, position, speed, tracks, meas, detected, ego = carry
+        (x_parts, position, speed, meas, detected, ego), out = episodes_step(
+            (x_parts, position, speed, meas, detected, ego), _track_view(tracks, batch), k, ego_draws, sensor_draws,
+            scenarios, episode_consts)
+        # The tracks of frame k + 1, from its measurements: both travel in the carry to step k + 1. In memory
+        # first: fused into the update, the measurement was evaluated again for each of its outputs.
+        meas, detected = _materialise(k, (meas, detected))
+        tracks = _update_tracks(tracker, tracks, meas, detected)
+        return (x_parts, position, speed, tracks, meas, detected, ego), out
 
     def block_step(carry, b):
         frames = b * block + jnp.arange(block, dtype=jnp.int32)
@@ -428,7 +477,7 @@ def _rollout(keys, scenarios: Scenario, x0, config: SimulatorConfig, vehicle: Ve
 
         def inner(c, step_inputs):
             k, (e, s) = step_inputs
-            return batched_step(c, k, e, s, scenarios, tracker, episode_consts)
+            return batched_step(c, k, e, s)
 
         return jax.lax.scan(inner, carry, (frames, draws))
 

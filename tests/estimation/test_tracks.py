@@ -16,6 +16,7 @@ from estimation import (
 )
 from estimation.tracks import (
     axis_track_step,
+    axis_track_update,
     initial_axis_track_carry,
     initial_track_carry,
     split_axes,
@@ -158,6 +159,37 @@ def test_per_axis_closed_form_equals_the_general_kalman_track_step():
         np.testing.assert_allclose(cov[0, 1], 0.0, atol=1e-12)
         assert bool(axis.active) == bool(valid) and int(axis.misses) == int(misses)
         assert bool(axis_started) == bool(started)
+
+
+def test_flat_elementwise_update_of_many_tracks_equals_the_general_track_step_of_each():
+    """Many tracks at once on the flat layout (one entry per track and axis, flags repeated per axis), as the
+    batch simulator runs them, against the general Kalman ``track_step`` run track by track."""
+    rng = np.random.default_rng(6)
+    params = TrackerParams(_per_axis_model(rng), jnp.asarray(2, jnp.int32))
+    axis_params = split_axes(params)
+    n_tracks, axes, steps = 5, 2, 40
+    flat = axis_params._replace(**{
+        name: jnp.tile(value, n_tracks) for name, value in axis_params._asdict().items() if name != "max_misses"})
+    carry = jax.tree_util.tree_map(lambda a: jnp.broadcast_to(a, flat.m0_p.shape), initial_axis_track_carry(flat))
+    general = [initial_track_carry(params) for _ in range(n_tracks)]
+    update, step = jax.jit(axis_track_update), jax.jit(track_step)
+    for _ in range(steps):
+        ys = rng.normal(scale=5.0, size=(n_tracks, 2 * axes))
+        seen = rng.uniform(size=n_tracks) > 0.4
+        values = np.where(seen[:, None], ys, np.nan)
+        flags = np.repeat(seen, axes)
+        carry, started = update(flat, carry, jnp.asarray(values[:, :axes].reshape(-1)),
+                                jnp.asarray(values[:, axes:].reshape(-1)), jnp.asarray(flags))
+        for i in range(n_tracks):
+            general[i], (mean, cov, valid, misses, first) = step(params, general[i], jnp.asarray(values[i]),
+                                                                 jnp.full(4, bool(seen[i])))
+            rows = slice(i * axes, (i + 1) * axes)
+            np.testing.assert_allclose(np.concatenate([carry.position[rows], carry.velocity[rows]]), mean,
+                                       rtol=1e-9, atol=1e-9)
+            np.testing.assert_allclose(carry.cov_pv[rows], [cov[0, 2], cov[1, 3]], rtol=1e-9, atol=1e-12)
+            assert np.all(np.asarray(carry.active[rows]) == bool(valid))
+            assert np.all(np.asarray(carry.misses[rows]) == int(misses))
+            assert np.all(np.asarray(started[rows]) == bool(first))
 
 
 def test_split_axes_refuses_coupled_or_partly_measured_models():
