@@ -85,8 +85,11 @@ def measure_stream(n_episodes: int) -> dict:
     plan = session_plan(5, 1, n_episodes / 5 / 60)
     with tempfile.TemporaryDirectory() as tmp:
         t0 = time.perf_counter()
-        generate_dataset(Path(tmp) / "warm-up", 0, session_plan(5, 1, 1 / 60), episodes_per_chunk=256,
-                         progress=False)  # compiles the block program; the stream below is timed without it
+        # Compiles the block program for every device (each compiles its own: a warm-up block on the first
+        # device alone left the others' compilation in the timed stream); the stream below is timed without it.
+        warm_up = 256 * len(jax.devices()) // 5 + 1
+        generate_dataset(Path(tmp) / "warm-up", 0, session_plan(5, 1, warm_up / 60), episodes_per_chunk=256,
+                         progress=False)
         compile_seconds = time.perf_counter() - t0
         t0 = time.perf_counter()
         summary = generate_dataset(Path(tmp) / "d", 0, plan, episodes_per_chunk=256, progress=False)

@@ -2,9 +2,9 @@
 
 The study's data were five drivers, two one-hour sessions each, at 60 Hz. ``session_plan`` lays out episodes the
 same way (``episode = (driver * sessions + session) * episodes_per_session + i``); ``simulate_dataset`` runs a
-plan in memory and ``generate_dataset`` streams it to a folder of Parquet chunks (``hybrid.dataset_io``), one
-chunk in memory at a time, skipping the chunks an interrupted run already wrote. Episode ``e`` depends only on the
-seed and ``e``, so chunking, resuming and the device count leave the data unchanged.
+plan in memory and ``generate_dataset`` streams it to a folder of Parquet chunks (``hybrid.dataset_io``), writing
+one chunk while simulating the next, skipping the chunks an interrupted run already wrote. Episode ``e`` depends
+only on the seed and ``e``, so chunking, resuming and the device count leave the data unchanged.
 """
 
 from __future__ import annotations
@@ -13,6 +13,7 @@ import contextlib
 import ctypes
 import ctypes.util
 import time
+from concurrent.futures import ThreadPoolExecutor
 from typing import NamedTuple
 
 import jax
@@ -26,7 +27,7 @@ from .dataset_io import DatasetWriter, load_dataset
 from .drivers import DEFAULT_POPULATION, DriverTraits, stack_drivers
 from .labelling import MAX_TRANSITIONS
 from .scenarios import MAX_NEIGHBOURS, scenario_columns
-from .simulator import SimulatorConfig, simulate_batch
+from .simulator import PER_DEVICE_BATCH, SimulatorConfig, simulate_batch
 
 
 class SessionPlan(NamedTuple):
@@ -120,6 +121,40 @@ def _chunks(plan: SessionPlan, episodes_per_chunk: int):
         yield start // episodes_per_chunk, SessionPlan(plan.episode[sl], plan.driver[sl], plan.session[sl])
 
 
+def _simulated_chunks(chunks: list, key, population, config, vehicle, devices, progress: bool):
+    """Simulate ``chunks`` (``(index, SessionPlan)`` pairs), yielding ``(index, part, scenarios, records)``.
+
+    Enough chunks go into each ``simulate_batch`` call to give every device a block of ``PER_DEVICE_BATCH``
+    episodes: a chunk of 256 episodes alone keeps two devices busy, however many there are. The chunks stay
+    what they are on disk, whatever the device count.
+    """
+    n_devices = len(jax.devices() if devices is None else devices)
+    episodes_per_chunk = max((len(part.episode) for _, part in chunks), default=1)
+    per_call = max(1, -(-n_devices * PER_DEVICE_BATCH // episodes_per_chunk))
+    bar = None
+    if progress:
+        from tqdm.auto import tqdm
+
+        bar = tqdm(total=len(chunks), desc="simulating", unit="chunk")
+    try:
+        for start in range(0, len(chunks), per_call):
+            group = chunks[start:start + per_call]
+            episodes = np.concatenate([part.episode for _, part in group])
+            driver_ids = np.concatenate([part.driver for _, part in group])
+            scenarios, records = simulate_batch(key, episodes, driver_ids, population, config, vehicle, devices)
+            offset = 0
+            for index, part in group:
+                rows = slice(offset, offset + len(part.episode))
+                offset = rows.stop
+                yield index, part, *jax.tree_util.tree_map(lambda a, rows=rows: a[rows], (scenarios, records))
+            del scenarios, records
+            if bar is not None:
+                bar.update(len(group))
+    finally:
+        if bar is not None:
+            bar.close()
+
+
 def _check_plan_drivers(plan: SessionPlan, drivers: tuple) -> None:
     if not drivers or not all(isinstance(d, DriverTraits) for d in drivers):
         raise TypeError("drivers must be a non-empty tuple of DriverTraits")
@@ -136,18 +171,10 @@ def simulate_dataset(seed: int, plan: SessionPlan, drivers: tuple = DEFAULT_POPU
     key = jax.random.key(seed)
     parts = []
     chunks = list(_chunks(plan, episodes_per_chunk))
-    for _, part in _progress(chunks, progress, "simulating"):
-        scenarios, records = simulate_batch(key, part.episode, part.driver, population, config, vehicle, devices)
+    for _, part, scenarios, records in _simulated_chunks(chunks, key, population, config, vehicle, devices,
+                                                         progress):
         parts.append(records_to_dataset(part, scenarios, records, config, drivers))
     return parts[0] if len(parts) == 1 else concatenate(parts)
-
-
-def _progress(items, enabled: bool, description: str):
-    if not enabled:
-        return items
-    from tqdm.auto import tqdm
-
-    return tqdm(items, desc=description, unit="chunk")
 
 
 def _summary(episodes, n_frames: int, dt: float) -> dict:
@@ -191,7 +218,8 @@ def generate_dataset(root, seed: int, plan: SessionPlan, drivers: tuple = DEFAUL
     """Stream ``plan`` to ``root`` as Parquet chunks; returns the run summary (also stored in the manifest).
 
     Chunks already in ``root`` from an interrupted run with the same seed and configuration are kept and
-    skipped. Memory holds one chunk at a time.
+    skipped. Each chunk is written by a second thread while the next ones are simulated; memory holds the chunks
+    of two ``simulate_batch`` calls (one chunk each on up to two devices, see ``_simulated_chunks``).
     """
     _check_plan_drivers(plan, drivers)
     started = time.perf_counter()
@@ -209,14 +237,27 @@ def generate_dataset(root, seed: int, plan: SessionPlan, drivers: tuple = DEFAUL
     population = stack_drivers(drivers, vehicle, config.spec, config.dt)
     key = jax.random.key(seed)
     todo = [(i, part) for i, part in chunks if i not in writer.done]
-    for index, part in _progress(todo, progress, "simulating"):
-        scenarios, records = simulate_batch(key, part.episode, part.driver, population, config, vehicle, devices)
-        _return_freed_memory()  # what the first call's compilation left
+
+    def write(index, part, scenarios, records):
         chunk = records_to_dataset(part, scenarios, records, config, drivers)
         del scenarios, records  # the simulator's arrays go before the Parquet writer's buffers come
         writer.write_chunk(index, chunk)
-        del chunk
-        _return_freed_memory()
+
+    # One writer thread: chunk i is converted and written while the devices simulate the next ones. At most one
+    # chunk waits for its write; the writer finishes its chunk even when the loop is interrupted, so a resumed
+    # run finds it complete.
+    with ThreadPoolExecutor(max_workers=1, thread_name_prefix="dataset-writer") as pool:
+        pending = None
+        for index, part, scenarios, records in _simulated_chunks(todo, key, population, config, vehicle, devices,
+                                                                 progress):
+            if pending is not None:
+                pending.result()
+            _return_freed_memory()
+            pending = pool.submit(write, index, part, scenarios, records)
+            del scenarios, records
+        if pending is not None:
+            pending.result()
+    _return_freed_memory()
     summary = summarise_folder(root)
     summary["seconds"] = time.perf_counter() - started
     summary["chunks_resumed"] = len(chunks) - len(todo)

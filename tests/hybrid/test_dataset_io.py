@@ -176,3 +176,29 @@ def test_an_interrupted_generation_resumes_to_the_same_data(tmp_path):
     resumed = generate_dataset(full, 3, plan, episodes_per_chunk=2, progress=False)
     assert resumed["chunks_resumed"] == 1
     _assert_same(load_dataset(full), reference)
+
+
+def test_small_chunks_are_simulated_together_and_written_apart(tmp_path, monkeypatch):
+    """Chunks smaller than a device block go through ``simulate_batch`` together (so that every device gets a
+    full block), and each still lands in its own file with its own episodes."""
+    import jax
+
+    from hybrid import generate
+
+    calls = []
+    real = generate.simulate_batch
+
+    def counting(key, episodes, *args, **kwargs):
+        calls.append(np.asarray(episodes).tolist())
+        return real(key, episodes, *args, **kwargs)
+
+    monkeypatch.setattr(generate, "simulate_batch", counting)
+    plan = session_plan(3, 1, 2 / 60)
+    generate_dataset(tmp_path / "d", 3, plan, episodes_per_chunk=2, devices=jax.devices()[:1], progress=False)
+    assert calls == [[0, 1, 2, 3, 4, 5]]
+    manifest = read_manifest(tmp_path / "d")
+    assert [c["index"] for c in manifest["chunks"]] == [0, 1, 2]
+    for c in manifest["chunks"]:
+        episodes = pd.read_parquet(tmp_path / "d" / c["episodes"])["episode"].tolist()
+        frames = pd.read_parquet(tmp_path / "d" / c["frames"], columns=["episode"])["episode"].unique().tolist()
+        assert episodes == frames == [2 * c["index"], 2 * c["index"] + 1]
