@@ -80,6 +80,8 @@ def measure_highway_env(seconds: float = 10.0) -> dict | None:
 
 
 def measure_stream(n_episodes: int) -> dict:
+    import jax
+
     from hybrid.generate import generate_dataset, session_plan
 
     plan = session_plan(5, 1, n_episodes / 5 / 60)
