@@ -30,6 +30,8 @@ def measure_simulator(n_episodes: int) -> dict:
     import jax
     import numpy as np
 
+    from dynamics.params import VehicleParams
+    from hybrid import simulator as sim
     from hybrid.drivers import DEFAULT_POPULATION, stack_drivers
     from hybrid.simulator import PER_DEVICE_BATCH, SimulatorConfig, simulate_batch
 
@@ -50,9 +52,24 @@ def measure_simulator(n_episodes: int) -> dict:
         runs.append(time.perf_counter() - t0)
     run = float(np.median(runs))
     steps = n_episodes * config.n_steps
+    # The same blocks with their results left on the devices: what simulate_batch costs beyond this is the copy
+    # of the [E, T, ...] records into host numpy arrays (about 200 bytes an episode-step).
+    program = sim._compiled(sim._population_episodes, config=config)
+    sensing = sim._loop_sensing(config)
+    device_runs = []
+    for repeat in range(3):
+        args = (jax.random.key(1 + repeat), population, VehicleParams(), sensing)
+        t0 = time.perf_counter()
+        blocks = [out for out, _ in sim._run_blocks(program, idx.astype(np.int32), drivers.astype(np.int32), None,
+                                                    PER_DEVICE_BATCH, args)]
+        jax.block_until_ready(blocks)
+        device_runs.append(time.perf_counter() - t0)
+        del blocks
+    device_run = float(np.median(device_runs))
     return {"devices": n_dev, "episodes": n_episodes, "episode_steps": steps, "seconds": run,
             "seconds_per_repeat": runs, "first_call_seconds": first, "episode_steps_per_s": steps / run,
-            "episode_steps_per_s_first_repeat": steps / runs[0]}
+            "episode_steps_per_s_first_repeat": steps / runs[0], "device_seconds_per_repeat": device_runs,
+            "device_episode_steps_per_s": steps / device_run}
 
 
 def measure_highway_env(seconds: float = 10.0) -> dict | None:
@@ -134,10 +151,15 @@ def main() -> None:
     rows = [[f"simulator, {n} device(s), {r['episodes']} episodes x 60 s", f"{r['episode_steps_per_s'] / 1e6:.3f} M",
              f"median of 3 runs; first run {r['episode_steps_per_s_first_repeat'] / 1e6:.3f} M; compile and first "
              f"call {r['first_call_seconds']:.1f} s"] for n, r in runs.items()]
+    rows += [[f"the same, results left on the {n} device(s)", f"{r['device_episode_steps_per_s'] / 1e6:.3f} M",
+              "median of 3 runs; simulate_batch less the copy of the records into host numpy arrays"]
+             for n, r in runs.items()]
     if highway and "vehicle_steps_per_s" in highway:
         best = max(r["episode_steps_per_s"] for r in runs.values())
+        best_device = max(r["device_episode_steps_per_s"] for r in runs.values())
         rows.append(["highway-env highway-fast-v0 (vehicle-steps/s)", f"{highway['vehicle_steps_per_s'] / 1e6:.4f} M",
-                     f"ratio {best * 4 / highway['vehicle_steps_per_s']:.0f}x per vehicle-step (4 vehicles/episode)"])
+                     f"ratio {best * 4 / highway['vehicle_steps_per_s']:.0f}x per vehicle-step (4 vehicles/episode; "
+                     f"{best_device * 4 / highway['vehicle_steps_per_s']:.0f}x with the results left on the devices)"])
     else:
         rows.append(["highway-env", "not measured", str(highway.get("error") if highway else "")])
     stream_rate = stream["frames"] / stream["seconds"] / 1e6
