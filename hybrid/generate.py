@@ -27,7 +27,7 @@ from .dataset_io import DatasetWriter, load_dataset
 from .drivers import DEFAULT_POPULATION, DriverTraits, stack_drivers
 from .labelling import MAX_TRANSITIONS
 from .scenarios import MAX_NEIGHBOURS, scenario_columns
-from .simulator import PER_DEVICE_BATCH, SimulatorConfig, simulate_batch
+from .simulator import PER_DEVICE_BATCH, SimulatorConfig, simulate_batch_blocks
 
 
 class SessionPlan(NamedTuple):
@@ -55,8 +55,24 @@ def session_plan(n_drivers: int, sessions_per_driver: int = 2, session_hours: fl
 
 
 def records_to_dataset(plan: SessionPlan, scenarios, records, config: SimulatorConfig, drivers: tuple) -> Dataset:
-    """Flatten simulator output (``[E, T, ...]`` arrays) into a ``Dataset``."""
-    e, t = records.modes.shape
+    """Flatten simulator output (``[E, T, ...]`` arrays) into a ``Dataset``.
+
+    ``scenarios`` and ``records`` may also be lists of pieces of consecutive episodes (the blocks of
+    ``simulate_batch_blocks``), joined here column by column: the data is copied once, not twice.
+    """
+    scenario_pieces = scenarios if isinstance(scenarios, list) else [scenarios]
+    pieces = records if isinstance(records, list) else [records]
+    scenarios = jax.tree_util.tree_map(lambda *a: np.concatenate(a), *scenario_pieces)
+
+    def joined(get):
+        """``get(record)`` of every piece as one array (``[E, ...]``)."""
+        parts = [np.asarray(get(r)) for r in pieces]
+        return parts[0] if len(parts) == 1 else np.concatenate(parts)
+
+    def column(get):
+        return joined(get).reshape(-1)
+
+    e, t = sum(r.modes.shape[0] for r in pieces), pieces[0].modes.shape[1]
     dt = config.dt
     frames = {
         "episode": np.repeat(plan.episode, t),
@@ -64,45 +80,47 @@ def records_to_dataset(plan: SessionPlan, scenarios, records, config: SimulatorC
         "time": np.tile(np.arange(t) * dt, e),
     }
     for i, name in enumerate(EGO_STATE_COLUMNS):
-        frames[name] = records.states[..., i].reshape(-1)
+        frames[name] = column(lambda r, i=i: r.states[..., i])
     for i, name in enumerate(EGO_CONTROL_COLUMNS):
-        frames[name] = records.controls[..., i].reshape(-1)
+        frames[name] = column(lambda r, i=i: r.controls[..., i])
     for m in range(MAX_NEIGHBOURS):
-        def put(quantity, values, m=m):
-            frames[neighbour_column(m, quantity)] = np.asarray(values).reshape(-1)
+        def put(quantity, get, m=m):
+            frames[neighbour_column(m, quantity)] = column(lambda r: get(r, m))
 
-        put("present", records.neighbour_present[..., m])
-        put("x", records.neighbour_positions[..., m, 0])
-        put("y", records.neighbour_positions[..., m, 1])
-        put("vx", records.neighbour_velocities[..., m, 0])
-        put("vy", records.neighbour_velocities[..., m, 1])
-        put("measured", records.measured[..., m])
+        put("present", lambda r, m: r.neighbour_present[..., m])
+        put("x", lambda r, m: r.neighbour_positions[..., m, 0])
+        put("y", lambda r, m: r.neighbour_positions[..., m, 1])
+        put("vx", lambda r, m: r.neighbour_velocities[..., m, 0])
+        put("vy", lambda r, m: r.neighbour_velocities[..., m, 1])
+        put("measured", lambda r, m: r.measured[..., m])
         for j, q in enumerate(("meas_x", "meas_y", "meas_vx", "meas_vy")):
-            put(q, records.measurements[..., m, j])
-        put("tracked", records.tracked[..., m])
+            put(q, lambda r, m, j=j: r.measurements[..., m, j])
+        put("tracked", lambda r, m: r.tracked[..., m])
         for j, q in enumerate(("track_x", "track_y", "track_vx", "track_vy")):
-            put(q, records.track_means[..., m, j])
-    frames["mode"] = records.modes.reshape(-1)
-    frames["label"] = records.labels.reshape(-1)
+            put(q, lambda r, m, j=j: r.track_means[..., m, j])
+    frames["mode"] = column(lambda r: r.modes)
+    frames["label"] = column(lambda r: r.labels)
     frames["driver"] = np.repeat(plan.driver, t)
     frames["session"] = np.repeat(plan.session, t)
 
-    lane = np.floor(records.states[..., PY] / config.road.lane_width)
-    collision_any = records.collision.any(axis=1)
-    off_road_any = records.off_road.any(axis=1)
+    lane = np.floor(joined(lambda r: r.states[..., PY]) / config.road.lane_width)
+    collision, off_road = joined(lambda r: r.collision), joined(lambda r: r.off_road)
+    collision_any = collision.any(axis=1)
+    off_road_any = off_road.any(axis=1)
+    transitions = joined(lambda r: r.label_events.count)
     episodes = {
         "episode": plan.episode,
         "driver": plan.driver,
         "session": plan.session,
         "n_frames": np.full(e, t, np.int64),
         "collision": collision_any,
-        "collision_time": np.where(collision_any, records.collision.argmax(axis=1) * dt, np.nan),
+        "collision_time": np.where(collision_any, collision.argmax(axis=1) * dt, np.nan),
         "off_road": off_road_any,
-        "off_road_time": np.where(off_road_any, records.off_road.argmax(axis=1) * dt, np.nan),
+        "off_road_time": np.where(off_road_any, off_road.argmax(axis=1) * dt, np.nan),
         "n_lane_changes": (np.diff(lane, axis=1) != 0).sum(axis=1).astype(np.int32),
-        "n_mode_transitions": np.asarray(records.label_events.count, np.int32),
-        "labels_truncated": np.asarray(records.label_events.count) > MAX_TRANSITIONS,
-        "max_abs_heading": np.abs(records.states[..., PSI]).max(axis=1),
+        "n_mode_transitions": np.asarray(transitions, np.int32),
+        "labels_truncated": transitions > MAX_TRANSITIONS,
+        "max_abs_heading": np.abs(joined(lambda r: r.states[..., PSI])).max(axis=1),
         **scenario_columns(scenarios),
     }
     meta = {
@@ -121,10 +139,16 @@ def _chunks(plan: SessionPlan, episodes_per_chunk: int):
         yield start // episodes_per_chunk, SessionPlan(plan.episode[sl], plan.driver[sl], plan.session[sl])
 
 
-def _simulated_chunks(chunks: list, key, population, config, vehicle, devices, progress: bool):
-    """Simulate ``chunks`` (``(index, SessionPlan)`` pairs), yielding ``(index, part, scenarios, records)``.
+def _episode_rows(tree, start: int, stop: int):
+    """Rows ``start:stop`` (clipped to the block) of every array of ``tree``, as views."""
+    return jax.tree_util.tree_map(lambda a: a[max(start, 0):max(stop, 0)], tree)
 
-    Enough chunks go into each ``simulate_batch`` call to give every device a block of ``PER_DEVICE_BATCH``
+
+def _simulated_chunks(chunks: list, key, population, config, vehicle, devices, progress: bool):
+    """Simulate ``chunks`` (``(index, SessionPlan)`` pairs), yielding ``(index, part, scenarios, records)``, the
+    last two as lists of pieces (``records_to_dataset`` takes them).
+
+    Enough chunks go into each ``simulate_batch_blocks`` call to give every device a block of ``PER_DEVICE_BATCH``
     episodes: a chunk of 256 episodes alone keeps two devices busy, however many there are. The chunks stay
     what they are on disk, whatever the device count.
     """
@@ -141,13 +165,18 @@ def _simulated_chunks(chunks: list, key, population, config, vehicle, devices, p
             group = chunks[start:start + per_call]
             episodes = np.concatenate([part.episode for _, part in group])
             driver_ids = np.concatenate([part.driver for _, part in group])
-            scenarios, records = simulate_batch(key, episodes, driver_ids, population, config, vehicle, devices)
+            blocks = simulate_batch_blocks(key, episodes, driver_ids, population, config, vehicle, devices)
+            starts = np.cumsum([0] + [len(r.modes) for _, r in blocks])
             offset = 0
             for index, part in group:
-                rows = slice(offset, offset + len(part.episode))
-                offset = rows.stop
-                yield index, part, *jax.tree_util.tree_map(lambda a, rows=rows: a[rows], (scenarios, records))
-            del scenarios, records
+                rows = (offset, offset + len(part.episode))
+                offset = rows[1]
+                # Views of the blocks that hold these episodes, no copy: records_to_dataset joins them.
+                pieces = [_episode_rows(b, rows[0] - first, rows[1] - first)
+                          for b, first, end in zip(blocks, starts[:-1], starts[1:], strict=True)
+                          if first < rows[1] and end > rows[0]]
+                yield index, part, [p[0] for p in pieces], [p[1] for p in pieces]
+            del blocks
             if bar is not None:
                 bar.update(len(group))
     finally:
@@ -219,7 +248,7 @@ def generate_dataset(root, seed: int, plan: SessionPlan, drivers: tuple = DEFAUL
 
     Chunks already in ``root`` from an interrupted run with the same seed and configuration are kept and
     skipped. Each chunk is written by a second thread while the next ones are simulated; memory holds the chunks
-    of two ``simulate_batch`` calls (one chunk each on up to two devices, see ``_simulated_chunks``).
+    of two ``simulate_batch_blocks`` calls (one chunk each on up to two devices, see ``_simulated_chunks``).
     """
     _check_plan_drivers(plan, drivers)
     started = time.perf_counter()

@@ -661,10 +661,14 @@ def _run_blocks(run, episode_indices, driver_ids, devices, per_device: int, args
     yield from pending
 
 
+def _host_blocks(blocks) -> list:
+    """Host views (numpy, no copy on a CPU) of ``(output, n_real)`` blocks, each block's padding dropped."""
+    return [jax.tree_util.tree_map(lambda a, n=n: np.asarray(a)[:n], jax.device_get(out)) for out, n in blocks]
+
+
 def _gather(blocks):
-    """Concatenate host copies of ``(scenario, record)`` blocks, dropping each block's padding."""
-    parts = [jax.tree_util.tree_map(lambda a, n=n: np.asarray(a)[:n], jax.device_get(out)) for out, n in blocks]
-    return jax.tree_util.tree_map(lambda *a: np.concatenate(a), *parts)
+    """Concatenate the host copies of ``(scenario, record)`` blocks, dropping each block's padding."""
+    return jax.tree_util.tree_map(lambda *a: np.concatenate(a), *_host_blocks(blocks))
 
 
 def episode_key(key, episode_index):
@@ -699,6 +703,20 @@ def simulate_batch(key, episode_indices, driver_ids, population: DriverParams,
     (default ``PER_DEVICE_BATCH``) episodes, padded (padding is dropped), all devices working at once.
     Returns ``(Scenario, EpisodeRecord)`` with a leading ``[E]`` axis, as numpy arrays on the host.
     """
+    blocks = simulate_batch_blocks(key, episode_indices, driver_ids, population, config, vehicle, devices,
+                                   per_device_batch)
+    return jax.tree_util.tree_map(lambda *a: np.concatenate(a), *blocks)
+
+
+def simulate_batch_blocks(key, episode_indices, driver_ids, population: DriverParams,
+                          config: SimulatorConfig = SimulatorConfig(), vehicle: VehicleParams | None = None,
+                          devices=None, per_device_batch: int | None = None) -> list:
+    """``simulate_batch`` as the devices computed it: a list of ``(Scenario, EpisodeRecord)`` blocks of
+    consecutive episodes (``per_device_batch`` each, the last one shorter), numpy views of the devices' buffers.
+
+    Joining the blocks copies about 200 bytes an episode-step; a consumer that copies the data anyway (into
+    columns, files) can take the blocks as they are and copy once.
+    """
     vehicle = VehicleParams() if vehicle is None else vehicle
     per_device_batch = PER_DEVICE_BATCH if per_device_batch is None else int(per_device_batch)
     episode_indices = np.asarray(episode_indices, np.int32)
@@ -713,4 +731,4 @@ def simulate_batch(key, episode_indices, driver_ids, population: DriverParams,
         raise ValueError(f"driver_ids must lie in 0..{n_drivers - 1} (the population's drivers)")
     run = _compiled(_population_episodes, config=config)
     args = (key, population, vehicle, _loop_sensing(config))
-    return _gather(_run_blocks(run, episode_indices, driver_ids, devices, per_device_batch, args))
+    return _host_blocks(_run_blocks(run, episode_indices, driver_ids, devices, per_device_batch, args))

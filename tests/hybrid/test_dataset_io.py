@@ -186,13 +186,13 @@ def test_small_chunks_are_simulated_together_and_written_apart(tmp_path, monkeyp
     from hybrid import generate
 
     calls = []
-    real = generate.simulate_batch
+    real = generate.simulate_batch_blocks
 
     def counting(key, episodes, *args, **kwargs):
         calls.append(np.asarray(episodes).tolist())
         return real(key, episodes, *args, **kwargs)
 
-    monkeypatch.setattr(generate, "simulate_batch", counting)
+    monkeypatch.setattr(generate, "simulate_batch_blocks", counting)
     plan = session_plan(3, 1, 2 / 60)
     generate_dataset(tmp_path / "d", 3, plan, episodes_per_chunk=2, devices=jax.devices()[:1], progress=False)
     assert calls == [[0, 1, 2, 3, 4, 5]]
@@ -202,3 +202,26 @@ def test_small_chunks_are_simulated_together_and_written_apart(tmp_path, monkeyp
         episodes = pd.read_parquet(tmp_path / "d" / c["episodes"])["episode"].tolist()
         frames = pd.read_parquet(tmp_path / "d" / c["frames"], columns=["episode"])["episode"].unique().tolist()
         assert episodes == frames == [2 * c["index"], 2 * c["index"] + 1]
+
+
+def test_chunks_that_straddle_device_blocks_hold_the_same_data_as_one_simulate_batch(tmp_path, monkeypatch):
+    """Blocks of 4 episodes and chunks of 3: chunk 1 is pieced together from two blocks without joining them
+    first. Its frames must be those of the whole batch simulated at once and flattened the usual way."""
+    import jax
+
+    from hybrid import generate, simulator
+    from hybrid.drivers import DEFAULT_POPULATION, stack_drivers
+    from hybrid.generate import records_to_dataset
+    from hybrid.simulator import SimulatorConfig, simulate_batch
+
+    monkeypatch.setattr(simulator, "PER_DEVICE_BATCH", 4)
+    monkeypatch.setattr(generate, "PER_DEVICE_BATCH", 4)
+    config = SimulatorConfig()
+    plan = session_plan(3, 1, 2 / 60)
+    devices = jax.devices()[:1]
+    generate_dataset(tmp_path / "d", 3, plan, config=config, episodes_per_chunk=3, devices=devices, progress=False)
+    population = stack_drivers(DEFAULT_POPULATION, None, config.spec, config.dt)
+    scenarios, records = simulate_batch(jax.random.key(3), plan.episode, plan.driver, population, config,
+                                        devices=devices, per_device_batch=4)
+    _assert_same(load_dataset(tmp_path / "d"), records_to_dataset(plan, scenarios, records, config,
+                                                                  DEFAULT_POPULATION))
