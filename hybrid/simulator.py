@@ -390,7 +390,8 @@ def _initial_ego(scenario: Scenario, road: Road, dtype):
 
 
 class _StepRecord(NamedTuple):
-    """What the time loop records per step of one episode (components apart; stacked after the loop)."""
+    """What the time loop records per step of one episode (the ego's state and control as components apart,
+    stacked when written into the record's ``[B, T, ...]`` buffers)."""
 
     state: tuple  # 8 scalars
     control: tuple  # 2 scalars
@@ -421,6 +422,7 @@ def _rollout(keys, scenarios: Scenario, x0, config: SimulatorConfig, vehicle: Ve
     hazards) instead of being fused into, and so recomputed in, each of them. The tracks are updated on the
     whole batch at once, one flat array per quantity (``_update_tracks``). Random draws come from the
     episode's key by counter (``hybrid.counter_random``: frame, stream), made per block of ``BLOCK_STEPS`` steps.
+    Each step writes its record into ``[B, T, ...]`` buffers carried through the loop.
     """
     dtype = x0.dtype
     n_steps = config.n_steps
@@ -459,7 +461,7 @@ def _rollout(keys, scenarios: Scenario, x0, config: SimulatorConfig, vehicle: Ve
     episodes_step = jax.vmap(episode_step, in_axes=(0, 0, None, -1, -1, 0, 0))
 
     def batched_step(carry, k, ego_draws, sensor_draws):
-        x_parts, position, speed, tracks, meas, detected, ego = carry
+        (x_parts, position, speed, tracks, meas, detected, ego), record = carry
         (x_parts, position, speed, meas, detected, ego), out = episodes_step(
             (x_parts, position, speed, meas, detected, ego), _track_view(tracks, batch), k, ego_draws, sensor_draws,
             scenarios, episode_consts)
@@ -467,7 +469,10 @@ def _rollout(keys, scenarios: Scenario, x0, config: SimulatorConfig, vehicle: Ve
         # first: fused into the update, the measurement was evaluated again for each of its outputs.
         meas, detected = _materialise(k, (meas, detected))
         tracks = _update_tracks(tracker, tracks, meas, detected)
-        return (x_parts, position, speed, tracks, meas, detected, ego), out
+        out = out._replace(state=jnp.stack(out.state, axis=-1), control=jnp.stack(out.control, axis=-1))
+        record = jax.tree_util.tree_map(
+            lambda buffer, value: jax.lax.dynamic_update_slice_in_dim(buffer, value[:, None], k, axis=1), record, out)
+        return ((x_parts, position, speed, tracks, meas, detected, ego), record), None
 
     def block_step(carry, b):
         frames = b * block + jnp.arange(block, dtype=jnp.int32)
@@ -481,9 +486,18 @@ def _rollout(keys, scenarios: Scenario, x0, config: SimulatorConfig, vehicle: Ve
 
         return jax.lax.scan(inner, carry, (frames, draws))
 
-    _, out = jax.lax.scan(block_step, init, jnp.arange(n_blocks, dtype=jnp.int32))
-    return jax.tree_util.tree_map(lambda a: jnp.moveaxis(a.reshape(n_blocks * block, *a.shape[2:])[:n_steps], 0, 1),
-                                  out)
+    # The record is written in place, frame by frame, into [B, T, ...] buffers: stacked by the scan as
+    # [T, B, ...] it had to be transposed after the loop.
+    padded, m, axes = n_blocks * block, MAX_NEIGHBOURS, tracker.m0_p.shape[0] // (batch * MAX_NEIGHBOURS)
+    record0 = _StepRecord(
+        jnp.zeros((batch, padded, x0.shape[1]), dtype), jnp.zeros((batch, padded, 2), dtype),
+        jnp.zeros((batch, padded), jnp.int32), jnp.zeros((batch, padded, m), dtype),
+        jnp.zeros((batch, padded, m), dtype), jnp.zeros((batch, padded, *meas0.shape[1:]), dtype),
+        jnp.zeros((batch, padded, m), bool), jnp.zeros((batch, padded, m, axes), dtype),
+        jnp.zeros((batch, padded, m, axes), dtype), jnp.zeros((batch, padded, m), bool),
+        jnp.zeros((batch, padded), bool), jnp.zeros((batch, padded), bool))
+    (_, record), _ = jax.lax.scan(block_step, (init, record0), jnp.arange(n_blocks, dtype=jnp.int32))
+    return jax.tree_util.tree_map(lambda a: a[:, :n_steps], record)
 
 
 def _episode_record(scenarios: Scenario, out: _StepRecord, labels, events, road: Road) -> EpisodeRecord:
@@ -492,7 +506,7 @@ def _episode_record(scenarios: Scenario, out: _StepRecord, labels, events, road:
     positions = jnp.stack([out.position, jnp.broadcast_to(lane_y, out.position.shape)], axis=-1)
     velocities = jnp.stack([out.speed, jnp.zeros_like(out.speed)], axis=-1)
     return EpisodeRecord(
-        jnp.stack(out.state, axis=-1), jnp.stack(out.control, axis=-1), out.mode, labels, positions, velocities,
+        out.state, out.control, out.mode, labels, positions, velocities,
         jnp.broadcast_to(scenarios.present[:, None, :], out.measured.shape), out.measurements, out.measured,
         jnp.concatenate([out.track_position, out.track_velocity], axis=-1), out.tracked, out.collision,
         out.off_road, events,
