@@ -390,18 +390,17 @@ def _initial_ego(scenario: Scenario, road: Road, dtype):
 
 
 class _StepRecord(NamedTuple):
-    """What the time loop records per step of one episode (the ego's state and control as components apart,
-    stacked when written into the record's ``[B, T, ...]`` buffers)."""
+    """What the time loop records per step of one episode (``M = MAX_NEIGHBOURS``), written into the record's
+    ``[B, T, ...]`` buffers (the ego's state and control, components apart in the loop, stacked there)."""
 
     state: tuple  # 8 scalars
     control: tuple  # 2 scalars
     mode: jnp.ndarray
-    position: jnp.ndarray  # [M]
-    speed: jnp.ndarray  # [M]
+    neighbour_positions: jnp.ndarray  # [M, 2]
+    neighbour_velocities: jnp.ndarray  # [M, 2]
     measurements: jnp.ndarray  # [M, 4]
     measured: jnp.ndarray  # [M]
-    track_position: jnp.ndarray  # [M, 2]
-    track_velocity: jnp.ndarray  # [M, 2]
+    track_means: jnp.ndarray  # [M, 4]
     tracked: jnp.ndarray  # [M]
     collision: jnp.ndarray
     off_road: jnp.ndarray
@@ -453,8 +452,10 @@ def _rollout(keys, scenarios: Scenario, x0, config: SimulatorConfig, vehicle: Ve
         next_position, next_speed = _move_neighbours(scenario, position, speed, x, k * config.dt, config, vehicle)
         next_meas, next_detected = _measure(x_next, scenario, next_position, next_speed, sensor_draws, sensing,
                                             config.road)
-        out = _StepRecord(x_parts, (u[0], u[1]), mode, position, speed, meas, detected, track_position,
-                          track_velocity, tracked, collision, off_road)
+        lane_y = lane_centre(config.road, scenario.lane).astype(position.dtype)
+        out = _StepRecord(x_parts, (u[0], u[1]), mode, jnp.stack([position, lane_y], axis=-1),
+                          jnp.stack([speed, jnp.zeros_like(speed)], axis=-1), meas, detected,
+                          jnp.concatenate([track_position, track_velocity], axis=-1), tracked, collision, off_road)
         x_next_parts = tuple(x_next[i] for i in range(x_next.shape[0]))
         return (x_next_parts, next_position, next_speed, next_meas, next_detected, ego), out
 
@@ -489,27 +490,23 @@ def _rollout(keys, scenarios: Scenario, x0, config: SimulatorConfig, vehicle: Ve
     # The record is written in place, frame by frame, into [B, T, ...] buffers: stacked by the scan as
     # [T, B, ...] it had to be transposed after the loop.
     padded, m, axes = n_blocks * block, MAX_NEIGHBOURS, tracker.m0_p.shape[0] // (batch * MAX_NEIGHBOURS)
-    record0 = _StepRecord(
-        jnp.zeros((batch, padded, x0.shape[1]), dtype), jnp.zeros((batch, padded, 2), dtype),
-        jnp.zeros((batch, padded), jnp.int32), jnp.zeros((batch, padded, m), dtype),
-        jnp.zeros((batch, padded, m), dtype), jnp.zeros((batch, padded, *meas0.shape[1:]), dtype),
-        jnp.zeros((batch, padded, m), bool), jnp.zeros((batch, padded, m, axes), dtype),
-        jnp.zeros((batch, padded, m, axes), dtype), jnp.zeros((batch, padded, m), bool),
-        jnp.zeros((batch, padded), bool), jnp.zeros((batch, padded), bool))
+
+    def buffer(*shape, dtype=dtype):
+        return jnp.zeros((batch, padded, *shape), dtype)
+
+    record0 = _StepRecord(buffer(x0.shape[1]), buffer(2), buffer(dtype=jnp.int32), buffer(m, 2), buffer(m, 2),
+                          buffer(*meas0.shape[1:]), buffer(m, dtype=bool), buffer(m, 2 * axes),
+                          buffer(m, dtype=bool), buffer(dtype=bool), buffer(dtype=bool))
     (_, record), _ = jax.lax.scan(block_step, (init, record0), jnp.arange(n_blocks, dtype=jnp.int32))
     return jax.tree_util.tree_map(lambda a: a[:, :n_steps], record)
 
 
-def _episode_record(scenarios: Scenario, out: _StepRecord, labels, events, road: Road) -> EpisodeRecord:
+def _episode_record(scenarios: Scenario, out: _StepRecord, labels, events) -> EpisodeRecord:
     """``EpisodeRecord`` (``[B, T, ...]``) from the time loop's record."""
-    lane_y = lane_centre(road, scenarios.lane).astype(out.position.dtype)[:, None, :]
-    positions = jnp.stack([out.position, jnp.broadcast_to(lane_y, out.position.shape)], axis=-1)
-    velocities = jnp.stack([out.speed, jnp.zeros_like(out.speed)], axis=-1)
     return EpisodeRecord(
-        out.state, out.control, out.mode, labels, positions, velocities,
+        out.state, out.control, out.mode, labels, out.neighbour_positions, out.neighbour_velocities,
         jnp.broadcast_to(scenarios.present[:, None, :], out.measured.shape), out.measurements, out.measured,
-        jnp.concatenate([out.track_position, out.track_velocity], axis=-1), out.tracked, out.collision,
-        out.off_road, events,
+        out.track_means, out.tracked, out.collision, out.off_road, events,
     )
 
 
@@ -541,7 +538,7 @@ def _simulate_population(keys, scenarios: Scenario, drivers: DriverParams, confi
     out = _rollout(dyn_keys, scenarios, x0, config, vehicle, sensing, update, carry, drivers, 2, _ALLOWED.shape[0])
     labels, events = jax.vmap(human_labels, in_axes=(0, 0, 0, None))(label_keys, out.mode, drivers.labelling,
                                                                      config.dt)
-    return _episode_record(scenarios, out, labels, events, config.road)
+    return _episode_record(scenarios, out, labels, events)
 
 
 def _batch_of_one(tree):
@@ -597,7 +594,7 @@ def _simulate_model(keys, scenarios: Scenario, params, hybrid_config, normaliser
                    None, int(observed.shape[0]), len(hybrid_config.graph.base_modes))
     batch = out.mode.shape[0]
     events = LabelEvents(*(jnp.zeros((batch, 0), jnp.int32) for _ in range(4)), jnp.zeros(batch, jnp.int32))
-    return _episode_record(scenarios, out, out.mode, events, config.road)
+    return _episode_record(scenarios, out, out.mode, events)
 
 
 def simulate_model_episode(key, scenario: Scenario, params, hybrid_config, normaliser, config: SimulatorConfig,
