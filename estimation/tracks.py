@@ -265,7 +265,7 @@ def axis_track_update(params: AxisTrackerParams, carry: AxisTrackCarry, position
 
     With every argument of one shape ``[N]`` (``N`` tracks times axes, flags repeated per axis) this is one
     flat vectorised loop over a whole batch, where a ``vmap`` of ``axis_track_step`` gives ``[..., A]`` arrays
-    whose short minor axis XLA:CPU does not vectorise (about 6x slower, benchmarks/RESULTS.md).
+    whose short minor axis XLA:CPU does not vectorise (6 to 8 times slower, benchmarks/RESULTS.md).
 
     Args:
         params: ``AxisTrackerParams``, fields broadcastable to the measurements' shape.

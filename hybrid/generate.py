@@ -247,8 +247,8 @@ def generate_dataset(root, seed: int, plan: SessionPlan, drivers: tuple = DEFAUL
     """Stream ``plan`` to ``root`` as Parquet chunks; returns the run summary (also stored in the manifest).
 
     Chunks already in ``root`` from an interrupted run with the same seed and configuration are kept and
-    skipped. Each chunk is written by a second thread while the next ones are simulated; memory holds the chunks
-    of two ``simulate_batch_blocks`` calls (one chunk each on up to two devices, see ``_simulated_chunks``).
+    skipped. Each chunk is written by a second thread while the next ones are simulated, so memory holds the
+    chunks of at most two simulator calls (one chunk each on two devices, see ``_simulated_chunks``).
     """
     _check_plan_drivers(plan, drivers)
     started = time.perf_counter()

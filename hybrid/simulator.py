@@ -250,7 +250,7 @@ def _update_tracks(tracker: AxisTrackerParams, tracks: AxisTrackCarry, measureme
     ``tracks`` and ``tracker`` (``_flat_tracker``) hold one entry per episode, neighbour and axis (``[B * M * A]``,
     row-major, ``active`` and ``misses`` repeated per axis); ``measurements [B, M, 2A]`` and ``detected [B, M]``
     come from ``_measure``. On one-dimensional operands of one shape XLA:CPU's loop vectorises; the same update
-    on ``[B, M, A]`` arrays was 6x slower (benchmarks/RESULTS.md).
+    on ``[B, M, A]`` arrays was 6 to 8 times slower (benchmarks/RESULTS.md).
     """
     batch, n, width = measurements.shape
     axes = width // 2
