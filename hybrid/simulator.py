@@ -647,8 +647,9 @@ simulator")."""
 
 
 def _run_blocks(run, episode_indices, driver_ids, devices, per_device: int, args: tuple):
-    """Run ``run(key_and_args..., indices[, drivers])`` on blocks of ``per_device`` episodes, one block per device
-    at a time (dispatched asynchronously, so the devices work in parallel); yields ``(output, n_real)``.
+    """Run ``run(key_and_args..., indices[, drivers])`` on blocks of ``per_device`` episodes, the blocks dealt to
+    the devices in turn and all dispatched at once (asynchronously, so the devices work in parallel); yields
+    ``(output, n_real)`` in order.
 
     Each device executes the same single-device program on a block of the same shape. (An SPMD-partitioned
     program over a mesh measured not bitwise equal to the single-device one on a CPU, so the batch is split by
@@ -666,20 +667,29 @@ def _run_blocks(run, episode_indices, driver_ids, devices, per_device: int, args
             inputs.append(np.concatenate([driver_ids[start:start + per_device], np.zeros(per_device - n, np.int32)]))
         placed = jax.device_put((args[0], *inputs, *args[1:]), device)
         pending.append((run(*placed), n))
-        if len(pending) == len(devices):
-            yield from pending
-            pending = []
-    yield from pending
+    return pending
 
 
-def _host_blocks(blocks) -> list:
-    """Host views (numpy, no copy on a CPU) of ``(output, n_real)`` blocks, each block's padding dropped."""
-    return [jax.tree_util.tree_map(lambda a, n=n: np.asarray(a)[:n], jax.device_get(out)) for out, n in blocks]
+def _host_blocks(blocks):
+    """Host views (numpy, no copy on a CPU) of ``(output, n_real)`` blocks, each block's padding dropped, each as
+    soon as it is computed."""
+    for out, n in blocks:
+        yield jax.tree_util.tree_map(lambda a, n=n: np.asarray(a)[:n], jax.device_get(out))
 
 
 def _gather(blocks):
-    """Concatenate the host copies of ``(scenario, record)`` blocks, dropping each block's padding."""
-    return jax.tree_util.tree_map(lambda *a: np.concatenate(a), *_host_blocks(blocks))
+    """The host blocks of ``(output, n_real)`` blocks joined along the episodes. Each block is copied into place
+    as soon as it is computed, while the devices compute the next ones."""
+    total = sum(n for _, n in blocks)
+    joined, offset = None, 0
+    for part in _host_blocks(blocks):
+        if joined is None:
+            joined = jax.tree_util.tree_map(lambda a: np.empty((total, *a.shape[1:]), a.dtype), part)
+        rows = slice(offset, offset + len(jax.tree_util.tree_leaves(part)[0]))
+        for out, a in zip(jax.tree_util.tree_leaves(joined), jax.tree_util.tree_leaves(part), strict=True):
+            out[rows] = a
+        offset = rows.stop
+    return joined
 
 
 def episode_key(key, episode_index):
@@ -714,9 +724,8 @@ def simulate_batch(key, episode_indices, driver_ids, population: DriverParams,
     (default ``PER_DEVICE_BATCH``) episodes, padded (padding is dropped), all devices working at once.
     Returns ``(Scenario, EpisodeRecord)`` with a leading ``[E]`` axis, as numpy arrays on the host.
     """
-    blocks = simulate_batch_blocks(key, episode_indices, driver_ids, population, config, vehicle, devices,
-                                   per_device_batch)
-    return jax.tree_util.tree_map(lambda *a: np.concatenate(a), *blocks)
+    return _gather(_population_blocks(key, episode_indices, driver_ids, population, config, vehicle, devices,
+                                      per_device_batch))
 
 
 def simulate_batch_blocks(key, episode_indices, driver_ids, population: DriverParams,
@@ -728,6 +737,13 @@ def simulate_batch_blocks(key, episode_indices, driver_ids, population: DriverPa
     Joining the blocks copies about 200 bytes an episode-step; a consumer that copies the data anyway (into
     columns, files) can take the blocks as they are and copy once.
     """
+    return list(_host_blocks(_population_blocks(key, episode_indices, driver_ids, population, config, vehicle,
+                                                devices, per_device_batch)))
+
+
+def _population_blocks(key, episode_indices, driver_ids, population: DriverParams, config: SimulatorConfig,
+                       vehicle: VehicleParams | None, devices, per_device_batch: int | None) -> list:
+    """The checked arguments' blocks, dispatched: ``[(output, n_real)]`` (``_run_blocks``)."""
     vehicle = VehicleParams() if vehicle is None else vehicle
     per_device_batch = PER_DEVICE_BATCH if per_device_batch is None else int(per_device_batch)
     episode_indices = np.asarray(episode_indices, np.int32)
@@ -742,4 +758,4 @@ def simulate_batch_blocks(key, episode_indices, driver_ids, population: DriverPa
         raise ValueError(f"driver_ids must lie in 0..{n_drivers - 1} (the population's drivers)")
     run = _compiled(_population_episodes, config=config)
     args = (key, population, vehicle, _loop_sensing(config))
-    return _host_blocks(_run_blocks(run, episode_indices, driver_ids, devices, per_device_batch, args))
+    return _run_blocks(run, episode_indices, driver_ids, devices, per_device_batch, args)
