@@ -30,7 +30,6 @@ def measure_simulator(n_episodes: int) -> dict:
     import jax
     import numpy as np
 
-    from dynamics.params import VehicleParams
     from hybrid import simulator as sim
     from hybrid.drivers import DEFAULT_POPULATION, stack_drivers
     from hybrid.simulator import PER_DEVICE_BATCH, SimulatorConfig, simulate_batch
@@ -54,14 +53,11 @@ def measure_simulator(n_episodes: int) -> dict:
     steps = n_episodes * config.n_steps
     # The same blocks with their results left on the devices: what simulate_batch costs beyond this is the copy
     # of the [E, T, ...] records into host numpy arrays (about 200 bytes an episode-step).
-    program = sim._compiled(sim._population_episodes, config=config)
-    sensing = sim._loop_sensing(config)
     device_runs = []
     for repeat in range(3):
-        args = (jax.random.key(1 + repeat), population, VehicleParams(), sensing)
         t0 = time.perf_counter()
-        blocks = [out for out, _ in sim._run_blocks(program, idx.astype(np.int32), drivers.astype(np.int32), None,
-                                                    PER_DEVICE_BATCH, args)]
+        blocks = [out for out, _ in sim._population_blocks(jax.random.key(1 + repeat), idx, drivers, population,
+                                                           config, None, None, None)]
         jax.block_until_ready(blocks)
         device_runs.append(time.perf_counter() - t0)
         del blocks

@@ -165,7 +165,8 @@ def _simulated_chunks(chunks: list, key, population, config, vehicle, devices, p
             group = chunks[start:start + per_call]
             episodes = np.concatenate([part.episode for _, part in group])
             driver_ids = np.concatenate([part.driver for _, part in group])
-            blocks = simulate_batch_blocks(key, episodes, driver_ids, population, config, vehicle, devices)
+            blocks = simulate_batch_blocks(key, episodes, driver_ids, population, config, vehicle, devices,
+                                           PER_DEVICE_BATCH)
             starts = np.cumsum([0] + [len(r.modes) for _, r in blocks])
             offset = 0
             for index, part in group:

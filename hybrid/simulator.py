@@ -1,6 +1,6 @@
 """The batch simulator: hybrid drivers in traffic, seen through sensors and Kalman tracks, at 60 Hz.
 
-One step of one episode (``_scene_step`` then a driver update):
+One step of one episode (the time loop of ``_rollout``):
 
 1. the sensor measures every neighbour within range (position and velocity, noise, missed detections);
 2. one Kalman filter per neighbour updates its track (constant velocity, measured whole: the closed-form
@@ -489,7 +489,7 @@ def _rollout(keys, scenarios: Scenario, x0, config: SimulatorConfig, vehicle: Ve
 
     # The record is written in place, frame by frame, into [B, T, ...] buffers: stacked by the scan as
     # [T, B, ...] it had to be transposed after the loop.
-    padded, m, axes = n_blocks * block, MAX_NEIGHBOURS, tracker.m0_p.shape[0] // (batch * MAX_NEIGHBOURS)
+    padded, m, axes = n_blocks * block, MAX_NEIGHBOURS, sensing[2].m0_p.shape[0]
 
     def buffer(*shape, dtype=dtype):
         return jnp.zeros((batch, padded, *shape), dtype)
@@ -642,14 +642,14 @@ def simulate_model_batch(key, episode_indices, model, config: SimulatorConfig = 
 PER_DEVICE_BATCH = 128
 """Episodes each device simulates per call. Every call gives each device exactly this many, so the compiled
 per-device program, and with it every floating-point result, is the same whatever the device count. On a 2-core
-CPU, 128 to 512 measured alike on one device and 128 was fastest on two (benchmarks/RESULTS.md, "Batch
+CPU, 128 was faster than 512 and 1024 on one core and fastest on two devices (benchmarks/RESULTS.md, "Batch
 simulator")."""
 
 
 def _run_blocks(run, episode_indices, driver_ids, devices, per_device: int, args: tuple):
     """Run ``run(key_and_args..., indices[, drivers])`` on blocks of ``per_device`` episodes, the blocks dealt to
-    the devices in turn and all dispatched at once (asynchronously, so the devices work in parallel); yields
-    ``(output, n_real)`` in order.
+    the devices in turn and all dispatched at once (asynchronously, so the devices work in parallel); returns the
+    ``(output, n_real)`` of each block, in order.
 
     Each device executes the same single-device program on a block of the same shape. (An SPMD-partitioned
     program over a mesh measured not bitwise equal to the single-device one on a CPU, so the batch is split by
@@ -732,7 +732,8 @@ def simulate_batch_blocks(key, episode_indices, driver_ids, population: DriverPa
                           config: SimulatorConfig = SimulatorConfig(), vehicle: VehicleParams | None = None,
                           devices=None, per_device_batch: int | None = None) -> list:
     """``simulate_batch`` as the devices computed it: a list of ``(Scenario, EpisodeRecord)`` blocks of
-    consecutive episodes (``per_device_batch`` each, the last one shorter), numpy views of the devices' buffers.
+    consecutive episodes (``per_device_batch`` each, the last one shorter), numpy views of the devices' buffers
+    on a CPU (no copy).
 
     Joining the blocks copies about 200 bytes an episode-step; a consumer that copies the data anyway (into
     columns, files) can take the blocks as they are and copy once.
@@ -743,7 +744,7 @@ def simulate_batch_blocks(key, episode_indices, driver_ids, population: DriverPa
 
 def _population_blocks(key, episode_indices, driver_ids, population: DriverParams, config: SimulatorConfig,
                        vehicle: VehicleParams | None, devices, per_device_batch: int | None) -> list:
-    """The checked arguments' blocks, dispatched: ``[(output, n_real)]`` (``_run_blocks``)."""
+    """Check the arguments and dispatch their blocks: ``[(output, n_real)]`` (``_run_blocks``)."""
     vehicle = VehicleParams() if vehicle is None else vehicle
     per_device_batch = PER_DEVICE_BATCH if per_device_batch is None else int(per_device_batch)
     episode_indices = np.asarray(episode_indices, np.int32)

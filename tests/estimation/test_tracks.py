@@ -186,7 +186,8 @@ def test_flat_elementwise_update_of_many_tracks_equals_the_general_track_step_of
             rows = slice(i * axes, (i + 1) * axes)
             np.testing.assert_allclose(np.concatenate([carry.position[rows], carry.velocity[rows]]), mean,
                                        rtol=1e-9, atol=1e-9)
-            np.testing.assert_allclose(carry.cov_pv[rows], [cov[0, 2], cov[1, 3]], rtol=1e-9, atol=1e-12)
+            for value, (i_, j_) in ((carry.cov_pp, (0, 0)), (carry.cov_pv, (0, 2)), (carry.cov_vv, (2, 2))):
+                np.testing.assert_allclose(value[rows], [cov[i_, j_], cov[i_ + 1, j_ + 1]], rtol=1e-9, atol=1e-12)
             assert np.all(np.asarray(carry.active[rows]) == bool(valid))
             assert np.all(np.asarray(carry.misses[rows]) == int(misses))
             assert np.all(np.asarray(started[rows]) == bool(first))

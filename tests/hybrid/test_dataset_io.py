@@ -209,12 +209,11 @@ def test_chunks_that_straddle_device_blocks_hold_the_same_data_as_one_simulate_b
     first. Its frames must be those of the whole batch simulated at once and flattened the usual way."""
     import jax
 
-    from hybrid import generate, simulator
+    from hybrid import generate
     from hybrid.drivers import DEFAULT_POPULATION, stack_drivers
     from hybrid.generate import records_to_dataset
     from hybrid.simulator import SimulatorConfig, simulate_batch
 
-    monkeypatch.setattr(simulator, "PER_DEVICE_BATCH", 4)
     monkeypatch.setattr(generate, "PER_DEVICE_BATCH", 4)
     config = SimulatorConfig()
     plan = session_plan(3, 1, 2 / 60)
