@@ -1,18 +1,22 @@
 """The study's baselines: SVM, Random Forest and Logistic Regression (scikit-learn) on per-frame features.
 
 As in the study, hyper-parameters come from cross-validation on the training session alone; the folds here are
-whole episodes (``GroupKFold``), because frames 1/60 s apart are nearly copies of each other and a random-frame
-split would leak. Frames are subsampled for training by a fixed stride within the training session (every
-``stride``-th frame, so every episode and every lane change keeps its share), and each model is capped at a number
-of training frames by a larger stride: the RBF SVM, whose training cost grows about quadratically in the number of
-frames and whose prediction cost grows with its support vectors, at ``svm_max_frames``; the forest at
-``rf_max_frames``; the logistic regression at ``lr_max_frames``.
+whole episodes, because frames 1/60 s apart are nearly copies of each other and a random-frame split would leak,
+and they are stratified (``episode_folds``, scikit-learn's ``StratifiedGroupKFold``) so that every fold holds
+frames of every mode where the episodes allow it: most episodes are lane keeping only, and a fold without lane
+changes would score the search on lane keeping alone. The SVM's Platt scaling is fitted on the same folds.
+Frames are subsampled for training by a fixed stride within the training session (every ``stride``-th frame, so
+every episode and every lane change keeps its share), and each model is capped at a number of training frames by
+a larger stride: the RBF SVM, whose training cost grows about quadratically in the number of frames and whose
+prediction cost grows with its support vectors, at ``svm_max_frames``; the forest at ``rf_max_frames``; the
+logistic regression at ``lr_max_frames``.
 Predictions are always made on every test frame.
 """
 
 from __future__ import annotations
 
 import time
+import warnings
 from typing import NamedTuple
 
 import numpy as np
@@ -20,7 +24,7 @@ from sklearn.base import clone
 from sklearn.calibration import CalibratedClassifierCV
 from sklearn.ensemble import RandomForestClassifier
 from sklearn.linear_model import LogisticRegression
-from sklearn.model_selection import GridSearchCV, GroupKFold
+from sklearn.model_selection import GridSearchCV, StratifiedGroupKFold
 from sklearn.pipeline import make_pipeline
 from sklearn.preprocessing import StandardScaler
 from sklearn.svm import SVC
@@ -80,6 +84,9 @@ class FittedBaseline(NamedTuple):
         cv_score: its mean cross-validated score.
         n_train_frames: frames it was trained on; ``stride`` the subsampling stride used.
         fit_seconds: wall time of the search and the refit [s].
+        folds_missing_classes: cross-validation folds whose test episodes lack frames of some class of the
+            training labels (their balanced accuracy averages over the classes they hold; 0 when the training
+            set has enough episodes of every mode).
     """
 
     name: str
@@ -89,6 +96,7 @@ class FittedBaseline(NamedTuple):
     n_train_frames: int
     stride: int
     fit_seconds: float
+    folds_missing_classes: int = 0
 
 
 def baseline_search(name: str, config: BaselineConfig = BaselineConfig(), seed: int = 0):
@@ -130,6 +138,26 @@ def _checked(features, labels, groups):
     return z, y, g
 
 
+def episode_folds(labels, groups, n_folds: int) -> list:
+    """Cross-validation folds of whole episodes, stratified by class: ``[(train_rows, test_rows)]``.
+
+    ``StratifiedGroupKFold`` (no shuffling, so the folds are a function of the data): no episode is split, and
+    the episodes are dealt so that each fold's class proportions come as close to the whole set's as whole
+    episodes allow. ``min(n_folds, number of episodes)`` folds.
+
+    Args:
+        labels: ``[N]`` class per frame.
+        groups: ``[N]`` episode id per frame.
+        n_folds: folds wanted (>= 2).
+    """
+    labels, groups = np.asarray(labels), np.asarray(groups)
+    n_episodes = np.unique(groups).size
+    folds = min(int(n_folds), n_episodes)
+    if folds < 2:
+        raise ValueError(f"groups must hold at least two episodes for the cross-validation, got {n_episodes}")
+    return list(StratifiedGroupKFold(n_splits=folds).split(np.zeros((labels.size, 1)), labels, groups))
+
+
 def fit_baseline(
     name: str, features, labels, groups, config: BaselineConfig = BaselineConfig(), seed: int = 0
 ) -> FittedBaseline:
@@ -148,18 +176,28 @@ def fit_baseline(
     stride = training_stride(name, z.shape[0], config)
     rows = np.arange(0, z.shape[0], stride)
     z, y, g = z[rows], y[rows], g[rows]
-    folds = min(config.cv_folds, np.unique(g).size)
-    if folds < 2:
-        raise ValueError("groups must hold at least two episodes for the cross-validation")
+    folds = episode_folds(y, g, config.cv_folds)
+    classes = np.unique(y)
+    missing = sum(np.unique(y[test]).size < classes.size for _, test in folds)
+    if missing:
+        warnings.warn(
+            f"{name}: {missing} of {len(folds)} cross-validation folds lack frames of some mode (the training set "
+            f"has too few episodes with lane changes); the hyper-parameter search scores them on the modes they "
+            f"hold", UserWarning, stacklevel=2,
+        )
     model, grid = baseline_search(name, config, seed)
     start = time.perf_counter()
     if name == RANDOM_FOREST:
         model.set_params(n_jobs=config.n_jobs)
     search = GridSearchCV(
-        model, grid, scoring=config.scoring, cv=GroupKFold(n_splits=folds), refit=False,
+        model, grid, scoring=config.scoring, cv=folds, refit=False,
         n_jobs=1 if name == RANDOM_FOREST else config.n_jobs,
     )
-    search.fit(z, y, groups=g)
+    with warnings.catch_warnings():
+        # Said once above, instead of once per fold and grid point.
+        for message in ("y_pred contains classes not in y_true", "A single label was found"):
+            warnings.filterwarnings("ignore", message=message, category=UserWarning)
+        search.fit(z, y)
     best = clone(model).set_params(**search.best_params_)
     if name == SVM:
         # Platt scaling for the final model only: the search needs labels, not probabilities
@@ -167,7 +205,7 @@ def fit_baseline(
     best.fit(z, y)
     return FittedBaseline(
         name, best, dict(search.best_params_), float(search.best_score_), int(z.shape[0]), stride,
-        time.perf_counter() - start,
+        time.perf_counter() - start, int(missing),
     )
 
 

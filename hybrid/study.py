@@ -19,6 +19,7 @@ logistic guard) go through the same protocol.
 from __future__ import annotations
 
 import time
+import warnings
 from dataclasses import dataclass, field, replace
 
 import numpy as np
@@ -243,11 +244,12 @@ def evaluate_population(dataset: Dataset, scale: StudyScale, seed: int = 0, vehi
         on_stage(f"driver {d}: baselines")
         tr, te = train_driver == d, test_driver == d
         for name in BASELINES:
-            fitted = fit_baseline(name, z_train[tr], train_labels[tr], train_episode[tr], scale.baselines, seed)
+            fitted = _fit_baseline(name, z_train[tr], train_labels[tr], train_episode[tr], scale.baselines, seed)
             add_proba(name, te, fitted.estimator, z_test[te])
             ev.fits.append({"model": name, "driver": int(d), "n_train_frames": fitted.n_train_frames,
                             "stride": fitted.stride, "fit_seconds": fitted.fit_seconds,
-                            "cv_score": fitted.cv_score, "best_params": str(fitted.best_params)})
+                            "cv_score": fitted.cv_score, "best_params": str(fitted.best_params),
+                            "cv_folds_missing_modes": fitted.folds_missing_classes})
         start = time.perf_counter()
         guard = StaticIntentClassifier(C=1.0).fit(z_train[tr][:: scale.baselines.stride],
                                                   train_labels[tr][:: scale.baselines.stride])
@@ -264,23 +266,39 @@ def evaluate_population(dataset: Dataset, scale: StudyScale, seed: int = 0, vehi
     if scale.global_models:
         on_stage("pooled models")
         for name in GLOBAL_BASELINES:
-            fitted = fit_baseline(name, z_train, train_labels, train_episode, scale.baselines, seed)
+            fitted = _fit_baseline(name, z_train, train_labels, train_episode, scale.baselines, seed)
             add_proba(f"{name} (global)", slice(None), fitted.estimator, z_test)
             ev.fits.append({"model": f"{name} (global)", "driver": -1, "n_train_frames": fitted.n_train_frames,
                             "stride": fitted.stride, "fit_seconds": fitted.fit_seconds, "cv_score": fitted.cv_score,
-                            "best_params": str(fitted.best_params)})
+                            "best_params": str(fitted.best_params),
+                            "cv_folds_missing_modes": fitted.folds_missing_classes})
         guard = StaticIntentClassifier(C=1.0).fit(z_train[:: scale.baselines.stride],
                                                   train_labels[:: scale.baselines.stride])
         add_proba(f"{GUARD} (global)", slice(None), guard, z_test)
     else:
         for name in [k for k in ev.probabilities if k.endswith("(global)")]:
             del ev.probabilities[name]
+    short = [f"driver {r['driver']} {r['model']}" for r in ev.fits if r.get("cv_folds_missing_modes")]
+    if short:
+        warnings.warn(
+            f"the cross-validation folds of {len(short)} baseline fits ({', '.join(short)}) lack frames of some mode: "
+            "their training sessions hold too few episodes with lane changes, so their hyper-parameters are "
+            "chosen on fewer modes (column cv_folds_missing_modes of tables/fits); longer sessions fix it",
+            UserWarning, stacklevel=2,
+        )
     ev.predictions = {name: p.argmax(axis=1) for name, p in ev.probabilities.items()}
     f = test_set.frames
     ev.exits = lane_changes(f["time"], f["ego_py"], f["ego_psi"], test_set.road, vehicle.length, vehicle.width,
                             episode=f["episode"])
     ev.features, ev.all_features = z_test, features
     return ev
+
+
+def _fit_baseline(name, *args):
+    """``fit_baseline`` without its warning about folds that lack a mode: ``evaluate`` says it once for all fits."""
+    with warnings.catch_warnings():
+        warnings.filterwarnings("ignore", message=r".*cross-validation folds lack frames", category=UserWarning)
+        return fit_baseline(name, *args)
 
 
 # ----- scores ------------------------------------------------------------------------------------------------

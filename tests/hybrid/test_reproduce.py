@@ -225,3 +225,36 @@ def test_reproduce_names_a_missing_data_folder(tmp_path, capsys):
     assert main(["reproduce", "--quick", "--data", str(missing), "--out", str(tmp_path / "r"), "--no-progress"]) == 2
     assert str(missing) in capsys.readouterr().err
     assert not (tmp_path / "r").exists()
+
+
+def test_episode_folds_keep_episodes_whole_and_spread_the_rare_mode():
+    from hybrid.baselines import episode_folds
+
+    # Twelve episodes of 30 frames; only episodes 0, 1 and 2 hold the rare class 2. Plain GroupKFold deals
+    # episodes by size, so the three rare ones can share a fold; stratified folds give each fold one of them.
+    labels = np.zeros((12, 30), int)
+    labels[:, 10:20] = 1
+    labels[:3, 20:25] = 2
+    groups = np.repeat(np.arange(12), 30)
+    folds = episode_folds(labels.ravel(), groups, 3)
+    assert len(folds) == 3
+    seen = np.concatenate([test for _, test in folds])
+    assert np.array_equal(np.sort(seen), np.arange(labels.size))
+    for train, test in folds:
+        assert not set(groups[train]) & set(groups[test])
+        assert set(labels.ravel()[test]) == {0, 1, 2}
+    assert len(episode_folds(labels.ravel(), groups, 20)) == 12
+    with pytest.raises(ValueError, match="at least two episodes"):
+        episode_folds(np.zeros(5), np.zeros(5), 3)
+
+
+def test_a_fold_without_the_rare_mode_is_counted_and_said_once():
+    z, y, g = _blobs()
+    y = np.where(y == 2, 0, y)
+    y[g == 0] = 2  # one episode holds the whole class 2: two of the three folds lack it
+    with pytest.warns(UserWarning, match="2 of 3 cross-validation folds lack frames of some mode") as caught:
+        fitted = fit_baseline(LOGISTIC_REGRESSION, z, y, g, BaselineConfig(stride=1, n_jobs=1))
+    assert fitted.folds_missing_classes == 2
+    assert len(caught) == 1
+    fitted = fit_baseline(LOGISTIC_REGRESSION, *_blobs(), BaselineConfig(stride=1, n_jobs=1))
+    assert fitted.folds_missing_classes == 0
