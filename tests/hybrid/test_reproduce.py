@@ -228,22 +228,32 @@ def test_reproduce_names_a_missing_data_folder(tmp_path, capsys):
 
 
 def test_episode_folds_keep_episodes_whole_and_spread_the_rare_mode():
+    from sklearn.model_selection import GroupKFold
+
     from hybrid.baselines import episode_folds
 
-    # Twelve episodes of 30 frames; only episodes 0, 1 and 2 hold the rare class 2. Plain GroupKFold deals
-    # episodes by size, so the three rare ones can share a fold; stratified folds give each fold one of them.
-    labels = np.zeros((12, 30), int)
-    labels[:, 10:20] = 1
-    labels[:3, 20:25] = 2
-    groups = np.repeat(np.arange(12), 30)
-    folds = episode_folds(labels.ravel(), groups, 3)
+    # Nine episodes of unequal length, each a third class 1 in its middle; episodes 4, 7 and 8 also end in five
+    # frames of the rare class 2. GroupKFold deals episodes by size alone and leaves a fold without class 2.
+    sizes, rare = [60, 40, 30, 30, 20, 20, 20, 20, 90], {4, 7, 8}
+    labels, groups = [], []
+    for episode, n in enumerate(sizes):
+        y = np.zeros(n, int)
+        y[n // 3: 2 * n // 3] = 1
+        if episode in rare:
+            y[-5:] = 2
+        labels.append(y)
+        groups.append(np.full(n, episode))
+    labels, groups = np.concatenate(labels), np.concatenate(groups)
+    plain = GroupKFold(n_splits=3).split(np.zeros(labels.size), labels, groups)
+    assert any(set(labels[test]) != {0, 1, 2} for _, test in plain)
+    folds = episode_folds(labels, groups, 3)
     assert len(folds) == 3
     seen = np.concatenate([test for _, test in folds])
     assert np.array_equal(np.sort(seen), np.arange(labels.size))
     for train, test in folds:
         assert not set(groups[train]) & set(groups[test])
-        assert set(labels.ravel()[test]) == {0, 1, 2}
-    assert len(episode_folds(labels.ravel(), groups, 20)) == 12
+        assert set(labels[test]) == {0, 1, 2}
+    assert len(episode_folds(labels, groups, 20)) == len(sizes)
     with pytest.raises(ValueError, match="at least two episodes"):
         episode_folds(np.zeros(5), np.zeros(5), 3)
 
