@@ -295,10 +295,20 @@ def evaluate_population(dataset: Dataset, scale: StudyScale, seed: int = 0, vehi
 
 
 def _fit_baseline(name, *args):
-    """``fit_baseline`` without its warning about folds that lack a mode: ``evaluate`` says it once for all fits."""
+    """``fit_baseline`` without its warning about folds that lack a mode: ``evaluate_population`` says it once
+    for all fits."""
     with warnings.catch_warnings():
         warnings.filterwarnings("ignore", message=r".*cross-validation folds lack frames", category=UserWarning)
         return fit_baseline(name, *args)
+
+
+def _fits_table(fits: list) -> pd.DataFrame:
+    """The fit rows as a table; the count of folds without every mode stays an integer (empty for the models
+    without a cross-validation)."""
+    table = pd.DataFrame(fits)
+    if "cv_folds_missing_modes" in table:
+        table["cv_folds_missing_modes"] = table["cv_folds_missing_modes"].astype("Int64")
+    return table
 
 
 # ----- scores ------------------------------------------------------------------------------------------------
@@ -429,7 +439,7 @@ def population_tables(ev: Evaluation, prefix: str = "") -> dict:
         f"{prefix}horizon": horizon_table(ev),
         f"{prefix}confusion_vs_label": confusion_tables(ev, "label"),
         f"{prefix}confusion_vs_mode": confusion_tables(ev, "mode"),
-        f"{prefix}fits": pd.DataFrame(ev.fits),
+        f"{prefix}fits": _fits_table(ev.fits),
     }
 
 
