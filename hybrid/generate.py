@@ -249,7 +249,8 @@ def generate_dataset(root, seed: int, plan: SessionPlan, drivers: tuple = DEFAUL
 
     Chunks already in ``root`` from an interrupted run with the same seed and configuration are kept and
     skipped. Each chunk is written by a second thread while the next ones are simulated, so memory holds the
-    chunks of at most two simulator calls (one chunk each on two devices, see ``_simulated_chunks``).
+    chunks of at most two simulator calls (a call covers the chunks that fill every device's block, see
+    ``_simulated_chunks``: one chunk of 256 episodes on two devices).
     """
     _check_plan_drivers(plan, drivers)
     started = time.perf_counter()

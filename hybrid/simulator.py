@@ -642,8 +642,8 @@ def simulate_model_batch(key, episode_indices, model, config: SimulatorConfig = 
 PER_DEVICE_BATCH = 128
 """Episodes each device simulates per call. Every call gives each device exactly this many, so the compiled
 per-device program, and with it every floating-point result, is the same whatever the device count. On a 2-core
-CPU, 128 was faster than 512 and 1024 on one core and fastest on two devices (benchmarks/RESULTS.md, "Batch
-simulator")."""
+CPU, 128 was faster than 512 and 1024 on one core and fastest on two devices; timed alternating with it in one
+process, 64 was slower (0.90) and 256 no faster (0.99) (benchmarks/RESULTS.md, "Batch simulator")."""
 
 
 def _run_blocks(run, episode_indices, driver_ids, devices, per_device: int, args: tuple):

@@ -179,7 +179,7 @@ def test_an_interrupted_generation_resumes_to_the_same_data(tmp_path):
 
 
 def test_small_chunks_are_simulated_together_and_written_apart(tmp_path, monkeypatch):
-    """Chunks smaller than a device block go through ``simulate_batch`` together (so that every device gets a
+    """Chunks smaller than a device block go through ``simulate_batch_blocks`` together (so that every device gets a
     full block), and each still lands in its own file with its own episodes."""
     import jax
 
