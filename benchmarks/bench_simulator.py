@@ -32,16 +32,17 @@ def measure_simulator(n_episodes: int) -> dict:
 
     from hybrid import simulator as sim
     from hybrid.drivers import DEFAULT_POPULATION, stack_drivers
-    from hybrid.simulator import PER_DEVICE_BATCH, SimulatorConfig, simulate_batch
+    from hybrid.simulator import SimulatorConfig, default_per_device_batch, simulate_batch
 
     config = SimulatorConfig()
     population = stack_drivers(DEFAULT_POPULATION)
     n_dev = len(jax.devices())
-    n_episodes = max(n_episodes, n_dev * PER_DEVICE_BATCH)
+    per_device = default_per_device_batch(config=config)
+    n_episodes = max(n_episodes, n_dev * per_device)
     idx = np.arange(n_episodes)
     drivers = idx % 5
     t0 = time.perf_counter()
-    simulate_batch(jax.random.key(0), idx[: n_dev * PER_DEVICE_BATCH], drivers[: n_dev * PER_DEVICE_BATCH],
+    simulate_batch(jax.random.key(0), idx[: n_dev * per_device], drivers[: n_dev * per_device],
                    population, config)
     first = time.perf_counter() - t0
     runs = []

@@ -88,7 +88,7 @@ def _simulate(args) -> int:
     try:
         summary = generate_dataset(args.out, args.seed, plan, drivers, config,
                                    episodes_per_chunk=args.chunk_episodes, resume=not args.restart_forbidden,
-                                   progress=not args.no_progress)
+                                   progress=not args.no_progress, per_device_batch=args.per_device_batch)
     except (FileExistsError, ValueError) as err:
         print(f"hybrid-intent: error: {err}", file=sys.stderr)
         return 2
@@ -237,6 +237,9 @@ def build_parser() -> argparse.ArgumentParser:
     simulate.add_argument("--chunk-episodes", type=_positive(int), default=256, help="episodes per Parquet chunk")
     simulate.add_argument("--devices", type=_positive(int), default=None,
                           help="CPU devices to shard episodes over (default: one per core)")
+    simulate.add_argument("--per-device-batch", type=_positive(int), default=None,
+                          help="episodes each device simulates per call (default: 128 on a CPU, more on a GPU or "
+                               "TPU, by its memory)")
     simulate.add_argument("--no-resume", dest="restart_forbidden", action="store_true",
                           help="fail instead of resuming when --out already holds chunks")
     simulate.add_argument("--table", action="store_true", help="print the study's Table I of the data")

@@ -27,7 +27,7 @@ from .dataset_io import DatasetWriter, load_dataset
 from .drivers import DEFAULT_POPULATION, DriverTraits, stack_drivers
 from .labelling import MAX_TRANSITIONS
 from .scenarios import MAX_NEIGHBOURS, scenario_columns
-from .simulator import PER_DEVICE_BATCH, SimulatorConfig, simulate_batch_blocks
+from .simulator import SimulatorConfig, default_per_device_batch, simulate_batch_blocks
 
 
 class SessionPlan(NamedTuple):
@@ -144,17 +144,20 @@ def _episode_rows(tree, start: int, stop: int):
     return jax.tree_util.tree_map(lambda a: a[max(start, 0):max(stop, 0)], tree)
 
 
-def _simulated_chunks(chunks: list, key, population, config, vehicle, devices, progress: bool):
+def _simulated_chunks(chunks: list, key, population, config, vehicle, devices, progress: bool,
+                      per_device_batch: int | None = None):
     """Simulate ``chunks`` (``(index, SessionPlan)`` pairs), yielding ``(index, part, scenarios, records)``, the
     last two as lists of pieces (``records_to_dataset`` takes them).
 
-    Enough chunks go into each ``simulate_batch_blocks`` call to give every device a block of ``PER_DEVICE_BATCH``
-    episodes: a chunk of 256 episodes alone keeps two devices busy, however many there are. The chunks stay
-    what they are on disk, whatever the device count.
+    Enough chunks go into each ``simulate_batch_blocks`` call to give every device a block of ``per_device_batch``
+    (default ``default_per_device_batch``) episodes: a chunk of 256 episodes alone keeps two CPU devices busy,
+    however many there are. The chunks stay what they are on disk, whatever the device count.
     """
     n_devices = len(jax.devices() if devices is None else devices)
     episodes_per_chunk = max((len(part.episode) for _, part in chunks), default=1)
-    per_call = max(1, -(-n_devices * PER_DEVICE_BATCH // episodes_per_chunk))
+    if per_device_batch is None:
+        per_device_batch = default_per_device_batch(devices, config)
+    per_call = max(1, -(-n_devices * per_device_batch // episodes_per_chunk))
     bar = None
     if progress:
         from tqdm.auto import tqdm
@@ -166,7 +169,7 @@ def _simulated_chunks(chunks: list, key, population, config, vehicle, devices, p
             episodes = np.concatenate([part.episode for _, part in group])
             driver_ids = np.concatenate([part.driver for _, part in group])
             blocks = simulate_batch_blocks(key, episodes, driver_ids, population, config, vehicle, devices,
-                                           PER_DEVICE_BATCH)
+                                           per_device_batch)
             starts = np.cumsum([0] + [len(r.modes) for _, r in blocks])
             offset = 0
             for index, part in group:
@@ -244,13 +247,15 @@ def _return_freed_memory() -> None:
 
 def generate_dataset(root, seed: int, plan: SessionPlan, drivers: tuple = DEFAULT_POPULATION,
                      config: SimulatorConfig = SimulatorConfig(), vehicle: VehicleParams | None = None,
-                     episodes_per_chunk: int = 256, devices=None, progress: bool = True, resume: bool = True) -> dict:
+                     episodes_per_chunk: int = 256, devices=None, progress: bool = True, resume: bool = True,
+                     per_device_batch: int | None = None) -> dict:
     """Stream ``plan`` to ``root`` as Parquet chunks; returns the run summary (also stored in the manifest).
 
     Chunks already in ``root`` from an interrupted run with the same seed and configuration are kept and
     skipped. Each chunk is written by a second thread while the next ones are simulated, so memory holds the
     chunks of at most two simulator calls (a call covers the chunks that fill every device's block, see
-    ``_simulated_chunks``: one chunk of 256 episodes on two devices).
+    ``_simulated_chunks``: one chunk of 256 episodes on two CPU devices). ``devices`` and ``per_device_batch`` go
+    to ``simulate_batch_blocks``.
     """
     _check_plan_drivers(plan, drivers)
     started = time.perf_counter()
@@ -280,7 +285,7 @@ def generate_dataset(root, seed: int, plan: SessionPlan, drivers: tuple = DEFAUL
     with ThreadPoolExecutor(max_workers=1, thread_name_prefix="dataset-writer") as pool:
         pending = None
         for index, part, scenarios, records in _simulated_chunks(todo, key, population, config, vehicle, devices,
-                                                                 progress):
+                                                                 progress, per_device_batch):
             if pending is not None:
                 pending.result()
             _return_freed_memory()

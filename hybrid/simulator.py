@@ -633,17 +633,59 @@ def simulate_model_batch(key, episode_indices, model, config: SimulatorConfig = 
             f"the model was made for dt={model.config.dt} and {model.config.road}, the simulator runs "
             f"dt={config.dt} on {config.road}"
         )
-    per_device_batch = PER_DEVICE_BATCH if per_device_batch is None else int(per_device_batch)
+    per_device_batch = _per_device_batch(per_device_batch, devices, config)
     run = _compiled(_model_episodes, hybrid_config=model.config, config=config)
     args = (key, model.params, model.normaliser, model.vehicle, _loop_sensing(config))
     return _gather(_run_blocks(run, np.asarray(episode_indices, np.int32), None, devices, per_device_batch, args))
 
 
 PER_DEVICE_BATCH = 128
-"""Episodes each device simulates per call. Every call gives each device exactly this many, so the compiled
+"""Episodes each CPU device simulates per call. Every call gives each device exactly this many, so the compiled
 per-device program, and with it every floating-point result, is the same whatever the device count. On a 2-core
 CPU, 128 was faster than 512 and 1024 on one core and fastest on two devices; timed alternating with it in one
 process, 64 was slower (0.90) and 256 no faster (0.99) (benchmarks/RESULTS.md, "Batch simulator")."""
+
+ACCELERATOR_MAX_BATCH = 16384
+"""The most episodes a GPU or TPU device simulates per call by default (``default_per_device_batch``)."""
+
+ACCELERATOR_MEMORY_SHARE = 0.125
+"""The share of an accelerator's memory that one call's records may fill by default."""
+
+RECORD_BYTES_PER_STEP = 210
+"""An upper bound on the bytes of the record of one episode-step (ego state, controls, modes, labels, neighbour
+truth, measurements and tracks of ``MAX_NEIGHBOURS`` neighbours; 203 at float32)."""
+
+
+def default_per_device_batch(devices=None, config: SimulatorConfig | None = None) -> int:
+    """Episodes per device and call when none is given, for ``devices`` (default ``jax.devices()``).
+
+    ``PER_DEVICE_BATCH`` on CPU devices. A GPU or TPU launches every kernel of the step (about 280) whatever the
+    batch, so it needs far more episodes per call to be busy: the largest power of two, from ``PER_DEVICE_BATCH``
+    to ``ACCELERATOR_MAX_BATCH``, whose records of ``config``'s episodes fill at most ``ACCELERATOR_MEMORY_SHARE``
+    of the smallest device's memory (2048 where the memory is not reported). This rule has not been timed on a
+    GPU; pass ``per_device_batch`` to choose.
+    """
+    devices = jax.devices() if devices is None else list(devices)
+    if all(d.platform == "cpu" for d in devices):
+        return PER_DEVICE_BATCH
+    limits = [(d.memory_stats() or {}).get("bytes_limit") for d in devices]
+    if not all(limits):
+        return 2048
+    config = SimulatorConfig() if config is None else config
+    episodes = min(limits) * ACCELERATOR_MEMORY_SHARE / (RECORD_BYTES_PER_STEP * config.n_steps)
+    batch = PER_DEVICE_BATCH
+    while 2 * batch <= min(episodes, ACCELERATOR_MAX_BATCH):
+        batch *= 2
+    return batch
+
+
+def _per_device_batch(value, devices, config: SimulatorConfig) -> int:
+    """``value`` checked (a positive integer), or ``default_per_device_batch`` where it is ``None``."""
+    if value is None:
+        return default_per_device_batch(devices, config)
+    if isinstance(value, bool) or not isinstance(value, (int, np.integer)) or value < 1:
+        raise ValueError(f"per_device_batch must be a positive integer, got {value!r}")
+    return int(value)
 
 
 def _run_blocks(run, episode_indices, driver_ids, devices, per_device: int, args: tuple):
@@ -721,7 +763,8 @@ def simulate_batch(key, episode_indices, driver_ids, population: DriverParams,
     """Simulate episodes ``episode_indices [E]`` driven by ``driver_ids [E]`` (rows of the stacked population).
 
     The episode axis is split over ``devices`` (default ``jax.devices()``) in blocks of ``per_device_batch``
-    (default ``PER_DEVICE_BATCH``) episodes, padded (padding is dropped), all devices working at once.
+    (default ``default_per_device_batch``: ``PER_DEVICE_BATCH`` on a CPU) episodes, padded (padding is dropped),
+    all devices working at once.
     Returns ``(Scenario, EpisodeRecord)`` with a leading ``[E]`` axis, as numpy arrays on the host.
     """
     return _gather(_population_blocks(key, episode_indices, driver_ids, population, config, vehicle, devices,
@@ -746,7 +789,7 @@ def _population_blocks(key, episode_indices, driver_ids, population: DriverParam
                        vehicle: VehicleParams | None, devices, per_device_batch: int | None) -> list:
     """Check the arguments and dispatch their blocks: ``[(output, n_real)]`` (``_run_blocks``)."""
     vehicle = VehicleParams() if vehicle is None else vehicle
-    per_device_batch = PER_DEVICE_BATCH if per_device_batch is None else int(per_device_batch)
+    per_device_batch = _per_device_batch(per_device_batch, devices, config)
     episode_indices = np.asarray(episode_indices, np.int32)
     driver_ids = np.asarray(driver_ids, np.int32)
     if episode_indices.ndim != 1 or driver_ids.shape != episode_indices.shape:

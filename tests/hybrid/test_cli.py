@@ -85,6 +85,19 @@ def test_simulate_command_writes_a_dataset_sharded_over_the_cores_and_resumes(tm
     assert res.returncode == 2 and res.stderr.startswith("hybrid-intent: error:")
 
 
+def test_simulate_command_takes_the_episodes_per_device_and_checks_them(tmp_path):
+    from hybrid.dataset_io import load_dataset
+
+    env = {k: v for k, v in os.environ.items() if k != "XLA_FLAGS"}
+    env["HYBRID_INTENT_JAX_CACHE"] = str(tmp_path / "cache")
+    res = subprocess.run(_simulate_command(tmp_path / "d", "--devices", "1", "--per-device-batch", "3",
+                                           "--no-progress"), capture_output=True, text=True, env=env)
+    assert res.returncode == 0, res.stderr
+    assert load_dataset(tmp_path / "d").n_episodes == 8  # calls of two chunks: blocks of 3 and of 1 padded to 3
+    res = subprocess.run(_simulate_command(tmp_path / "e", "--per-device-batch", "0"), capture_output=True, text=True)
+    assert res.returncode == 2 and "--per-device-batch" in res.stderr and not (tmp_path / "e").exists()
+
+
 def test_simulate_command_names_a_bad_driver_count(tmp_path):
     res = subprocess.run(_simulate_command(tmp_path / "d", "--drivers", "9"), capture_output=True, text=True)
     assert res.returncode == 2

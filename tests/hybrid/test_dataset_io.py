@@ -204,21 +204,20 @@ def test_small_chunks_are_simulated_together_and_written_apart(tmp_path, monkeyp
         assert episodes == frames == [2 * c["index"], 2 * c["index"] + 1]
 
 
-def test_chunks_that_straddle_device_blocks_hold_the_same_data_as_one_simulate_batch(tmp_path, monkeypatch):
+def test_chunks_that_straddle_device_blocks_hold_the_same_data_as_one_simulate_batch(tmp_path):
     """Blocks of 4 episodes and chunks of 3: chunk 1 is pieced together from two blocks without joining them
     first. Its frames must be those of the whole batch simulated at once and flattened the usual way."""
     import jax
 
-    from hybrid import generate
     from hybrid.drivers import DEFAULT_POPULATION, stack_drivers
     from hybrid.generate import records_to_dataset
     from hybrid.simulator import SimulatorConfig, simulate_batch
 
-    monkeypatch.setattr(generate, "PER_DEVICE_BATCH", 4)
     config = SimulatorConfig()
     plan = session_plan(3, 1, 2 / 60)
     devices = jax.devices()[:1]
-    generate_dataset(tmp_path / "d", 3, plan, config=config, episodes_per_chunk=3, devices=devices, progress=False)
+    generate_dataset(tmp_path / "d", 3, plan, config=config, episodes_per_chunk=3, devices=devices, progress=False,
+                     per_device_batch=4)
     population = stack_drivers(DEFAULT_POPULATION, None, config.spec, config.dt)
     scenarios, records = simulate_batch(jax.random.key(3), plan.episode, plan.driver, population, config,
                                         devices=devices, per_device_batch=4)

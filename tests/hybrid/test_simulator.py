@@ -27,6 +27,7 @@ from hybrid.generate import session_plan, simulate_dataset, summarise
 from hybrid.labelling import MAX_DELAY, MIN_DELAY, LabellingParams, human_labels
 from hybrid.metrics import lane_changes
 from hybrid.recorded import dataset_features
+from hybrid.scenarios import ScenarioConfig
 from hybrid.simulator import SimulatorConfig, simulate_batch
 from hybrid.timing_table import study_table
 
@@ -250,3 +251,59 @@ def test_model_rollouts_run_in_the_population_scenes():
     np.testing.assert_array_equal(record.labels, record.modes)
     again = simulate_model_batch(jax.random.key(0), idx, model, config, per_device_batch=4)[1]
     np.testing.assert_array_equal(again.states, record.states)
+
+
+class _FakeDevice:
+    """A stand-in for a ``jax.Device``: its platform and what ``memory_stats`` reports."""
+
+    def __init__(self, platform: str, bytes_limit: int | None = None):
+        self.platform = platform
+        self._stats = None if bytes_limit is None else {"bytes_limit": bytes_limit, "bytes_in_use": 0}
+
+    def memory_stats(self):
+        return self._stats
+
+
+def test_default_per_device_batch_by_platform_and_memory():
+    from hybrid.simulator import (
+        ACCELERATOR_MAX_BATCH,
+        PER_DEVICE_BATCH,
+        RECORD_BYTES_PER_STEP,
+        default_per_device_batch,
+    )
+
+    config = SimulatorConfig()  # 60-s episodes: 3600 steps
+    per_episode = RECORD_BYTES_PER_STEP * 3600  # 756,000 bytes
+    assert default_per_device_batch() == PER_DEVICE_BATCH  # this machine's CPU devices
+    assert default_per_device_batch([_FakeDevice("cpu")] * 4, config) == PER_DEVICE_BATCH
+    assert default_per_device_batch([_FakeDevice("gpu")], config) == 2048  # memory not reported
+    # 80 GB: an eighth holds 13,227 episodes of 756 kB; the largest power of two below is 8192.
+    assert default_per_device_batch([_FakeDevice("gpu", 80 * 10**9)], config) == 8192
+    # 8 GB: 1322 -> 1024; the smallest device of a list decides.
+    assert default_per_device_batch([_FakeDevice("gpu", 80 * 10**9), _FakeDevice("gpu", 8 * 10**9)], config) == 1024
+    assert default_per_device_batch([_FakeDevice("tpu", 10**9)], config) == PER_DEVICE_BATCH  # never below
+    huge = 10**15
+    assert default_per_device_batch([_FakeDevice("gpu", huge)], config) == ACCELERATOR_MAX_BATCH
+    # 6-s episodes on 8 GB: a tenth of the bytes per episode, 13,227 episodes -> 8192.
+    short = SimulatorConfig(scenario=ScenarioConfig(duration=6.0))
+    assert default_per_device_batch([_FakeDevice("gpu", 8 * 10**9)], short) == 8192
+    assert 8 * 10**9 / 8 / per_episode < 2048
+
+
+def test_record_bytes_per_step_bound_the_record():
+    from hybrid.simulator import RECORD_BYTES_PER_STEP
+
+    config = SimulatorConfig(scenario=ScenarioConfig(duration=1.0))
+    _, record = simulate_batch(jax.random.key(0), np.arange(3), np.zeros(3, np.int32),
+                               stack_drivers(DEFAULT_POPULATION), config, per_device_batch=3)
+    n_steps = config.n_steps
+    per_step = sum(a.nbytes for a in jax.tree_util.tree_leaves(record)
+                   if a.ndim >= 2 and a.shape[:2] == (3, n_steps)) / (3 * n_steps)
+    assert 190 < per_step <= RECORD_BYTES_PER_STEP
+
+
+@pytest.mark.parametrize("bad", [0, -4, 2.5, True, "128"])
+def test_per_device_batch_is_checked(bad):
+    with pytest.raises(ValueError, match="per_device_batch must be a positive integer"):
+        simulate_batch(jax.random.key(0), np.arange(2), np.zeros(2, np.int32), stack_drivers(DEFAULT_POPULATION),
+                       per_device_batch=bad)
