@@ -659,11 +659,11 @@ truth, measurements and tracks of ``MAX_NEIGHBOURS`` neighbours; 203 at float32)
 def default_per_device_batch(devices=None, config: SimulatorConfig | None = None) -> int:
     """Episodes per device and call when none is given, for ``devices`` (default ``jax.devices()``).
 
-    ``PER_DEVICE_BATCH`` on CPU devices. A GPU or TPU launches every kernel of the step (about 280) whatever the
-    batch, so it needs far more episodes per call to be busy: the largest power of two, from ``PER_DEVICE_BATCH``
-    to ``ACCELERATOR_MAX_BATCH``, whose records of ``config``'s episodes fill at most ``ACCELERATOR_MEMORY_SHARE``
-    of the smallest device's memory (2048 where the memory is not reported). This rule has not been timed on a
-    GPU; pass ``per_device_batch`` to choose.
+    ``PER_DEVICE_BATCH`` on CPU devices. A GPU or TPU launches each of the step's kernels (about 280 on a CPU)
+    whatever the batch, so it needs far more episodes per call to be busy: the largest power of two, from
+    ``PER_DEVICE_BATCH`` to ``ACCELERATOR_MAX_BATCH``, whose records of ``config``'s episodes fill at most
+    ``ACCELERATOR_MEMORY_SHARE`` of the smallest device's memory (2048 where the memory is not reported). This
+    rule has not been timed on a GPU; pass ``per_device_batch`` to choose.
     """
     devices = jax.devices() if devices is None else list(devices)
     if all(d.platform == "cpu" for d in devices):
