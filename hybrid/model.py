@@ -18,7 +18,7 @@ from .guards import init_guard
 from .joint import Episode, HybridConfig, HybridParams
 from .mode_dynamics import OBSERVED, default_mode_dynamics
 from .modes import ModeGraph, three_mode_graph
-from .posterior import StreamingPosterior, episode_posterior
+from .posterior import StreamingPosterior, check_likelihood_temperature, episode_posterior
 from .sampling import sample_rollout
 
 
@@ -31,9 +31,9 @@ def _batch_features(ego_states, positions, velocities, present, road, spec):
 
 
 @jax.jit(static_argnames=("config", "batched"))
-def _posterior(params, vehicle, normaliser, episode, *, config, batched):
+def _posterior(params, vehicle, normaliser, episode, likelihood_temperature, *, config, batched):
     def one(e):
-        return episode_posterior(params, config, vehicle, normaliser, e)
+        return episode_posterior(params, config, vehicle, normaliser, e, likelihood_temperature)
 
     return jax.vmap(one)(episode) if batched else one(episode)
 
@@ -186,14 +186,18 @@ class HybridModel:
         )
         return self
 
-    def posterior(self, episode: Episode):
-        """Filter, smoother and Viterbi for one episode, or a batch (leading axis)."""
+    def posterior(self, episode: Episode, likelihood_temperature=1.0):
+        """Filter, smoother and Viterbi for one episode, or a batch (leading axis). ``likelihood_temperature``
+        (> 0) divides each step's dynamics log likelihood (``hybrid.posterior``): 1 is the model's posterior,
+        larger values trust the motion less against the guard."""
+        tau = check_likelihood_temperature(likelihood_temperature)
         batched = episode.states.ndim == 3
-        return _posterior(self.params, self.vehicle, self.normaliser, episode, config=self.config, batched=batched)
+        return _posterior(self.params, self.vehicle, self.normaliser, episode, jnp.float32(tau), config=self.config,
+                          batched=batched)
 
-    def stream(self) -> StreamingPosterior:
-        """A streaming posterior that takes one frame at a time."""
-        return StreamingPosterior(self.params, self.config, self.vehicle, self.normaliser)
+    def stream(self, likelihood_temperature=1.0) -> StreamingPosterior:
+        """A streaming posterior that takes one frame at a time (``likelihood_temperature`` as in ``posterior``)."""
+        return StreamingPosterior(self.params, self.config, self.vehicle, self.normaliser, likelihood_temperature)
 
     def sample(self, key, initial_state, initial_mode, positions, velocities, present):
         """Roll out the model (``hybrid.sampling.sample_rollout``); batch with leading axes on all arguments."""

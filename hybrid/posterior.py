@@ -3,6 +3,12 @@
 The fitted model turns an episode into log transition matrices (the guard at each step's features) and
 per-step log likelihoods (the mode dynamics), which ``estimation``'s discrete-mode routines consume. Entry
 ``k`` of every result is the mode that drove the step ``x_k -> x_{k+1}`` (``T - 1`` entries for ``T`` frames).
+
+``likelihood_temperature`` divides every step's dynamics log likelihood. At 1 the results are the model's own
+posterior. The model treats the motion residuals of successive steps as independent; at 60 Hz they are not, so
+each step's evidence is counted several times over and the posterior is overconfident. A temperature ``tau``
+weighs each step as ``1 / tau`` of one; the guard's transition probabilities are unchanged. The study's
+``tempering`` table shows what it does on the synthetic drivers.
 """
 
 from __future__ import annotations
@@ -11,6 +17,7 @@ from typing import NamedTuple
 
 import jax
 import jax.numpy as jnp
+import numpy as np
 
 from estimation import hmm_online_start, hmm_online_step, hmm_smoother, hmm_viterbi
 
@@ -37,9 +44,24 @@ class Posterior(NamedTuple):
     marginal_log_likelihood: jnp.ndarray
 
 
-def episode_posterior(params: HybridParams, config: HybridConfig, vehicle, normaliser, episode: Episode) -> Posterior:
-    """Filter, smoother and Viterbi for ONE episode (``vmap`` over a batch)."""
+def check_likelihood_temperature(value) -> float:
+    """``value`` as a float, or a ``ValueError`` unless it is a finite number > 0."""
+    try:
+        tau = float(value)
+    except (TypeError, ValueError):
+        raise ValueError(f"likelihood_temperature must be a finite number > 0, got {value!r}") from None
+    if not np.isfinite(tau) or tau <= 0.0:
+        raise ValueError(f"likelihood_temperature must be a finite number > 0, got {value!r}")
+    return tau
+
+
+def episode_posterior(params: HybridParams, config: HybridConfig, vehicle, normaliser, episode: Episode,
+                      likelihood_temperature=1.0) -> Posterior:
+    """Filter, smoother and Viterbi for ONE episode (``vmap`` over a batch); the dynamics log likelihood of every
+    step divided by ``likelihood_temperature`` (module docstring; the marginal log likelihood is then that of the
+    tempered terms)."""
     log_init, log_trans, log_lik = episode_terms(params, config, vehicle, normaliser, episode)
+    log_lik = log_lik / likelihood_temperature
     smooth = hmm_smoother(log_init, log_trans, log_lik)
     path = hmm_viterbi(log_init, log_trans, log_lik).path
     return Posterior(
@@ -55,11 +77,13 @@ class StreamingPosterior:
 
     ``update`` takes the ego state and the neighbours of the newest frame and returns ``p(q | data so far)``
     over the ``K`` modes for the mode that drove the latest step (``None`` after the first frame, when no
-    step has been seen). It gives the numbers of ``episode_posterior(...).filtered``.
+    step has been seen). It gives the numbers of ``episode_posterior(...).filtered`` at the same
+    ``likelihood_temperature``.
     """
 
-    def __init__(self, params: HybridParams, config: HybridConfig, vehicle, normaliser):
+    def __init__(self, params: HybridParams, config: HybridConfig, vehicle, normaliser, likelihood_temperature=1.0):
         self.params, self.config, self.vehicle, self.normaliser = params, config, vehicle, normaliser
+        self.likelihood_temperature = check_likelihood_temperature(likelihood_temperature)
         self._previous = None  # (state, context, z) of the last frame
         self._before = None  # z of the frame before it
         self._state = None
@@ -78,7 +102,7 @@ class StreamingPosterior:
             cfg.graph.base_modes,
             cfg.observed,
             cfg.dt,
-        )[0]
+        )[0] / self.likelihood_temperature
         log_trans = guard_log_probs(self.params.guard, self.normaliser(z_before), cfg.graph.allowed)
         raw = features(x, positions, velocities, present, cfg.road, cfg.spec)
         context = environment(x, positions, velocities, present, cfg.road, cfg.spec)

@@ -120,6 +120,62 @@ def test_streaming_posterior_equals_the_batch_filter(data):
     )
 
 
+def test_tempered_posteriors_match_enumeration_with_divided_likelihoods(data):
+    """A temperature of 4 must give the posteriors of the same mode paths scored with log likelihoods / 4."""
+    model, ep = short_episode(data)
+    model = copy.copy(model)
+    model.params = model.params._replace(
+        dynamics=model.params.dynamics._replace(log_noise_std=model.params.dynamics.log_noise_std + 1.0)
+    )
+    log_init, log_trans, log_lik = (
+        np.asarray(a, dtype=np.float64)
+        for a in episode_terms(model.params, model.config, model.vehicle, model.normaliser, ep)
+    )
+    marginal, filtered, smoothed, best, _ = brute_force(log_init, log_trans, log_lik / 4.0)
+    post = model.posterior(ep, likelihood_temperature=4.0)
+    assert float(post.marginal_log_likelihood) == pytest.approx(marginal, rel=1e-5)
+    np.testing.assert_allclose(post.filtered, filtered, atol=1e-4)
+    np.testing.assert_allclose(post.smoothed, smoothed, atol=1e-4)
+    np.testing.assert_array_equal(post.viterbi, best)
+    untempered = brute_force(log_init, log_trans, log_lik)[1]
+    assert np.abs(untempered - filtered).max() > 0.05  # the temperature changed the answer
+    # the default is the model's own posterior
+    np.testing.assert_array_equal(model.posterior(ep).filtered, model.posterior(ep, 1.0).filtered)
+
+
+def test_a_very_high_temperature_leaves_the_guard_chain_alone(data):
+    """At temperature 1e7 the dynamics carry no weight: the filter is the prior chain of the guard's transitions."""
+    model, ep = short_episode(data, length=40)
+    log_init, log_trans, _ = (
+        np.asarray(a, dtype=np.float64)
+        for a in episode_terms(model.params, model.config, model.vehicle, model.normaliser, ep)
+    )
+    chain = [np.exp(log_init)]
+    for m in np.exp(log_trans):
+        chain.append(chain[-1] @ m)
+    np.testing.assert_allclose(model.posterior(ep, likelihood_temperature=1e7).filtered, np.stack(chain), atol=1e-3)
+
+
+def test_streaming_posterior_takes_the_temperature(data):
+    model, states, modes, pos, vel, present = data
+    ep = model.episode(states[1, :60], pos[1, :60], vel[1, :60], present[1, :60])
+    batch = np.asarray(model.posterior(ep, likelihood_temperature=8.0).filtered)
+    stream = model.stream(likelihood_temperature=8.0)
+    stream.update(states[1, 0], pos[1, 0], vel[1, 0], present[1, 0])
+    online = np.stack([np.asarray(stream.update(states[1, k], pos[1, k], vel[1, k], present[1, k]))
+                       for k in range(1, 60)])
+    np.testing.assert_allclose(online, batch, atol=1e-4)
+
+
+@pytest.mark.parametrize("bad", [0.0, -2.0, float("nan"), float("inf"), "hot", None])
+def test_bad_temperatures_are_named(data, bad):
+    model, ep = short_episode(data)
+    with pytest.raises(ValueError, match="likelihood_temperature must be a finite number > 0"):
+        model.posterior(ep, likelihood_temperature=bad)
+    with pytest.raises(ValueError, match="likelihood_temperature"):
+        model.stream(likelihood_temperature=bad)
+
+
 def test_marginal_likelihood_gradient_matches_finite_differences(data):
     model, ep = short_episode(data, length=40)
     cfg = model.config
