@@ -66,6 +66,9 @@ GUARD, HYBRID_FILTERED, HYBRID_SMOOTHED = "Guard", "Hybrid (filtered)", "Hybrid 
 MODELS = (*BASELINES, GUARD, HYBRID_FILTERED, HYBRID_SMOOTHED)
 GLOBAL_BASELINES = (RANDOM_FOREST, LOGISTIC_REGRESSION)  # pooled SVM: its prediction on every test frame costs most
 DETECTION_RADIUS = 50.0
+TEMPERATURES = (1.0, 4.0, 16.0, 64.0)
+"""Likelihood temperatures of the hybrid posterior in the ``tempering`` table (1: the model's own posterior, the
+one every other table shows)."""
 
 
 @dataclass(frozen=True)
@@ -129,6 +132,8 @@ class Evaluation:
         exits: lane changes of the test frames (``hybrid.metrics.lane_changes``, with ``episode``).
         features: ``[N, F]`` features of the test frames; ``all_features`` those of every frame of the dataset.
         fits: one row per fitted model and driver: ``model, driver, n_train_frames, fit_seconds, ...``.
+        tempered: ``{(model, temperature): [N, 3]}`` the hybrid posteriors (filtered and smoothed) at each of
+            ``TEMPERATURES``.
     """
 
     frames: pd.DataFrame
@@ -138,6 +143,7 @@ class Evaluation:
     fits: list = field(default_factory=list)
     features: np.ndarray | None = None
     all_features: np.ndarray | None = None
+    tempered: dict = field(default_factory=dict)
 
 
 def scenario_of_frames(dataset: Dataset, radius: float = DETECTION_RADIUS) -> np.ndarray:
@@ -196,12 +202,13 @@ def fit_hybrid(train: Dataset, scale: StudyScale, seed: int = 0) -> tuple[Hybrid
     return model, time.perf_counter() - start
 
 
-def hybrid_probabilities(model: HybridModel, test: Dataset) -> tuple[np.ndarray, np.ndarray]:
+def hybrid_probabilities(model: HybridModel, test: Dataset, likelihood_temperature: float = 1.0
+                         ) -> tuple[np.ndarray, np.ndarray]:
     """``(filtered [N, K], smoothed [N, K])`` per test frame; the last frame of an episode repeats the one before
     (posterior entry k is the mode that drove frame k to k + 1)."""
     states, positions, velocities, present, _ = episode_arrays(test)
     episodes = model.episodes(states, positions, velocities, present)
-    post = model.posterior(episodes)
+    post = model.posterior(episodes, likelihood_temperature)
 
     def per_frame(p):
         p = np.asarray(p, np.float64)
@@ -258,9 +265,12 @@ def evaluate_population(dataset: Dataset, scale: StudyScale, seed: int = 0, vehi
         add_proba(GUARD, te, guard, z_test[te])
         on_stage(f"driver {d}: hybrid model")
         model, seconds = fit_hybrid(train_set.for_driver(int(d)), scale, seed)
-        filtered, smoothed = hybrid_probabilities(model, test_set.for_driver(int(d)))
-        ev.probabilities[HYBRID_FILTERED][te] = filtered
-        ev.probabilities[HYBRID_SMOOTHED][te] = smoothed
+        for tau in TEMPERATURES:
+            filtered, smoothed = hybrid_probabilities(model, test_set.for_driver(int(d)), tau)
+            for name, p in ((HYBRID_FILTERED, filtered), (HYBRID_SMOOTHED, smoothed)):
+                ev.tempered.setdefault((name, tau), np.zeros((n_test, 3)))[te] = p
+                if tau == 1.0:
+                    ev.probabilities[name][te] = p
         ev.fits.append({"model": "Hybrid", "driver": int(d), "n_train_frames": int(tr.sum()), "stride": 1,
                         "fit_seconds": seconds})
     if scale.global_models:
@@ -347,6 +357,35 @@ def false_alarm_kinds(ev: Evaluation, prediction, alarms, after_exit: float = 3.
         else:
             kinds["false_alarms_plain"] += 1
     return kinds
+
+
+def tempering_table(ev: Evaluation) -> pd.DataFrame:
+    """The hybrid posteriors at each likelihood temperature (``hybrid.posterior``): balanced accuracy against
+    labels and true modes, ECE against true modes, lane changes detected, mean anticipation, and false alarms per
+    10 min of lane keeping (all, and those starting within 3 s after a lane exit)."""
+    if not ev.tempered:
+        return pd.DataFrame()
+    names = {key: f"{key[0]}, temperature {key[1]:g}" for key in ev.tempered}
+    probabilities = {names[key]: p for key, p in ev.tempered.items()}
+    sub = Evaluation(ev.frames, probabilities, {n: p.argmax(axis=1) for n, p in probabilities.items()}, ev.exits)
+    scores = frame_scores_table(sub)
+    overall = scores[scores["grouping"] == "overall"].set_index(["model", "reference"])["balanced_accuracy"]
+    manoeuvres = manoeuvre_table(sub)[0].set_index("model")
+    calibration = calibration_table(sub)[0].set_index("model")
+    rows = []
+    for (model, tau), name in names.items():
+        m = manoeuvres.loc[name]
+        rows.append({
+            "model": model, "temperature": tau,
+            "balanced_accuracy_vs_label": overall[(name, "label")],
+            "balanced_accuracy_vs_mode": overall[(name, "mode")],
+            "ece_vs_mode": calibration.loc[name, "ece_vs_mode"],
+            "detection_rate": m["detection_rate"], "mean_anticipation_s": m["mean_anticipation_time"],
+            "false_alarms_per_10_min": m["false_alarms_per_10_min"],
+            "false_alarms_after_change_per_10_min": m["false_alarms_after_change"] / m["keep_hours"] / 6.0
+            if m["keep_hours"] > 0 else np.nan,
+        })
+    return pd.DataFrame(rows).sort_values(["model", "temperature"], ignore_index=True)
 
 
 def manoeuvre_table(ev: Evaluation) -> tuple[pd.DataFrame, dict]:
@@ -440,6 +479,7 @@ def population_tables(ev: Evaluation, prefix: str = "") -> dict:
         f"{prefix}confusion_vs_label": confusion_tables(ev, "label"),
         f"{prefix}confusion_vs_mode": confusion_tables(ev, "mode"),
         f"{prefix}fits": _fits_table(ev.fits),
+        f"{prefix}tempering": tempering_table(ev),
     }
 
 

@@ -44,8 +44,9 @@ FIGURES = (
 TABLES = (
     "headline", "targets", "table_one", "per_driver_means", "scenario_accuracy", "scenario_accuracy_driver_0",
     "frame_scores", "manoeuvres", "per_manoeuvre", "calibration", "horizon", "reliability", "confusion_vs_label",
-    "confusion_vs_mode", "lateral_offset_ks", "individual_vs_global", "svm_subsampling", "fits",
+    "confusion_vs_mode", "lateral_offset_ks", "individual_vs_global", "svm_subsampling", "fits", "tempering",
     "out_of_family_headline", "out_of_family_targets", "out_of_family_frame_scores", "out_of_family_manoeuvres",
+    "out_of_family_tempering",
 )
 
 
@@ -180,13 +181,14 @@ def _table_files(result: StudyResult) -> dict:
         "reliability": _long(t["reliability"]), "confusion_vs_label": _long(t["confusion_vs_label"]),
         "confusion_vs_mode": _long(t["confusion_vs_mode"]), "lateral_offset_ks": t["lateral_offset_ks"],
         "individual_vs_global": t["individual_vs_global"], "svm_subsampling": t["svm_subsampling"],
-        "fits": t["fits"],
+        "fits": t["fits"], "tempering": t["tempering"],
     }
     if "out_of_family_headline" in t:
         files.update({
             "out_of_family_headline": t["out_of_family_headline"], "out_of_family_targets": t["out_of_family_targets"],
             "out_of_family_frame_scores": t["out_of_family_frame_scores"],
             "out_of_family_manoeuvres": t["out_of_family_manoeuvres"],
+            "out_of_family_tempering": t["out_of_family_tempering"],
         })
     return files
 
@@ -248,12 +250,18 @@ def report_markdown(result: StudyResult, tables: dict, figure_paths: dict, out: 
         ("Accuracy by scenario, driver 0 [%] (the study's Table II)", "scenario_accuracy_driver_0", ""),
         ("Lane changes: detection, anticipation, false alarms", "manoeuvres", ""),
         ("Calibration", "calibration", "Brier score and ECE against true modes and labels."),
+        ("The hybrid posterior at other likelihood temperatures", "tempering",
+         "Each step's dynamics log likelihood divided by the temperature (1: the posterior of the tables above). "
+         "Successive motion residuals at 60 Hz are correlated, which the model does not know, so it counts their "
+         "evidence several times over."),
         ("Lateral offset, KEEP vs PREPARE (two-sample KS)", "lateral_offset_ks", ""),
         ("Individual vs global (pooled) models: per-driver accuracy vs labels", "individual_vs_global", ""),
         ("What subsampling costs the RBF SVM (driver 0)", "svm_subsampling", ""),
         ("Fits: training frames, stride and time", "fits", ""),
         ("Out-of-family drivers (rules with hysteresis and a reaction time)", "out_of_family_headline", ""),
         ("Out-of-family targets", "out_of_family_targets", ""),
+        ("Out-of-family drivers: the hybrid posterior at other likelihood temperatures", "out_of_family_tempering",
+         ""),
     )
     for title, name, text in sections:
         if name not in tables:
