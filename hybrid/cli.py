@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import math
 import os
 import sys
 from pathlib import Path
@@ -15,8 +16,8 @@ def _positive(kind):
             value = kind(text)
         except ValueError as err:
             raise argparse.ArgumentTypeError(f"expected a number, got {text!r}") from err
-        if not value > 0:
-            raise argparse.ArgumentTypeError(f"expected a value > 0, got {text!r}")
+        if not (value > 0 and math.isfinite(value)):
+            raise argparse.ArgumentTypeError(f"expected a finite value > 0, got {text!r}")
         return value
 
     return parse
@@ -153,11 +154,11 @@ def _fit_recorded(args) -> int:
         return fail(err)
     print(f"fitted ({report.objective}) on {report.n_windows} windows of {report.window_frames} frames in "
           f"{report.seconds:.1f} s, final loss {report.final_loss:.3f}")
-    filtered, smoothed = dataset_posterior(model, dataset)
+    filtered, smoothed = dataset_posterior(model, dataset, likelihood_temperature=args.likelihood_temperature)
     detections, _, evaluation = manoeuvre_evaluation(dataset, np.argmax(filtered, axis=1), model.graph.n_modes)
     summary = write_recorded_report(args.out, dataset, model, report, filtered, smoothed, detections, evaluation,
                                     max_figures=args.max_figures, posterior_format=args.posterior_format,
-                                    source=source)
+                                    source=source, likelihood_temperature=args.likelihood_temperature)
     ev = summary["evaluation"]
     mean = ev["mean_anticipation_time"]
     rate = ev["false_alarms_per_hour"]
@@ -273,6 +274,9 @@ def build_parser() -> argparse.ArgumentParser:
     recorded.add_argument("--polish-steps", type=int, default=20, help="L-BFGS iterations after Adam (0: none)")
     recorded.add_argument("--batch-size", type=_positive(int), default=16, help="windows per Adam step")
     recorded.add_argument("--seed", type=int, default=0, help="seed of the windows and minibatches")
+    recorded.add_argument("--likelihood-temperature", type=_positive(float), default=1.0,
+                          help="divide each step's dynamics log likelihood by this in the posterior (1: the model's "
+                               "own; larger trusts the motion less against the guard)")
     recorded.add_argument("--max-figures", type=int, default=12, help="most posterior-trace figures written")
     recorded.add_argument("--posterior-format", choices=("parquet", "csv"), default="parquet",
                           help="file format of the per-frame posterior")

@@ -159,8 +159,10 @@ def fit_recorded(
     return model, report
 
 
-def dataset_posterior(model: HybridModel, dataset, batch_size: int = 32, bucket: int = 256):
-    """Filtered and smoothed mode probabilities ``[N, K]`` of every frame (module docstring)."""
+def dataset_posterior(model: HybridModel, dataset, batch_size: int = 32, bucket: int = 256,
+                      likelihood_temperature: float = 1.0):
+    """Filtered and smoothed mode probabilities ``[N, K]`` of every frame (module docstring), at
+    ``likelihood_temperature`` (``HybridModel.posterior``)."""
     import jax.numpy as jnp
 
     if not (isinstance(batch_size, int) and batch_size >= 1 and isinstance(bucket, int) and bucket >= 3):
@@ -191,7 +193,7 @@ def dataset_posterior(model: HybridModel, dataset, batch_size: int = 32, bucket:
             episodes = model.episodes(ego, positions, velocities, present)
             steps = np.arange(size - 1)[None, :] < (lengths[chunk_full] - 1)[:, None]
             episodes = episodes._replace(weights=jnp.asarray(steps, jnp.float32))
-            post = model.posterior(episodes)
+            post = model.posterior(episodes, likelihood_temperature)
             f, s = np.asarray(post.filtered), np.asarray(post.smoothed)
             for j, e in enumerate(chunk):
                 lo, t = bounds[e], lengths[e]

@@ -63,8 +63,10 @@ def write_recorded_report(
     after: float = 3.0,
     posterior_format: str = "parquet",
     source: dict | None = None,
+    likelihood_temperature: float = 1.0,
 ) -> dict:
-    """Write the files of the module docstring to ``out``; returns the summary written (with ``files``)."""
+    """Write the files of the module docstring to ``out``; returns the summary written (with ``files``).
+    ``likelihood_temperature``: the one the posterior was computed at, recorded in the summary."""
     from .trace_plots import plot_anticipation, plot_mode_trace
 
     if posterior_format not in ("parquet", "csv"):
@@ -117,6 +119,7 @@ def write_recorded_report(
                     "road": dataset.meta["road"], "source": dataset.meta.get("source")},
         "evaluation": summary,
         "fit": fit_report._asdict(),
+        "likelihood_temperature": float(likelihood_temperature),
         "modes": names,
         "import_summary": {k: v for k, v in dataset.meta.get("import_summary", {}).items() if k != "per_recording"},
         "files": files,

@@ -29,7 +29,7 @@ def test_drive_command_rejects_bad_arguments(tmp_path, capsys):
     with pytest.raises(SystemExit) as err:
         main(["drive", "--speed", "-3"])
     assert err.value.code == 2
-    assert "expected a value > 0" in capsys.readouterr().err
+    assert "expected a finite value > 0" in capsys.readouterr().err
 
 
 def test_python_dash_m_hybrid_runs_and_keeps_compiled_programs(tmp_path):

@@ -36,6 +36,7 @@ def test_fit_recorded_writes_every_promised_file(run):
     summary = json.loads((out / "summary.json").read_text())
     assert summary["schema"] == "hybrid-intent/fit-recorded"
     assert summary["fit"]["objective"] == "supervised" and summary["modes"] == ["KEEP", "PREPARE", "CHANGE"]
+    assert summary["likelihood_temperature"] == 1.0
     ev = summary["evaluation"]
     assert ev["n_lane_changes"] == 2 and 0 <= ev["n_detected"] <= 2  # one change in each direction
     assert ev["keep_hours"] > 0 and ev["false_alarms_per_hour"] is not None
@@ -80,6 +81,14 @@ def test_whole_episode_posterior_equals_the_unpadded_one(run):
         stored = posterior.loc[rows, [f"{kind}_{m}" for m in model.graph.names]].to_numpy()
         np.testing.assert_allclose(stored[:-1], np.asarray(values), atol=1e-5)
         np.testing.assert_allclose(stored[-1], np.asarray(values)[-1], atol=1e-5)
+    # at another temperature, the padded batches give the episode's own tempered posterior
+    from hybrid.recorded_fit import dataset_posterior
+
+    filtered, _ = dataset_posterior(model, dataset, likelihood_temperature=8.0)
+    tempered = model.posterior(model.episode(*feature_inputs(dataset, episode)), likelihood_temperature=8.0)
+    np.testing.assert_allclose(filtered[rows][:-1], np.asarray(tempered.filtered), atol=1e-5)
+    stored = posterior[[f"filtered_{m}" for m in model.graph.names]].to_numpy()  # at temperature 1
+    assert np.abs(filtered - stored).max() > 1e-3  # somewhere in the recording, the temperature matters
 
 
 def test_bad_input_gets_a_clear_error_and_exit_code_2(tmp_path, capsys, run):
@@ -111,6 +120,10 @@ def test_bad_input_gets_a_clear_error_and_exit_code_2(tmp_path, capsys, run):
     assert str(missing) in capsys.readouterr().err
     assert main(["fit-recorded", "--ngsim", str(missing), "--recordings", "1", "--out", str(tmp_path / "o")]) == 2
     assert "--recordings and --direction select highD" in capsys.readouterr().err
+    with pytest.raises(SystemExit) as exit_info:
+        main(["fit-recorded", "--highd", str(prefix), "--likelihood-temperature", "inf", "--out", str(tmp_path / "o")])
+    assert exit_info.value.code == 2
+    assert "--likelihood-temperature: expected a finite value > 0" in capsys.readouterr().err
     with pytest.raises(SystemExit) as exit_info:
         main(["fit-recorded", "--out", str(tmp_path / "out")])
     assert exit_info.value.code == 2
