@@ -60,6 +60,7 @@ from .modes import ModeGraph, three_mode_graph
 from .recorded import dataset_features
 from .scenarios import ScenarioConfig
 from .simulator import SimulatorConfig
+from .tempering import residual_temperature
 from .timing_table import study_table
 
 GUARD, HYBRID_FILTERED, HYBRID_SMOOTHED = "Guard", "Hybrid (filtered)", "Hybrid (smoothed)"
@@ -69,6 +70,9 @@ DETECTION_RADIUS = 50.0
 TEMPERATURES = (1.0, 4.0, 16.0, 64.0)
 """Likelihood temperatures of the hybrid posterior in the ``tempering`` table (1: the model's own posterior, the
 one every other table shows)."""
+FITTED = "fitted"
+"""The ``tempering`` table's row at each driver's temperature from its training residuals (column
+``likelihood_temperature`` of the fits table)."""
 
 
 @dataclass(frozen=True)
@@ -189,8 +193,9 @@ def label_graph(labels) -> ModeGraph:
     return graph._replace(allowed=graph.allowed | seen)
 
 
-def fit_hybrid(train: Dataset, scale: StudyScale, seed: int = 0) -> tuple[HybridModel, float]:
-    """The hybrid model fitted on ``train``'s button labels; returns ``(model, fit seconds)``."""
+def fit_hybrid(train: Dataset, scale: StudyScale, seed: int = 0) -> tuple[HybridModel, float, float]:
+    """The hybrid model fitted on ``train``'s button labels; returns ``(model, fit seconds, temperature)``, the
+    last the likelihood temperature of its training residuals (``hybrid.tempering.residual_temperature``)."""
     import jax
 
     states, positions, velocities, present, labels = episode_arrays(train)
@@ -199,7 +204,8 @@ def fit_hybrid(train: Dataset, scale: StudyScale, seed: int = 0) -> tuple[Hybrid
     episodes = model.episodes(states, positions, velocities, present, labels=labels)
     model.fit(episodes, objective="supervised", n_steps=scale.fit_steps, polish_steps=scale.polish_steps,
               batch_size=scale.batch_size, key=jax.random.PRNGKey(seed))
-    return model, time.perf_counter() - start
+    seconds = time.perf_counter() - start
+    return model, seconds, residual_temperature(model, episodes)
 
 
 def hybrid_probabilities(model: HybridModel, test: Dataset, likelihood_temperature: float = 1.0
@@ -264,15 +270,16 @@ def evaluate_population(dataset: Dataset, scale: StudyScale, seed: int = 0, vehi
                         "stride": scale.baselines.stride, "fit_seconds": time.perf_counter() - start})
         add_proba(GUARD, te, guard, z_test[te])
         on_stage(f"driver {d}: hybrid model")
-        model, seconds = fit_hybrid(train_set.for_driver(int(d)), scale, seed)
-        for tau in TEMPERATURES:
-            filtered, smoothed = hybrid_probabilities(model, test_set.for_driver(int(d)), tau)
+        model, seconds, fitted_tau = fit_hybrid(train_set.for_driver(int(d)), scale, seed)
+        for tau in (*TEMPERATURES, FITTED):
+            value = fitted_tau if tau == FITTED else tau
+            filtered, smoothed = hybrid_probabilities(model, test_set.for_driver(int(d)), value)
             for name, p in ((HYBRID_FILTERED, filtered), (HYBRID_SMOOTHED, smoothed)):
                 ev.tempered.setdefault((name, tau), np.zeros((n_test, 3)))[te] = p
                 if tau == 1.0:
                     ev.probabilities[name][te] = p
         ev.fits.append({"model": "Hybrid", "driver": int(d), "n_train_frames": int(tr.sum()), "stride": 1,
-                        "fit_seconds": seconds})
+                        "fit_seconds": seconds, "likelihood_temperature": fitted_tau})
     if scale.global_models:
         on_stage("pooled models")
         for name in GLOBAL_BASELINES:
@@ -362,10 +369,12 @@ def false_alarm_kinds(ev: Evaluation, prediction, alarms, after_exit: float = 3.
 def tempering_table(ev: Evaluation) -> pd.DataFrame:
     """The hybrid posteriors at each likelihood temperature (``hybrid.posterior``): balanced accuracy against
     labels and true modes, ECE against true modes, lane changes detected, mean anticipation, and false alarms per
-    10 min of lane keeping (all, and those starting within 3 s after a lane exit)."""
+    10 min of lane keeping (all, and those starting within 3 s after a lane exit). The ``fitted`` rows use each
+    driver's temperature from its training residuals; their ``temperature`` is the mean over the drivers."""
     if not ev.tempered:
         return pd.DataFrame()
-    names = {key: f"{key[0]}, temperature {key[1]:g}" for key in ev.tempered}
+    fitted = [r["likelihood_temperature"] for r in ev.fits if "likelihood_temperature" in r]
+    names = {key: f"{key[0]}, temperature {key[1]}" for key in ev.tempered}
     probabilities = {names[key]: p for key, p in ev.tempered.items()}
     sub = Evaluation(ev.frames, probabilities, {n: p.argmax(axis=1) for n, p in probabilities.items()}, ev.exits)
     scores = frame_scores_table(sub)
@@ -376,7 +385,8 @@ def tempering_table(ev: Evaluation) -> pd.DataFrame:
     for (model, tau), name in names.items():
         m = manoeuvres.loc[name]
         rows.append({
-            "model": model, "temperature": tau,
+            "model": model, "fitted": tau == FITTED,
+            "temperature": float(np.mean(fitted)) if tau == FITTED else tau,
             "balanced_accuracy_vs_label": overall[(name, "label")],
             "balanced_accuracy_vs_mode": overall[(name, "mode")],
             "ece_vs_mode": calibration.loc[name, "ece_vs_mode"],
@@ -385,7 +395,7 @@ def tempering_table(ev: Evaluation) -> pd.DataFrame:
             "false_alarms_after_change_per_10_min": m["false_alarms_after_change"] / m["keep_hours"] / 6.0
             if m["keep_hours"] > 0 else np.nan,
         })
-    return pd.DataFrame(rows).sort_values(["model", "temperature"], ignore_index=True)
+    return pd.DataFrame(rows).sort_values(["model", "fitted", "temperature"], ignore_index=True)
 
 
 def manoeuvre_table(ev: Evaluation) -> tuple[pd.DataFrame, dict]:

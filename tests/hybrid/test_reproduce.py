@@ -185,13 +185,20 @@ def test_reproduce_quick_writes_every_file(tmp_path):
     assert set(table_one["metric"]) == {"T_P", "dT_P", "dT_LC", "TTC_P", "TTC_LC", "THW_P", "THW_LC"}
     assert not list(out.rglob(".tmp-*"))
     # The tempering table: both hybrid posteriors at every temperature; at 1 they are the headline's.
-    from hybrid.study import TEMPERATURES
+    from hybrid.study import QUICK_SCALE, TEMPERATURES
 
     tempering = pd.read_csv(out / "tables" / "tempering.csv")
-    assert sorted(zip(tempering["model"], tempering["temperature"], strict=True)) == sorted(
+    fixed = tempering[~tempering["fitted"]]
+    assert sorted(zip(fixed["model"], fixed["temperature"], strict=True)) == sorted(
         (m, t) for m in (HYBRID_FILTERED, HYBRID_SMOOTHED) for t in TEMPERATURES)
+    fits = pd.read_csv(out / "tables" / "fits.csv")
+    per_driver = fits.loc[fits["model"] == "Hybrid", "likelihood_temperature"]
+    assert len(per_driver) == QUICK_SCALE.n_drivers and (per_driver >= 1.0).all()
+    fitted = tempering[tempering["fitted"]]
+    assert list(fitted["model"]) == [HYBRID_FILTERED, HYBRID_SMOOTHED]
+    assert fitted["temperature"].to_numpy() == pytest.approx([per_driver.mean()] * 2)
     headline = pd.DataFrame(summary["headline"]).set_index("model")
-    at_one = tempering[tempering["temperature"] == 1.0].set_index("model")
+    at_one = fixed[fixed["temperature"] == 1.0].set_index("model")
     for model in (HYBRID_FILTERED, HYBRID_SMOOTHED):
         for column in ("balanced_accuracy_vs_label", "balanced_accuracy_vs_mode", "ece_vs_mode",
                        "false_alarms_per_10_min"):

@@ -1,0 +1,81 @@
+"""A likelihood temperature for the posterior, from the autocorrelation of the training residuals.
+
+The mode dynamics score each step's motion residual as independent Gaussian noise. Where successive residuals
+are correlated, the posterior counts the same evidence many times over. For an AR(1) series with lag-1
+autocorrelation ``rho``, the variance of a mean of ``n`` steps is that of ``n (1 - rho) / (1 + rho)`` independent
+ones, so each step carries ``(1 - rho) / (1 + rho)`` of an independent step's information. The temperature that
+weighs it so is ``(1 + rho) / (1 - rho)``. ``residual_temperature`` estimates ``rho`` from the standardised
+residuals of labelled training episodes under their labelled modes, so nothing of the test data is used.
+"""
+
+from __future__ import annotations
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from .mode_dynamics import mode_step
+
+
+def ar1_temperature(residuals, weights=None) -> float:
+    """``(1 + rho) / (1 - rho)``, at least 1, for the pooled lag-1 autocorrelation ``rho`` of residual series.
+
+    Args:
+        residuals: ``[E, T, O]`` (or ``[T, O]``) standardised residuals, series along ``T``, one per episode and
+            component.
+        weights: ``[E, T]`` 1 for the steps that count, 0 for padding (default all 1). A pair of successive steps
+            counts when both do.
+
+    ``rho = sum r_t r_{t+1} / sum r_t^2`` over all counted pairs of every series (the residuals are taken as
+    zero-mean, which standardised residuals of a fitted model are).
+    """
+    r = np.asarray(residuals, np.float64)
+    if r.ndim == 2:
+        r = r[None]
+    if r.ndim != 3 or r.shape[1] < 2:
+        raise ValueError(f"residuals must have shape [E, T, O] with T >= 2, got {list(np.shape(residuals))}")
+    w = np.ones(r.shape[:2]) if weights is None else np.asarray(weights, np.float64).reshape(r.shape[:2])
+    pair = (w[:, :-1] * w[:, 1:])[..., None]
+    lagged = np.sum(pair * r[:, :-1] * r[:, 1:])
+    power = 0.5 * np.sum(pair * (r[:, :-1] ** 2 + r[:, 1:] ** 2))
+    if not np.isfinite(power) or power <= 0.0:
+        raise ValueError("residuals hold no pair of counted, finite, non-zero successive steps")
+    rho = float(np.clip(lagged / power, 0.0, 1.0 - 1e-6))
+    return (1.0 + rho) / (1.0 - rho)
+
+
+@jax.jit(static_argnames=("road", "dt"))
+def _standardised_residuals(params, vehicle, episode, base_modes, observed, road, dt):
+    dynamics = params.dynamics
+
+    def one(e):
+        modes = base_modes[e.labels[:-1]]
+        contexts = jax.tree_util.tree_map(lambda a: a[:-1], e.contexts)
+
+        def step(x, c, q):
+            return mode_step(q, x, c, dynamics, vehicle, road, dt)
+
+        mean = jax.vmap(step)(e.states[:-1], contexts, modes)
+        std = jnp.exp(dynamics.log_noise_std[e.labels[:-1]])
+        return (e.states[1:][:, observed] - mean[:, observed]) / std
+
+    return jax.vmap(one)(episode)
+
+
+def residual_temperature(model, episodes) -> float:
+    """The likelihood temperature ``(1 + rho) / (1 - rho)`` of ``model`` (a fitted ``HybridModel``) on labelled
+    ``episodes`` (a batch from ``model.episodes(..., labels=...)``, normally its training episodes), from the lag-1
+    autocorrelation of the residuals under the labelled modes (module docstring). Episodes made without labels
+    carry KEEP at every frame, which gives a meaningless answer."""
+    labels = np.asarray(episodes.labels)
+    if labels.ndim != 2:
+        raise ValueError(f"episodes must be a batch with a leading axis (labels [E, T]), got labels of shape "
+                         f"{list(labels.shape)}")
+    n_modes = model.graph.n_modes
+    if labels.min() < 0 or labels.max() >= n_modes:
+        raise ValueError(f"episodes need labels in 0..{n_modes - 1} for every frame, got {labels.min()} to "
+                         f"{labels.max()}")
+    cfg = model.config
+    residuals = _standardised_residuals(model.params, model.vehicle, episodes, jnp.asarray(cfg.graph.base_modes),
+                                        jnp.asarray(cfg.observed), road=cfg.road, dt=cfg.dt)
+    return ar1_temperature(residuals, episodes.weights)
