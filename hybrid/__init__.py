@@ -5,7 +5,7 @@
 * ``guards``, ``static_classifier``: multinomial-logistic transitions and the study's static classifier.
 * ``mode_dynamics``, ``joint``: per-mode closed-loop dynamics, the joint log-likelihoods.
 * ``fitting``, ``posterior``, ``sampling``, ``model``, ``model_io``: fits, posteriors, rollouts, the ``HybridModel``
-  object and its files.
+  object and its files; ``tempering``: the posterior's likelihood temperature from the training residuals.
 * ``classifier``: scikit-learn compatible classifiers.
 * ``scenarios``, ``drivers``, ``labelling``, ``simulator``: sampled traffic scenes, the synthetic driver population
   (logistic and rule drivers), button labelling, the batch simulator with sensors and tracks in the loop.

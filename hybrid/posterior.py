@@ -7,8 +7,9 @@ per-step log likelihoods (the mode dynamics), which ``estimation``'s discrete-mo
 ``likelihood_temperature`` divides every step's dynamics log likelihood. At 1 the results are the model's own
 posterior. The model treats the motion residuals of successive steps as independent; at 60 Hz they are not, so
 each step's evidence is counted several times over and the posterior is overconfident. A temperature ``tau``
-weighs each step as ``1 / tau`` of one; the guard's transition probabilities are unchanged. The study's
-``tempering`` table shows what it does on the synthetic drivers.
+weighs each step as ``1 / tau`` of one; the guard's transition probabilities are unchanged.
+``hybrid.tempering.residual_temperature`` estimates ``tau`` from the training residuals; the study's ``tempering``
+table shows what it does on the synthetic drivers.
 """
 
 from __future__ import annotations
