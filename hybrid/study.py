@@ -137,7 +137,7 @@ class Evaluation:
         features: ``[N, F]`` features of the test frames; ``all_features`` those of every frame of the dataset.
         fits: one row per fitted model and driver: ``model, driver, n_train_frames, fit_seconds, ...``.
         tempered: ``{(model, temperature): [N, 3]}`` the hybrid posteriors (filtered and smoothed) at each of
-            ``TEMPERATURES``.
+            ``TEMPERATURES``, and at each driver's fitted temperature under ``(model, FITTED)``.
     """
 
     frames: pd.DataFrame
@@ -208,20 +208,20 @@ def fit_hybrid(train: Dataset, scale: StudyScale, seed: int = 0) -> tuple[Hybrid
     return model, seconds, residual_temperature(model, episodes)
 
 
-def hybrid_probabilities(model: HybridModel, test: Dataset, likelihood_temperature: float = 1.0
-                         ) -> tuple[np.ndarray, np.ndarray]:
-    """``(filtered [N, K], smoothed [N, K])`` per test frame; the last frame of an episode repeats the one before
-    (posterior entry k is the mode that drove frame k to k + 1)."""
+def hybrid_probabilities(model: HybridModel, test: Dataset, likelihood_temperatures=(1.0,)) -> list:
+    """``[(filtered [N, K], smoothed [N, K])]`` per test frame, one pair per likelihood temperature (the test
+    episodes' features are computed once); the last frame of an episode repeats the one before (posterior entry k
+    is the mode that drove frame k to k + 1)."""
     states, positions, velocities, present, _ = episode_arrays(test)
     episodes = model.episodes(states, positions, velocities, present)
-    post = model.posterior(episodes, likelihood_temperature)
 
     def per_frame(p):
         p = np.asarray(p, np.float64)
         p = np.concatenate([p, p[:, -1:]], axis=1)
         return p.reshape(-1, p.shape[-1])
 
-    return per_frame(post.filtered), per_frame(post.smoothed)
+    posteriors = (model.posterior(episodes, tau) for tau in likelihood_temperatures)
+    return [(per_frame(post.filtered), per_frame(post.smoothed)) for post in posteriors]
 
 
 def _test_frames(test: Dataset) -> pd.DataFrame:
@@ -271,9 +271,8 @@ def evaluate_population(dataset: Dataset, scale: StudyScale, seed: int = 0, vehi
         add_proba(GUARD, te, guard, z_test[te])
         on_stage(f"driver {d}: hybrid model")
         model, seconds, fitted_tau = fit_hybrid(train_set.for_driver(int(d)), scale, seed)
-        for tau in (*TEMPERATURES, FITTED):
-            value = fitted_tau if tau == FITTED else tau
-            filtered, smoothed = hybrid_probabilities(model, test_set.for_driver(int(d)), value)
+        posteriors = hybrid_probabilities(model, test_set.for_driver(int(d)), (*TEMPERATURES, fitted_tau))
+        for tau, (filtered, smoothed) in zip((*TEMPERATURES, FITTED), posteriors, strict=True):
             for name, p in ((HYBRID_FILTERED, filtered), (HYBRID_SMOOTHED, smoothed)):
                 ev.tempered.setdefault((name, tau), np.zeros((n_test, 3)))[te] = p
                 if tau == 1.0:

@@ -26,8 +26,8 @@ def ar1_temperature(residuals, weights=None) -> float:
         weights: ``[E, T]`` 1 for the steps that count, 0 for padding (default all 1). A pair of successive steps
             counts when both do.
 
-    ``rho = sum r_t r_{t+1} / sum r_t^2`` over all counted pairs of every series (the residuals are taken as
-    zero-mean, which standardised residuals of a fitted model are).
+    ``rho = sum r_t r_{t+1} / sum (r_t^2 + r_{t+1}^2) / 2`` over all counted pairs of every series, clipped to
+    [0, 1) (the residuals are taken as zero-mean, which standardised residuals of a fitted model are).
     """
     r = np.asarray(residuals, np.float64)
     if r.ndim == 2:

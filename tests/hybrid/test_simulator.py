@@ -273,10 +273,10 @@ def test_default_per_device_batch_by_platform_and_memory():
     )
 
     config = SimulatorConfig()  # 60-s episodes: 3600 steps
-    per_episode = RECORD_BYTES_PER_STEP * 3600  # 756,000 bytes
     assert default_per_device_batch() == PER_DEVICE_BATCH  # this machine's CPU devices
     assert default_per_device_batch([_FakeDevice("cpu")] * 4, config) == PER_DEVICE_BATCH
     assert default_per_device_batch([_FakeDevice("gpu")], config) == 2048  # memory not reported
+    assert RECORD_BYTES_PER_STEP * config.n_steps == 756_000  # bytes of a 60-s episode's record
     # 80 GB: an eighth holds 13,227 episodes of 756 kB; the largest power of two below is 8192.
     assert default_per_device_batch([_FakeDevice("gpu", 80 * 10**9)], config) == 8192
     # 8 GB: 1322 -> 1024; the smallest device of a list decides.
@@ -287,7 +287,6 @@ def test_default_per_device_batch_by_platform_and_memory():
     # 6-s episodes on 8 GB: a tenth of the bytes per episode, 13,227 episodes -> 8192.
     short = SimulatorConfig(scenario=ScenarioConfig(duration=6.0))
     assert default_per_device_batch([_FakeDevice("gpu", 8 * 10**9)], short) == 8192
-    assert 8 * 10**9 / 8 / per_episode < 2048
 
 
 def test_record_bytes_per_step_bound_the_record():

@@ -31,7 +31,7 @@ def test_white_noise_gives_one_and_padding_is_left_out():
     weights = np.r_[np.ones(1000), np.zeros(1000)][None].repeat(20, 0)
     assert ar1_temperature(padded, weights) == pytest.approx(1.0, abs=0.07)
     assert ar1_temperature(padded) > 10
-    assert ar1_temperature(-_ar1(0.0, (4, 500, 1), 1) * np.r_[1, -1].repeat(250)[None, :, None]) >= 1.0
+    assert ar1_temperature(_ar1(-0.5, (4, 2000, 1), 1)) == 1.0  # negative correlation: no temperature below 1
 
 
 def test_bad_residuals_are_named():
