@@ -274,9 +274,10 @@ def build_parser() -> argparse.ArgumentParser:
     recorded.add_argument("--polish-steps", type=int, default=20, help="L-BFGS iterations after Adam (0: none)")
     recorded.add_argument("--batch-size", type=_positive(int), default=16, help="windows per Adam step")
     recorded.add_argument("--seed", type=int, default=0, help="seed of the windows and minibatches")
-    recorded.add_argument("--likelihood-temperature", type=_positive(float), default=1.0,
-                          help="divide each step's dynamics log likelihood by this in the posterior (1: the model's "
-                               "own; larger trusts the motion less against the guard)")
+    recorded.add_argument("--likelihood-temperature", type=_positive(float), default=None,
+                          help="divide each step's dynamics log likelihood by this in the posterior (default: the "
+                               "temperature fitted from the training residuals; 1: steps counted as independent; "
+                               "larger trusts the motion less against the guard)")
     recorded.add_argument("--max-figures", type=int, default=12, help="most posterior-trace figures written")
     recorded.add_argument("--posterior-format", choices=("parquet", "csv"), default="parquet",
                           help="file format of the per-frame posterior")

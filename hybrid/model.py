@@ -20,6 +20,7 @@ from .mode_dynamics import OBSERVED, default_mode_dynamics
 from .modes import ModeGraph, three_mode_graph
 from .posterior import StreamingPosterior, check_likelihood_temperature, episode_posterior
 from .sampling import sample_rollout
+from .tempering import residual_temperature
 
 
 @jax.jit(static_argnames=("road", "spec"))
@@ -61,6 +62,10 @@ class HybridModel:
         controls: controller parameters theta (default: LQR designed for ``vehicle``).
         dt: sample time [s] (1/60 for the study; any rate works).
         observed: ego state components the dynamics likelihood uses.
+
+    Attributes:
+        likelihood_temperature: the posterior's default temperature (``hybrid.posterior``); 1 until ``fit``
+            estimates it, saved with the model.
     """
 
     def __init__(
@@ -86,6 +91,7 @@ class HybridModel:
         # every leaf an array of the default float type, so that files round-trip exactly
         self.params = jax.tree_util.tree_map(lambda a: jnp.asarray(a, dtype=jnp.result_type(float)), self.params)
         self.normaliser = Normaliser(jnp.zeros(f), jnp.ones(f))
+        self.likelihood_temperature = 1.0
         self.history = None
 
     @property
@@ -167,9 +173,15 @@ class HybridModel:
         validation: Episode | None = None,
         objective: str = SUPERVISED,
         refit_normaliser: bool = True,
+        fit_temperature: bool = True,
         **options,
     ):
-        """Fit on batched episodes (leading axis); options as ``hybrid.fitting.fit``. Returns ``self``."""
+        """Fit on batched episodes (leading axis); options as ``hybrid.fitting.fit``. Returns ``self``.
+
+        With ``fit_temperature``, ``likelihood_temperature`` is then estimated from the training residuals
+        (``hybrid.tempering.residual_temperature``: under the labels for the supervised objective, under the fitted
+        model's Viterbi path otherwise); without, it is set to 1.
+        """
         if refit_normaliser:
             self.normaliser = fit_normaliser(np.asarray(train.features))
         if objective == SUPERVISED:
@@ -184,20 +196,29 @@ class HybridModel:
             objective=objective,
             **options,
         )
+        self.likelihood_temperature = 1.0
+        if fit_temperature:
+            modes = None if objective == SUPERVISED else np.asarray(self.posterior(train).viterbi)
+            self.likelihood_temperature = residual_temperature(self, train, modes)
         return self
 
-    def posterior(self, episode: Episode, likelihood_temperature=1.0):
+    def posterior(self, episode: Episode, likelihood_temperature=None):
         """Filter, smoother and Viterbi for one episode, or a batch (leading axis). ``likelihood_temperature``
-        (> 0) divides each step's dynamics log likelihood (``hybrid.posterior``): 1 is the model's posterior,
-        larger values trust the motion less against the guard."""
-        tau = check_likelihood_temperature(likelihood_temperature)
+        (> 0) divides each step's dynamics log likelihood (``hybrid.posterior``): 1 is the posterior of the model
+        as written, larger values trust the motion less against the guard; default the model's own
+        ``likelihood_temperature`` (estimated by ``fit``, 1 for a model that was not fitted)."""
+        tau = check_likelihood_temperature(self._temperature(likelihood_temperature))
         batched = episode.states.ndim == 3
         return _posterior(self.params, self.vehicle, self.normaliser, episode, jnp.float32(tau), config=self.config,
                           batched=batched)
 
-    def stream(self, likelihood_temperature=1.0) -> StreamingPosterior:
+    def stream(self, likelihood_temperature=None) -> StreamingPosterior:
         """A streaming posterior that takes one frame at a time (``likelihood_temperature`` as in ``posterior``)."""
-        return StreamingPosterior(self.params, self.config, self.vehicle, self.normaliser, likelihood_temperature)
+        return StreamingPosterior(self.params, self.config, self.vehicle, self.normaliser,
+                                  self._temperature(likelihood_temperature))
+
+    def _temperature(self, likelihood_temperature):
+        return self.likelihood_temperature if likelihood_temperature is None else likelihood_temperature
 
     def sample(self, key, initial_state, initial_mode, positions, velocities, present):
         """Roll out the model (``hybrid.sampling.sample_rollout``); batch with leading axes on all arguments."""

@@ -1,9 +1,10 @@
 """Saving and loading fitted models: one ``.npz`` with the arrays and a JSON header, written atomically.
 
 The header holds a schema version, the mode graph, the feature spec (names included), the road, dt, the
-observed components, the vehicle parameters, a SHA-256 of every array and the list of parameter leaves. Loading
-checks all of it and rebuilds the model; a file for other features, a truncated or edited file, or a newer
-schema gets a ``ValueError`` that says which.
+observed components, the vehicle parameters, the likelihood temperature, a SHA-256 of every array and the list of
+parameter leaves. Loading checks all of it and rebuilds the model; a file for other features, a truncated or
+edited file, or a newer schema gets a ``ValueError`` that says which. Files of schema version 1, written before
+models carried a temperature, load with temperature 1.
 """
 
 from __future__ import annotations
@@ -24,9 +25,11 @@ from dynamics.road import Road
 
 from .features import FeatureSpec, Normaliser
 from .modes import ModeGraph
+from .posterior import check_likelihood_temperature
 
 SCHEMA = "hybrid-intent/model"
-SCHEMA_VERSION = 1
+SCHEMA_VERSION = 2
+READABLE_VERSIONS = (1, 2)
 
 
 def _leaves(model):
@@ -58,6 +61,7 @@ def save_model(model, path) -> Path:
         "dt": cfg.dt,
         "observed": list(cfg.observed),
         "vehicle": {k: float(v) for k, v in model.vehicle._asdict().items()},
+        "likelihood_temperature": float(model.likelihood_temperature),
         "gain_speeds": int(np.asarray(model.params.dynamics.controls.gains.speeds).shape[0]),
         "arrays": {
             name: {"sha256": _digest(a), "shape": list(a.shape), "dtype": str(a.dtype)} for name, a in arrays.items()
@@ -95,9 +99,10 @@ def load_model(path, expected_spec: FeatureSpec | None = None):
         raise ValueError(f"{str(path)!r} is not a readable hybrid-intent model file ({err})") from err
     if header.get("schema") != SCHEMA:
         raise ValueError(f"{str(path)!r} is not a hybrid-intent model (schema {header.get('schema')!r})")
-    if header.get("schema_version") != SCHEMA_VERSION:
+    if header.get("schema_version") not in READABLE_VERSIONS:
         raise ValueError(
-            f"{str(path)!r} has schema version {header.get('schema_version')}, this version reads {SCHEMA_VERSION}"
+            f"{str(path)!r} has schema version {header.get('schema_version')}, this version reads "
+            f"{' and '.join(map(str, READABLE_VERSIONS))}"
         )
     for name, meta in header["arrays"].items():
         if name not in stored or _digest(stored[name]) != meta["sha256"]:
@@ -130,4 +135,9 @@ def load_model(path, expected_spec: FeatureSpec | None = None):
         leaves.append(jnp.asarray(arr))
     tree = jax.tree_util.tree_unflatten(treedef, leaves)
     model.params, model.normaliser = tree["params"], Normaliser(*tree["normaliser"])
+    tau = header.get("likelihood_temperature", 1.0 if header["schema_version"] == 1 else None)
+    try:
+        model.likelihood_temperature = check_likelihood_temperature(tau)
+    except ValueError as err:
+        raise ValueError(f"{str(path)!r}: the header's {err}") from None
     return model

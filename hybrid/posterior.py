@@ -4,12 +4,13 @@ The fitted model turns an episode into log transition matrices (the guard at eac
 per-step log likelihoods (the mode dynamics), which ``estimation``'s discrete-mode routines consume. Entry
 ``k`` of every result is the mode that drove the step ``x_k -> x_{k+1}`` (``T - 1`` entries for ``T`` frames).
 
-``likelihood_temperature`` divides every step's dynamics log likelihood. At 1 the results are the model's own
-posterior. The model treats the motion residuals of successive steps as independent; at 60 Hz they are not, so
-each step's evidence is counted several times over and the posterior is overconfident. A temperature ``tau``
-weighs each step as ``1 / tau`` of one; the guard's transition probabilities are unchanged.
-``hybrid.tempering.residual_temperature`` estimates ``tau`` from the training residuals; the study's ``tempering``
-table shows what it does on the synthetic drivers.
+``likelihood_temperature`` divides every step's dynamics log likelihood. At 1 the results are the posterior of
+the model as written, which treats the motion residuals of successive steps as independent; at 60 Hz they are
+not, so each step's evidence is counted several times over and the posterior is overconfident. A temperature
+``tau`` weighs each step as ``1 / tau`` of one; the guard's transition probabilities are unchanged.
+``hybrid.tempering.residual_temperature`` estimates ``tau`` from the training residuals, ``HybridModel.fit``
+stores it as the model's default, and the study's ``tempering`` table shows what it does on the synthetic
+drivers.
 """
 
 from __future__ import annotations

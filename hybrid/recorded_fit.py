@@ -160,9 +160,9 @@ def fit_recorded(
 
 
 def dataset_posterior(model: HybridModel, dataset, batch_size: int = 32, bucket: int = 256,
-                      likelihood_temperature: float = 1.0):
+                      likelihood_temperature: float | None = None):
     """Filtered and smoothed mode probabilities ``[N, K]`` of every frame (module docstring), at
-    ``likelihood_temperature`` (``HybridModel.posterior``)."""
+    ``likelihood_temperature`` (``HybridModel.posterior``; default the model's own)."""
     import jax.numpy as jnp
 
     if not (isinstance(batch_size, int) and batch_size >= 1 and isinstance(bucket, int) and bucket >= 3):

@@ -63,10 +63,11 @@ def write_recorded_report(
     after: float = 3.0,
     posterior_format: str = "parquet",
     source: dict | None = None,
-    likelihood_temperature: float = 1.0,
+    likelihood_temperature: float | None = None,
 ) -> dict:
     """Write the files of the module docstring to ``out``; returns the summary written (with ``files``).
-    ``likelihood_temperature``: the one the posterior was computed at, recorded in the summary."""
+    ``likelihood_temperature``: the one the posterior was computed at (default the model's own), recorded in the
+    summary beside the model's fitted one."""
     from .trace_plots import plot_anticipation, plot_mode_trace
 
     if posterior_format not in ("parquet", "csv"):
@@ -119,7 +120,9 @@ def write_recorded_report(
                     "road": dataset.meta["road"], "source": dataset.meta.get("source")},
         "evaluation": summary,
         "fit": fit_report._asdict(),
-        "likelihood_temperature": float(likelihood_temperature),
+        "likelihood_temperature": float(model.likelihood_temperature if likelihood_temperature is None
+                                        else likelihood_temperature),
+        "fitted_likelihood_temperature": float(model.likelihood_temperature),
         "modes": names,
         "import_summary": {k: v for k, v in dataset.meta.get("import_summary", {}).items() if k != "per_recording"},
         "files": files,
@@ -151,6 +154,8 @@ def _markdown(summary: dict) -> str:
         f"Fit: {fit['objective']}, {fit['n_windows']} windows of {fit['window_frames']} frames "
         f"({fit['n_lane_change_windows']} around lane changes), {fit['n_steps']} steps, final loss "
         f"{_number(fit['final_loss'], digits=3)}, {fit['seconds']:.1f} s.",
+        f"Posterior at likelihood temperature {summary['likelihood_temperature']:.3g} (fitted from the training "
+        f"residuals: {summary['fitted_likelihood_temperature']:.3g}).",
         "",
         "| measure | value |",
         "|---|---|",

@@ -60,7 +60,6 @@ from .modes import ModeGraph, three_mode_graph
 from .recorded import dataset_features
 from .scenarios import ScenarioConfig
 from .simulator import SimulatorConfig
-from .tempering import residual_temperature
 from .timing_table import study_table
 
 GUARD, HYBRID_FILTERED, HYBRID_SMOOTHED = "Guard", "Hybrid (filtered)", "Hybrid (smoothed)"
@@ -68,11 +67,11 @@ MODELS = (*BASELINES, GUARD, HYBRID_FILTERED, HYBRID_SMOOTHED)
 GLOBAL_BASELINES = (RANDOM_FOREST, LOGISTIC_REGRESSION)  # pooled SVM: its prediction on every test frame costs most
 DETECTION_RADIUS = 50.0
 TEMPERATURES = (1.0, 4.0, 16.0, 64.0)
-"""Likelihood temperatures of the hybrid posterior in the ``tempering`` table (1: the model's own posterior, the
-one every other table shows)."""
+"""Fixed likelihood temperatures of the hybrid posterior in the ``tempering`` table (1: the posterior of the model
+as written, steps counted as independent)."""
 FITTED = "fitted"
-"""The ``tempering`` table's row at each driver's temperature from its training residuals (column
-``likelihood_temperature`` of the fits table)."""
+"""The hybrid posterior at each driver's temperature from its training residuals (column ``likelihood_temperature``
+of the fits table): the one every other table shows, and a row of the ``tempering`` table."""
 
 
 @dataclass(frozen=True)
@@ -195,7 +194,8 @@ def label_graph(labels) -> ModeGraph:
 
 def fit_hybrid(train: Dataset, scale: StudyScale, seed: int = 0) -> tuple[HybridModel, float, float]:
     """The hybrid model fitted on ``train``'s button labels; returns ``(model, fit seconds, temperature)``, the
-    last the likelihood temperature of its training residuals (``hybrid.tempering.residual_temperature``)."""
+    last the likelihood temperature of its training residuals (``model.likelihood_temperature``, estimated by
+    ``HybridModel.fit``)."""
     import jax
 
     states, positions, velocities, present, labels = episode_arrays(train)
@@ -205,7 +205,7 @@ def fit_hybrid(train: Dataset, scale: StudyScale, seed: int = 0) -> tuple[Hybrid
     model.fit(episodes, objective="supervised", n_steps=scale.fit_steps, polish_steps=scale.polish_steps,
               batch_size=scale.batch_size, key=jax.random.PRNGKey(seed))
     seconds = time.perf_counter() - start
-    return model, seconds, residual_temperature(model, episodes)
+    return model, seconds, model.likelihood_temperature
 
 
 def hybrid_probabilities(model: HybridModel, test: Dataset, likelihood_temperatures=(1.0,)) -> list:
@@ -275,7 +275,7 @@ def evaluate_population(dataset: Dataset, scale: StudyScale, seed: int = 0, vehi
         for tau, (filtered, smoothed) in zip((*TEMPERATURES, FITTED), posteriors, strict=True):
             for name, p in ((HYBRID_FILTERED, filtered), (HYBRID_SMOOTHED, smoothed)):
                 ev.tempered.setdefault((name, tau), np.zeros((n_test, 3)))[te] = p
-                if tau == 1.0:
+                if tau == FITTED:
                     ev.probabilities[name][te] = p
         ev.fits.append({"model": "Hybrid", "driver": int(d), "n_train_frames": int(tr.sum()), "stride": 1,
                         "fit_seconds": seconds, "likelihood_temperature": fitted_tau})

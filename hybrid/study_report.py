@@ -251,9 +251,10 @@ def report_markdown(result: StudyResult, tables: dict, figure_paths: dict, out: 
         ("Lane changes: detection, anticipation, false alarms", "manoeuvres", ""),
         ("Calibration", "calibration", "Brier score and ECE against true modes and labels."),
         ("The hybrid posterior at other likelihood temperatures", "tempering",
-         "Each step's dynamics log likelihood divided by the temperature (1: the posterior of the tables above). "
-         "Successive motion residuals at 60 Hz are correlated, which the model does not know, so it counts their "
-         "evidence several times over."),
+         "Each step's dynamics log likelihood divided by the temperature. Successive motion residuals at 60 Hz are "
+         "correlated, which the model does not know, so at temperature 1 it counts their evidence several times "
+         "over. The tables above use each driver's temperature fitted from its training residuals (the `fitted` "
+         "rows; column `likelihood_temperature` of the fits table)."),
         ("Lateral offset, KEEP vs PREPARE (two-sample KS)", "lateral_offset_ks", ""),
         ("Individual vs global (pooled) models: per-driver accuracy vs labels", "individual_vs_global", ""),
         ("What subsampling costs the RBF SVM (driver 0)", "svm_subsampling", ""),

@@ -5,7 +5,9 @@ are correlated, the posterior counts the same evidence many times over. For an A
 autocorrelation ``rho``, the variance of a mean of ``n`` steps is that of ``n (1 - rho) / (1 + rho)`` independent
 ones, so each step carries ``(1 - rho) / (1 + rho)`` of an independent step's information. The temperature that
 weighs it so is ``(1 + rho) / (1 - rho)``. ``residual_temperature`` estimates ``rho`` from the standardised
-residuals of labelled training episodes under their labelled modes, so nothing of the test data is used.
+residuals of the training episodes under their labelled modes (or, for a model fitted without labels, under its
+most probable mode path), so nothing of the test data is used. ``HybridModel.fit`` stores the estimate in
+``model.likelihood_temperature``, which ``posterior`` and ``stream`` use unless told otherwise.
 """
 
 from __future__ import annotations
@@ -45,37 +47,49 @@ def ar1_temperature(residuals, weights=None) -> float:
 
 
 @jax.jit(static_argnames=("road", "dt"))
-def _standardised_residuals(params, vehicle, episode, base_modes, observed, road, dt):
+def _standardised_residuals(params, vehicle, episode, step_modes, base_modes, observed, road, dt):
     dynamics = params.dynamics
 
-    def one(e):
-        modes = base_modes[e.labels[:-1]]
+    def one(e, q):
         contexts = jax.tree_util.tree_map(lambda a: a[:-1], e.contexts)
 
-        def step(x, c, q):
-            return mode_step(q, x, c, dynamics, vehicle, road, dt)
+        def step(x, c, base):
+            return mode_step(base, x, c, dynamics, vehicle, road, dt)
 
-        mean = jax.vmap(step)(e.states[:-1], contexts, modes)
-        std = jnp.exp(dynamics.log_noise_std[e.labels[:-1]])
+        mean = jax.vmap(step)(e.states[:-1], contexts, base_modes[q])
+        std = jnp.exp(dynamics.log_noise_std[q])
         return (e.states[1:][:, observed] - mean[:, observed]) / std
 
-    return jax.vmap(one)(episode)
+    return jax.vmap(one)(episode, step_modes)
 
 
-def residual_temperature(model, episodes) -> float:
-    """The likelihood temperature ``(1 + rho) / (1 - rho)`` of ``model`` (a fitted ``HybridModel``) on labelled
-    ``episodes`` (a batch from ``model.episodes(..., labels=...)``, normally its training episodes), from the lag-1
-    autocorrelation of the residuals under the labelled modes (module docstring). Episodes made without labels
-    carry KEEP at every frame, which gives a meaningless answer."""
+def residual_temperature(model, episodes, modes=None) -> float:
+    """The likelihood temperature ``(1 + rho) / (1 - rho)`` of ``model`` (a fitted ``HybridModel``) on
+    ``episodes`` (a batch from ``model.episodes``, normally its training episodes), from the lag-1 autocorrelation
+    of the residuals under the modes that drove each step (module docstring).
+
+    Args:
+        modes: ``[E, T - 1]`` the mode of each step ``x_k -> x_{k+1}``; default the episodes' labels (without their
+            last frame). Episodes made without labels carry KEEP at every frame: pass ``modes`` for them (e.g. the
+            model's Viterbi path), or the answer is meaningless.
+    """
     labels = np.asarray(episodes.labels)
     if labels.ndim != 2:
         raise ValueError(f"episodes must be a batch with a leading axis (labels [E, T]), got labels of shape "
                          f"{list(labels.shape)}")
     n_modes = model.graph.n_modes
-    if labels.min() < 0 or labels.max() >= n_modes:
-        raise ValueError(f"episodes need labels in 0..{n_modes - 1} for every frame, got {labels.min()} to "
-                         f"{labels.max()}")
+    if modes is None:
+        modes, name = labels[:, :-1], "episodes' labels"
+    else:
+        modes, name = np.asarray(modes), "modes"
+        if modes.shape != (labels.shape[0], labels.shape[1] - 1):
+            raise ValueError(f"modes must have shape [E={labels.shape[0]}, T - 1={labels.shape[1] - 1}], got "
+                             f"{list(modes.shape)}")
+    if modes.min() < 0 or modes.max() >= n_modes:
+        raise ValueError(f"the {name} must lie in 0..{n_modes - 1} at every step, got {modes.min()} to "
+                         f"{modes.max()}")
     cfg = model.config
-    residuals = _standardised_residuals(model.params, model.vehicle, episodes, jnp.asarray(cfg.graph.base_modes),
-                                        jnp.asarray(cfg.observed), road=cfg.road, dt=cfg.dt)
+    residuals = _standardised_residuals(model.params, model.vehicle, episodes, jnp.asarray(modes, jnp.int32),
+                                        jnp.asarray(cfg.graph.base_modes), jnp.asarray(cfg.observed), road=cfg.road,
+                                        dt=cfg.dt)
     return ar1_temperature(residuals, episodes.weights)

@@ -36,7 +36,11 @@ def test_fit_recorded_writes_every_promised_file(run):
     summary = json.loads((out / "summary.json").read_text())
     assert summary["schema"] == "hybrid-intent/fit-recorded"
     assert summary["fit"]["objective"] == "supervised" and summary["modes"] == ["KEEP", "PREPARE", "CHANGE"]
-    assert summary["likelihood_temperature"] == 1.0
+    # the posterior is at the temperature fitted from the training residuals, which the model file keeps
+    fitted = HybridModel.load(out / "model.npz").likelihood_temperature
+    assert summary["likelihood_temperature"] == summary["fitted_likelihood_temperature"] == pytest.approx(fitted)
+    assert fitted >= 1.0
+    assert f"likelihood temperature {fitted:.3g}" in (out / "summary.md").read_text()
     ev = summary["evaluation"]
     assert ev["n_lane_changes"] == 2 and 0 <= ev["n_detected"] <= 2  # one change in each direction
     assert ev["keep_hours"] > 0 and ev["false_alarms_per_hour"] is not None
@@ -84,10 +88,11 @@ def test_whole_episode_posterior_equals_the_unpadded_one(run):
     # at another temperature, the padded batches give the episode's own tempered posterior
     from hybrid.recorded_fit import dataset_posterior
 
-    filtered, _ = dataset_posterior(model, dataset, likelihood_temperature=8.0)
-    tempered = model.posterior(model.episode(*feature_inputs(dataset, episode)), likelihood_temperature=8.0)
+    other = 4.0 * model.likelihood_temperature
+    filtered, _ = dataset_posterior(model, dataset, likelihood_temperature=other)
+    tempered = model.posterior(model.episode(*feature_inputs(dataset, episode)), likelihood_temperature=other)
     np.testing.assert_allclose(filtered[rows][:-1], np.asarray(tempered.filtered), atol=1e-5)
-    stored = posterior[[f"filtered_{m}" for m in model.graph.names]].to_numpy()  # at temperature 1
+    stored = posterior[[f"filtered_{m}" for m in model.graph.names]].to_numpy()  # at the fitted temperature
     assert np.abs(filtered - stored).max() > 1e-3  # somewhere in the recording, the temperature matters
 
 

@@ -167,13 +167,20 @@ def test_streaming_posterior_takes_the_temperature(data):
     np.testing.assert_allclose(online, batch, atol=1e-4)
 
 
-@pytest.mark.parametrize("bad", [0.0, -2.0, float("nan"), float("inf"), "hot", None])
+@pytest.mark.parametrize("bad", [0.0, -2.0, float("nan"), float("inf"), "hot"])
 def test_bad_temperatures_are_named(data, bad):
     model, ep = short_episode(data)
     with pytest.raises(ValueError, match="likelihood_temperature must be a finite number > 0"):
         model.posterior(ep, likelihood_temperature=bad)
     with pytest.raises(ValueError, match="likelihood_temperature"):
         model.stream(likelihood_temperature=bad)
+    # the model's own default is checked too
+    model.likelihood_temperature = bad
+    try:
+        with pytest.raises(ValueError, match="likelihood_temperature must be a finite number > 0"):
+            model.posterior(ep)
+    finally:
+        model.likelihood_temperature = 1.0
 
 
 def test_marginal_likelihood_gradient_matches_finite_differences(data):

@@ -40,6 +40,17 @@ def test_save_and_load_round_trip(tmp_path, data):
     ep = model.episode(states[0], pos[0], vel[0], present[0])
     np.testing.assert_allclose(loaded.posterior(ep).smoothed, model.posterior(ep).smoothed, atol=1e-6)
     model.normaliser = model.normaliser._replace(mean=model.normaliser.mean - 0.1)
+    # the likelihood temperature travels with the model, and the loaded posterior uses it by default
+    assert loaded.likelihood_temperature == 1.0
+    model.likelihood_temperature = 7.25
+    try:
+        loaded = HybridModel.load(model.save(tmp_path / "tempered.npz"))
+    finally:
+        model.likelihood_temperature = 1.0
+    assert loaded.likelihood_temperature == 7.25
+    tempered = float(model.posterior(ep, 7.25).marginal_log_likelihood)
+    assert float(loaded.posterior(ep).marginal_log_likelihood) == pytest.approx(tempered, rel=1e-6)
+    assert float(model.posterior(ep).marginal_log_likelihood) > 2 * tempered  # so the temperature mattered
 
 
 def test_corrupt_and_mismatched_files_get_clear_errors(tmp_path, data):
@@ -62,6 +73,22 @@ def test_corrupt_and_mismatched_files_get_clear_errors(tmp_path, data):
     np.savez(edited, **arrays)
     with pytest.raises(ValueError, match=r"corrupt: array \['params'\]\.guard\.bias does not match its checksum"):
         HybridModel.load(edited)
+    # a file of schema version 1 (no temperature in it) loads with temperature 1; a bad temperature is named
+    for version, tau, error in ((1, None, None), (2, None, "likelihood_temperature"), (2, -2.0, "got -2.0")):
+        header_v = {k: v for k, v in header.items() if k != "likelihood_temperature"}
+        header_v["array_keys"] = header["array_keys"]
+        header_v["schema_version"] = version
+        if tau is not None:
+            header_v["likelihood_temperature"] = tau
+        with np.load(path) as f:
+            original = {k: f[k] for k in f.files}
+        original["__header__"] = np.array(json.dumps(header_v))
+        np.savez(tmp_path / "variant.npz", **original)
+        if error is None:
+            assert HybridModel.load(tmp_path / "variant.npz").likelihood_temperature == 1.0
+        else:
+            with pytest.raises(ValueError, match=rf"variant\.npz': the header's .*{error}"):
+                HybridModel.load(tmp_path / "variant.npz")
     header["schema_version"] = 99
     arrays["__header__"] = np.array(json.dumps(header))
     newer = tmp_path / "newer.npz"

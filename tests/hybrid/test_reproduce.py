@@ -184,7 +184,7 @@ def test_reproduce_quick_writes_every_file(tmp_path):
     table_one = pd.read_csv(out / "tables" / "table_one.csv")
     assert set(table_one["metric"]) == {"T_P", "dT_P", "dT_LC", "TTC_P", "TTC_LC", "THW_P", "THW_LC"}
     assert not list(out.rglob(".tmp-*"))
-    # The tempering table: both hybrid posteriors at every temperature; at 1 they are the headline's.
+    # The tempering table: both hybrid posteriors at every temperature; at the fitted ones they are the headline's.
     from hybrid.study import QUICK_SCALE, TEMPERATURES
 
     tempering = pd.read_csv(out / "tables" / "tempering.csv")
@@ -198,11 +198,11 @@ def test_reproduce_quick_writes_every_file(tmp_path):
     assert list(fitted["model"]) == [HYBRID_FILTERED, HYBRID_SMOOTHED]
     assert fitted["temperature"].to_numpy() == pytest.approx([per_driver.mean()] * 2)
     headline = pd.DataFrame(summary["headline"]).set_index("model")
-    at_one = fixed[fixed["temperature"] == 1.0].set_index("model")
+    fitted = fitted.set_index("model")
     for model in (HYBRID_FILTERED, HYBRID_SMOOTHED):
         for column in ("balanced_accuracy_vs_label", "balanced_accuracy_vs_mode", "ece_vs_mode",
                        "false_alarms_per_10_min"):
-            assert at_one.loc[model, column] == pytest.approx(headline.loc[model, column], rel=1e-9), column
+            assert fitted.loc[model, column] == pytest.approx(headline.loc[model, column], rel=1e-9), column
     assert (tempering["false_alarms_after_change_per_10_min"] <= tempering["false_alarms_per_10_min"] + 1e-12).all()
     assert "likelihood temperatures" in report
 
