@@ -142,6 +142,9 @@ class TemporalIntentClassifier(ClassifierMixin, BaseEstimator):
     Args:
         n_steps, batch_size, l2, polish_steps: passed to the fit (``hybrid.fitting.fit``).
         posterior: ``"filtered"`` (causal, one frame of latency) or ``"smoothed"`` (offline).
+        likelihood_temperature: ``"fitted"`` (estimated from the training residuals, ``HybridModel.fit``) or a
+            number > 0 (``hybrid.posterior``; 1 counts every step as independent evidence), e.g. to choose it by
+            cross-validation.
     """
 
     def __init__(
@@ -151,12 +154,14 @@ class TemporalIntentClassifier(ClassifierMixin, BaseEstimator):
         l2: float = 1e-3,
         polish_steps: int = 50,
         posterior: str = "filtered",
+        likelihood_temperature="fitted",
     ):
         self.n_steps = n_steps
         self.batch_size = batch_size
         self.l2 = l2
         self.polish_steps = polish_steps
         self.posterior = posterior
+        self.likelihood_temperature = likelihood_temperature
 
     def _episodes(self, X, y=None):
         import jax
@@ -177,9 +182,17 @@ class TemporalIntentClassifier(ClassifierMixin, BaseEstimator):
 
     def fit(self, X, y):
         from .model import HybridModel
+        from .posterior import check_likelihood_temperature
 
         if self.posterior not in ("filtered", "smoothed"):
             raise ValueError(f"posterior must be 'filtered' or 'smoothed', got {self.posterior!r}")
+        fitted = isinstance(self.likelihood_temperature, str) and self.likelihood_temperature == "fitted"
+        if not fitted:
+            try:
+                tau = check_likelihood_temperature(self.likelihood_temperature)
+            except ValueError:
+                raise ValueError(f"likelihood_temperature must be 'fitted' or a finite number > 0, got "
+                                 f"{self.likelihood_temperature!r}") from None
         y = np.asarray(y)
         if y.shape != (np.shape(X)[0],):
             raise ValueError(f"y must have shape [{np.shape(X)[0]}] to match X, got {list(y.shape)}")
@@ -202,7 +215,10 @@ class TemporalIntentClassifier(ClassifierMixin, BaseEstimator):
             batch_size=self.batch_size,
             l2=self.l2,
             polish_steps=self.polish_steps,
+            fit_temperature=fitted,
         )
+        if not fitted:
+            self.model_.likelihood_temperature = tau
         self.n_features_in_ = np.shape(X)[1]
         return self
 

@@ -185,6 +185,23 @@ def test_temporal_classifier_in_cross_validation(data):
         TemporalIntentClassifier().fit(X, np.where(y == "KEEP", "CRUISE", y))
 
 
+def test_temporal_classifier_likelihood_temperature(data):
+    """``"fitted"`` keeps the fit's estimate, a number replaces it (and changes the probabilities), junk is named."""
+    model, states, modes, pos, vel, present = data
+    X = np.concatenate([frame_table(e, states[e], pos[e], vel[e], present[e]) for e in range(3)])
+    y = modes[:3].ravel()
+    options = dict(n_steps=3, batch_size=3, polish_steps=0)
+    fitted = TemporalIntentClassifier(**options).fit(X, y)
+    tau = fitted.model_.likelihood_temperature
+    assert tau >= 1.0
+    fixed = TemporalIntentClassifier(likelihood_temperature=4 * tau, **options).fit(X, y)
+    assert fixed.model_.likelihood_temperature == 4 * tau
+    assert np.abs(fixed.predict_proba(X) - fitted.predict_proba(X)).max() > 1e-3
+    for bad in ("hot", 0.0, float("nan")):
+        with pytest.raises(ValueError, match="likelihood_temperature must be 'fitted' or a finite number > 0"):
+            TemporalIntentClassifier(likelihood_temperature=bad, **options).fit(X, y)
+
+
 @pytest.mark.slow
 def test_label_noise_model_learns_how_labels_were_corrupted(data):
     """Human-like labels: 8 % of frames relabelled at random; the latent fit with label noise finds the rate."""
