@@ -153,7 +153,8 @@ def _fit_recorded(args) -> int:
     except ValueError as err:
         return fail(err)
     print(f"fitted ({report.objective}) on {report.n_windows} windows of {report.window_frames} frames in "
-          f"{report.seconds:.1f} s, final loss {report.final_loss:.3f}")
+          f"{report.seconds:.1f} s, final loss {report.final_loss:.3f}, likelihood temperature "
+          f"{model.likelihood_temperature:.3g}")
     filtered, smoothed = dataset_posterior(model, dataset, likelihood_temperature=args.likelihood_temperature)
     detections, _, evaluation = manoeuvre_evaluation(dataset, np.argmax(filtered, axis=1), model.graph.n_modes)
     summary = write_recorded_report(args.out, dataset, model, report, filtered, smoothed, detections, evaluation,
