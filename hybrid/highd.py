@@ -164,7 +164,10 @@ def recording_files(path, recordings=None) -> list[tuple[str, Path, Path, Path]]
                                                                                 "recordingMeta"))
         for f, kind in zip(files, ("tracks", "tracksMeta", "recordingMeta"), strict=True):
             if not f.is_file():
-                raise FileNotFoundError(f"highD {kind} file not found: {f}")
+                given_prefix = prefix == path and not files[0].is_file()
+                hint = f" ({path} is no folder either: give a data folder, a recording file or the prefix " \
+                       "folder/XX)" if given_prefix else ""
+                raise FileNotFoundError(f"highD {kind} file not found: {f}{hint}")
         out.append((prefix.name, *files))
     return out
 

@@ -309,7 +309,8 @@ def test_missing_files(recording):
     (recording.parent / "01_tracksMeta.csv").unlink()
     with pytest.raises(FileNotFoundError, match=r"tracksMeta"):
         read_highd(recording)
-    with pytest.raises(FileNotFoundError, match=r"tracks file not found: .*nowhere_tracks.csv"):
+    with pytest.raises(FileNotFoundError, match=r"tracks file not found: .*nowhere_tracks.csv \(.*nowhere is no "
+                                                r"folder either"):
         read_highd(recording.parent / "nowhere")
     empty = recording.parent.parent / "empty"
     empty.mkdir()

@@ -95,6 +95,9 @@ def test_corrupt_and_mismatched_files_get_clear_errors(tmp_path, data):
     np.savez(newer, **arrays)
     with pytest.raises(ValueError, match="schema version 99"):
         HybridModel.load(newer)
+    (tmp_path / "text.npz").write_text("not a model")
+    with pytest.raises(ValueError, match=r"not a readable hybrid-intent model file \(not an \.npz archive\)"):
+        HybridModel.load(tmp_path / "text.npz")
     with zipfile.ZipFile(tmp_path / "other.npz", "w") as z:
         z.writestr("x.npy", b"nonsense")
     with pytest.raises(ValueError, match="not a readable"):
