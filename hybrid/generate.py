@@ -27,7 +27,7 @@ from .dataset_io import DatasetWriter, load_dataset
 from .drivers import DEFAULT_POPULATION, DriverTraits, stack_drivers
 from .labelling import MAX_TRANSITIONS
 from .scenarios import MAX_NEIGHBOURS, scenario_columns
-from .simulator import SimulatorConfig, default_per_device_batch, simulate_batch_blocks
+from .simulator import SimulatorConfig, resolve_per_device_batch, simulate_batch_blocks
 
 
 class SessionPlan(NamedTuple):
@@ -155,8 +155,7 @@ def _simulated_chunks(chunks: list, key, population, config, vehicle, devices, p
     """
     n_devices = len(jax.devices() if devices is None else devices)
     episodes_per_chunk = max((len(part.episode) for _, part in chunks), default=1)
-    if per_device_batch is None:
-        per_device_batch = default_per_device_batch(devices, config)
+    per_device_batch = resolve_per_device_batch(per_device_batch, devices, config)
     per_call = max(1, -(-n_devices * per_device_batch // episodes_per_chunk))
     bar = None
     if progress:

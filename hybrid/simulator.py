@@ -633,7 +633,7 @@ def simulate_model_batch(key, episode_indices, model, config: SimulatorConfig = 
             f"the model was made for dt={model.config.dt} and {model.config.road}, the simulator runs "
             f"dt={config.dt} on {config.road}"
         )
-    per_device_batch = _per_device_batch(per_device_batch, devices, config)
+    per_device_batch = resolve_per_device_batch(per_device_batch, devices, config)
     run = _compiled(_model_episodes, hybrid_config=model.config, config=config)
     args = (key, model.params, model.normaliser, model.vehicle, _loop_sensing(config))
     return _gather(_run_blocks(run, np.asarray(episode_indices, np.int32), None, devices, per_device_batch, args))
@@ -679,7 +679,7 @@ def default_per_device_batch(devices=None, config: SimulatorConfig | None = None
     return batch
 
 
-def _per_device_batch(value, devices, config: SimulatorConfig) -> int:
+def resolve_per_device_batch(value, devices, config: SimulatorConfig) -> int:
     """``value`` checked (a positive integer), or ``default_per_device_batch`` where it is ``None``."""
     if value is None:
         return default_per_device_batch(devices, config)
@@ -789,7 +789,7 @@ def _population_blocks(key, episode_indices, driver_ids, population: DriverParam
                        vehicle: VehicleParams | None, devices, per_device_batch: int | None) -> list:
     """Check the arguments and dispatch their blocks: ``[(output, n_real)]`` (``_run_blocks``)."""
     vehicle = VehicleParams() if vehicle is None else vehicle
-    per_device_batch = _per_device_batch(per_device_batch, devices, config)
+    per_device_batch = resolve_per_device_batch(per_device_batch, devices, config)
     episode_indices = np.asarray(episode_indices, np.int32)
     driver_ids = np.asarray(driver_ids, np.int32)
     if episode_indices.ndim != 1 or driver_ids.shape != episode_indices.shape:

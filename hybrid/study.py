@@ -192,10 +192,9 @@ def label_graph(labels) -> ModeGraph:
     return graph._replace(allowed=graph.allowed | seen)
 
 
-def fit_hybrid(train: Dataset, scale: StudyScale, seed: int = 0) -> tuple[HybridModel, float, float]:
-    """The hybrid model fitted on ``train``'s button labels; returns ``(model, fit seconds, temperature)``, the
-    last the likelihood temperature of its training residuals (``model.likelihood_temperature``, estimated by
-    ``HybridModel.fit``)."""
+def fit_hybrid(train: Dataset, scale: StudyScale, seed: int = 0) -> tuple[HybridModel, float]:
+    """The hybrid model fitted on ``train``'s button labels (its ``likelihood_temperature`` estimated from the
+    training residuals by ``HybridModel.fit``); returns ``(model, fit seconds)``."""
     import jax
 
     states, positions, velocities, present, labels = episode_arrays(train)
@@ -204,14 +203,13 @@ def fit_hybrid(train: Dataset, scale: StudyScale, seed: int = 0) -> tuple[Hybrid
     episodes = model.episodes(states, positions, velocities, present, labels=labels)
     model.fit(episodes, objective="supervised", n_steps=scale.fit_steps, polish_steps=scale.polish_steps,
               batch_size=scale.batch_size, key=jax.random.PRNGKey(seed))
-    seconds = time.perf_counter() - start
-    return model, seconds, model.likelihood_temperature
+    return model, time.perf_counter() - start
 
 
-def hybrid_probabilities(model: HybridModel, test: Dataset, likelihood_temperatures=(1.0,)) -> list:
-    """``[(filtered [N, K], smoothed [N, K])]`` per test frame, one pair per likelihood temperature (the test
-    episodes' features are computed once); the last frame of an episode repeats the one before (posterior entry k
-    is the mode that drove frame k to k + 1)."""
+def hybrid_probabilities(model: HybridModel, test: Dataset, likelihood_temperatures=(None,)) -> list:
+    """``[(filtered [N, K], smoothed [N, K])]`` per test frame, one pair per likelihood temperature (``None``:
+    the model's own; the test episodes' features are computed once); the last frame of an episode repeats the one
+    before (posterior entry k is the mode that drove frame k to k + 1)."""
     states, positions, velocities, present, _ = episode_arrays(test)
     episodes = model.episodes(states, positions, velocities, present)
 
@@ -270,15 +268,15 @@ def evaluate_population(dataset: Dataset, scale: StudyScale, seed: int = 0, vehi
                         "stride": scale.baselines.stride, "fit_seconds": time.perf_counter() - start})
         add_proba(GUARD, te, guard, z_test[te])
         on_stage(f"driver {d}: hybrid model")
-        model, seconds, fitted_tau = fit_hybrid(train_set.for_driver(int(d)), scale, seed)
-        posteriors = hybrid_probabilities(model, test_set.for_driver(int(d)), (*TEMPERATURES, fitted_tau))
+        model, seconds = fit_hybrid(train_set.for_driver(int(d)), scale, seed)
+        posteriors = hybrid_probabilities(model, test_set.for_driver(int(d)), (*TEMPERATURES, None))
         for tau, (filtered, smoothed) in zip((*TEMPERATURES, FITTED), posteriors, strict=True):
             for name, p in ((HYBRID_FILTERED, filtered), (HYBRID_SMOOTHED, smoothed)):
                 ev.tempered.setdefault((name, tau), np.zeros((n_test, 3)))[te] = p
                 if tau == FITTED:
                     ev.probabilities[name][te] = p
         ev.fits.append({"model": "Hybrid", "driver": int(d), "n_train_frames": int(tr.sum()), "stride": 1,
-                        "fit_seconds": seconds, "likelihood_temperature": fitted_tau})
+                        "fit_seconds": seconds, "likelihood_temperature": model.likelihood_temperature})
     if scale.global_models:
         on_stage("pooled models")
         for name in GLOBAL_BASELINES:

@@ -204,6 +204,12 @@ def test_small_chunks_are_simulated_together_and_written_apart(tmp_path, monkeyp
         assert episodes == frames == [2 * c["index"], 2 * c["index"] + 1]
 
 
+def test_a_bad_per_device_batch_is_named_before_anything_is_simulated(tmp_path):
+    for bad in ("128", 0, 2.5):
+        with pytest.raises(ValueError, match="per_device_batch must be a positive integer"):
+            generate_dataset(tmp_path / "d", 0, session_plan(1, 1, 1 / 60), per_device_batch=bad, progress=False)
+
+
 def test_chunks_that_straddle_device_blocks_hold_the_same_data_as_one_simulate_batch(tmp_path):
     """Blocks of 4 episodes and chunks of 3: chunk 1 is pieced together from two blocks without joining them
     first. Its frames must be those of the whole batch simulated at once and flattened the usual way."""
