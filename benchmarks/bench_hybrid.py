@@ -29,10 +29,10 @@ sys.path.insert(0, HERE)
 sys.path.insert(0, os.path.dirname(HERE))
 
 from common import append_results, machine_description, markdown_table, time_call, write_json  # noqa: E402
+from tests.hybrid.sim.scenarios import simulate_episodes, true_model  # noqa: E402
 
-from hybrid.model import HybridModel  # noqa: E402
-from hybrid.static_classifier import fit_static  # noqa: E402
-from tests.hybrid.scenarios import simulate_episodes, true_model  # noqa: E402
+from hybrid.core.static_classifier import fit_static  # noqa: E402
+from hybrid.models.hybrid_model import HybridModel  # noqa: E402
 
 
 def block(tree):
@@ -60,7 +60,7 @@ def bench_static(features, labels, c=1.0):
     first = time.perf_counter() - t0
     run_s = time_call(lambda: block(fit_static(z, labels, 3, c=c)), repeats=3)
     params, _, iters = fit_static(z, labels, 3, c=c)
-    from hybrid.guards import static_log_probs
+    from hybrid.core.guards import static_log_probs
 
     ours_loss = log_loss(labels, static_log_probs(params, z))
     return {

@@ -3,8 +3,9 @@
 A synthetic highD recording (20 min at 25 Hz, 2 x 3 lanes over 420 m, about 10^6 rows of tracks.csv from a few
 thousand vehicles, 15 % of them changing lanes, neighbour ids and headways consistent with the positions) is
 written to a temporary folder in the highD format, values rounded to 2 decimals as in the dataset. A fresh
-process then times ``hybrid.highd.read_highd`` and ``hybrid.recorded.dataset_features`` (all frames in chunks
-of 65536, one compile) and reports rows per second and its peak resident memory (``ru_maxrss``). For scale:
+process then times ``hybrid.data.recorded.highd.read_highd`` and
+``hybrid.data.recorded.common.dataset_features`` (all frames in chunks of 65536, one compile) and reports rows per
+second and its peak resident memory (``ru_maxrss``). For scale:
 ``pandas.read_csv`` of tracks.csv alone with the pyarrow engine.
 
     python benchmarks/bench_import.py [--minutes 20] [--no-results]
@@ -29,8 +30,8 @@ sys.path.insert(0, os.path.dirname(HERE))
 
 from common import append_results, machine_description, markdown_table, time_call, write_json  # noqa: E402
 
-from hybrid.highd import NEIGHBOUR_ID_COLUMNS  # noqa: E402
-from hybrid.recorded import lane_of, neighbours_from_positions  # noqa: E402
+from hybrid.data.recorded.common import lane_of, neighbours_from_positions  # noqa: E402
+from hybrid.data.recorded.highd import NEIGHBOUR_ID_COLUMNS  # noqa: E402
 
 RATE = 25.0
 ROAD_LENGTH = 420.0
@@ -150,9 +151,9 @@ def measure(folder: str, repeats: int) -> dict:
 
     import pandas as pd
 
-    from hybrid.features import FeatureSpec
-    from hybrid.highd import read_highd
-    from hybrid.recorded import dataset_features
+    from hybrid.core.features import FeatureSpec
+    from hybrid.data.recorded.common import dataset_features
+    from hybrid.data.recorded.highd import read_highd
 
     def rss_mib():
         with open("/proc/self/status") as fh:

@@ -30,9 +30,9 @@ def measure_simulator(n_episodes: int) -> dict:
     import jax
     import numpy as np
 
-    from hybrid import simulator as sim
-    from hybrid.drivers import DEFAULT_POPULATION, stack_drivers
-    from hybrid.simulator import SimulatorConfig, default_per_device_batch, simulate_batch
+    from hybrid.sim import simulator as sim
+    from hybrid.sim.drivers import DEFAULT_POPULATION, stack_drivers
+    from hybrid.sim.simulator import SimulatorConfig, default_per_device_batch, simulate_batch
 
     config = SimulatorConfig()
     population = stack_drivers(DEFAULT_POPULATION)
@@ -96,7 +96,7 @@ def measure_highway_env(seconds: float = 10.0) -> dict | None:
 def measure_stream(n_episodes: int) -> dict:
     import jax
 
-    from hybrid.generate import generate_dataset, session_plan
+    from hybrid.sim.generate import generate_dataset, session_plan
 
     plan = session_plan(5, 1, n_episodes / 5 / 60)
     with tempfile.TemporaryDirectory() as tmp:

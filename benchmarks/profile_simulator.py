@@ -34,12 +34,12 @@ def main() -> None:
     from dynamics.discretisation import rk4_step
     from dynamics.params import VehicleParams
     from estimation.tracks import initial_axis_track_carry
-    from hybrid import simulator as sim
-    from hybrid.drivers import DEFAULT_POPULATION, select_driver, stack_drivers
-    from hybrid.environment import environment
-    from hybrid.features import features
-    from hybrid.guards import guard_row_log_probs
-    from hybrid.scenarios import ScenarioConfig
+    from hybrid.core.environment import environment
+    from hybrid.core.features import features
+    from hybrid.core.guards import guard_row_log_probs
+    from hybrid.sim import simulator as sim
+    from hybrid.sim.drivers import DEFAULT_POPULATION, select_driver, stack_drivers
+    from hybrid.sim.scenarios import ScenarioConfig
 
     b, t = args.batch, args.steps
     config = sim.SimulatorConfig(scenario=ScenarioConfig(duration=t * sim.DT))

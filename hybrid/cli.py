@@ -31,9 +31,8 @@ def _drive(args) -> int:
     from dynamics.params import VehicleParams
     from dynamics.road import Road
     from dynamics.state import PSI, PY, ROLL, VX, VY, YAW_RATE
-
-    from .plots import plot_drive
-    from .scheduled_drive import ModeSchedule, scheduled_drive
+    from hybrid.sim.scheduled_drive import ModeSchedule, scheduled_drive
+    from hybrid.study.plots import plot_drive
 
     vehicle = VehicleParams()
     road = Road(n_lanes=2, lane_width=args.lane_width)
@@ -65,8 +64,8 @@ def _device_count() -> int:
 
 
 def _simulate(args) -> int:
-    from .drivers import DEFAULT_POPULATION, OUT_OF_FAMILY_POPULATION, population_table
-    from .generate import generate_dataset, session_plan
+    from hybrid.sim.drivers import DEFAULT_POPULATION, OUT_OF_FAMILY_POPULATION, population_table
+    from hybrid.sim.generate import generate_dataset, session_plan
 
     populations = {
         "default": DEFAULT_POPULATION,
@@ -81,8 +80,8 @@ def _simulate(args) -> int:
             return 2
         drivers = drivers[: args.drivers]
     plan = session_plan(len(drivers), args.sessions, args.hours / args.sessions, args.episode_seconds)
-    from .scenarios import ScenarioConfig
-    from .simulator import SimulatorConfig
+    from hybrid.sim.scenarios import ScenarioConfig
+    from hybrid.sim.simulator import SimulatorConfig
 
     config = SimulatorConfig(scenario=ScenarioConfig(duration=args.episode_seconds))
     print(population_table(drivers))
@@ -106,8 +105,8 @@ def _simulate(args) -> int:
                      f"changes, {row['collisions']} collisions")
     print("\n".join(lines))
     if args.table:
-        from .dataset_io import load_dataset
-        from .timing_table import study_table
+        from hybrid.data.dataset_io import load_dataset
+        from hybrid.study.table_one import study_table
 
         table, per_driver, _ = study_table(load_dataset(args.out))
         print("Table I (mean and SD of the per-driver means):")
@@ -127,14 +126,14 @@ def _fit_recorded(args) -> int:
         return fail("--recordings and --direction select highD recordings; NGSIM takes --location")
     try:
         if args.highd is not None:
-            from .highd import read_highd
+            from hybrid.data.recorded.highd import read_highd
 
             dataset = read_highd(args.highd, args.recordings, driving_direction=args.direction,
                                  expected_frame_rate=None if args.any_frame_rate else 25.0)
             source = {"format": "highD", "path": str(args.highd), "recordings": args.recordings,
                       "driving_direction": args.direction}
         else:
-            from .ngsim import read_ngsim
+            from hybrid.data.recorded.ngsim import read_ngsim
 
             dataset = read_ngsim(args.ngsim if len(args.ngsim) > 1 else args.ngsim[0], location=args.location)
             source = {"format": "NGSIM", "paths": [str(p) for p in args.ngsim], "location": args.location}
@@ -143,8 +142,8 @@ def _fit_recorded(args) -> int:
         return fail(f"{err}{hint}")
     if dataset.n_episodes == 0:
         return fail("the recording holds no episode long enough to use (see its import summary)")
-    from .recorded_fit import dataset_posterior, fit_recorded, manoeuvre_evaluation
-    from .recorded_report import write_recorded_report
+    from hybrid.study.recorded_fit import dataset_posterior, fit_recorded, manoeuvre_evaluation
+    from hybrid.study.recorded_report import write_recorded_report
 
     print(f"read {dataset!r}")
     try:
@@ -173,9 +172,9 @@ def _fit_recorded(args) -> int:
 def _reproduce(args) -> int:
     import time
 
-    from .dataset_io import load_dataset
-    from .study import PAPER_SCALE, QUICK_SCALE, run_study
-    from .study_report import write_study
+    from hybrid.data.dataset_io import load_dataset
+    from hybrid.study.protocol import PAPER_SCALE, QUICK_SCALE, run_study
+    from hybrid.study.report import write_study
 
     scale = QUICK_SCALE if args.quick else PAPER_SCALE
     try:
@@ -324,7 +323,7 @@ def main(argv: list[str] | None = None) -> int:
     """Entry point of the ``hybrid-intent`` console command."""
     args = build_parser().parse_args(argv)
     if args.command in ("simulate", "reproduce"):
-        from .devices import use_host_devices
+        from hybrid.sim.devices import use_host_devices
 
         use_host_devices(args.devices)
     enable_compilation_cache()

@@ -5,7 +5,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from dynamics import make_state
-from hybrid.model import HybridModel
+from hybrid.models.hybrid_model import HybridModel
 
 
 def scene(n_frames, seed, dt=1 / 60):

@@ -9,7 +9,7 @@ import pytest
 from dynamics import VehicleParams, default_controller_params
 from dynamics.state import PSI, PY
 from hybrid.cli import main
-from hybrid.scheduled_drive import ModeSchedule, schedule_modes, scheduled_drive
+from hybrid.sim.scheduled_drive import ModeSchedule, schedule_modes, scheduled_drive
 
 
 def test_drive_command_writes_a_png_and_reports_the_lane_change(tmp_path, capsys):
@@ -61,7 +61,7 @@ def _simulate_command(out, *extra):
 
 
 def test_simulate_command_writes_a_dataset_sharded_over_the_cores_and_resumes(tmp_path):
-    from hybrid.dataset_io import load_dataset
+    from hybrid.data.dataset_io import load_dataset
 
     env = {k: v for k, v in os.environ.items() if k != "XLA_FLAGS"}
     env["HYBRID_INTENT_JAX_CACHE"] = str(tmp_path / "cache")
@@ -86,7 +86,7 @@ def test_simulate_command_writes_a_dataset_sharded_over_the_cores_and_resumes(tm
 
 
 def test_simulate_command_takes_the_episodes_per_device_and_checks_them(tmp_path):
-    from hybrid.dataset_io import load_dataset
+    from hybrid.data.dataset_io import load_dataset
 
     env = {k: v for k, v in os.environ.items() if k != "XLA_FLAGS"}
     env["HYBRID_INTENT_JAX_CACHE"] = str(tmp_path / "cache")

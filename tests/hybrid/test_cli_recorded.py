@@ -9,9 +9,9 @@ import pandas as pd
 import pytest
 
 from hybrid.cli import main
-from hybrid.highd import read_highd
-from hybrid.model import HybridModel
-from hybrid.recorded import feature_inputs
+from hybrid.data.recorded.common import feature_inputs
+from hybrid.data.recorded.highd import read_highd
+from hybrid.models.hybrid_model import HybridModel
 from tests.hybrid.test_import_highd import write_recording
 
 PNG = b"\x89PNG\r\n\x1a\n"
@@ -86,7 +86,7 @@ def test_whole_episode_posterior_equals_the_unpadded_one(run):
         np.testing.assert_allclose(stored[:-1], np.asarray(values), atol=1e-5)
         np.testing.assert_allclose(stored[-1], np.asarray(values)[-1], atol=1e-5)
     # at another temperature, the padded batches give the episode's own tempered posterior
-    from hybrid.recorded_fit import dataset_posterior
+    from hybrid.study.recorded_fit import dataset_posterior
 
     other = 4.0 * model.likelihood_temperature
     filtered, _ = dataset_posterior(model, dataset, likelihood_temperature=other)
@@ -136,8 +136,8 @@ def test_bad_input_gets_a_clear_error_and_exit_code_2(tmp_path, capsys, run):
 
 
 def test_windows_hold_every_lane_change_and_the_objective_picks_the_graph(tmp_path):
-    from hybrid.recorded import lane_changes
-    from hybrid.recorded_fit import recorded_model, training_windows
+    from hybrid.data.recorded.common import lane_changes
+    from hybrid.study.recorded_fit import recorded_model, training_windows
 
     dataset = read_highd(write_recording(tmp_path))
     starts, n_around = training_windows(dataset, 50, 64)
@@ -158,8 +158,8 @@ def test_windows_hold_every_lane_change_and_the_objective_picks_the_graph(tmp_pa
 
 
 def test_report_writes_a_csv_posterior_and_caps_the_figures(tmp_path):
-    from hybrid.recorded_fit import FitReport, manoeuvre_evaluation, recorded_model
-    from hybrid.recorded_report import write_recorded_report
+    from hybrid.study.recorded_fit import FitReport, manoeuvre_evaluation, recorded_model
+    from hybrid.study.recorded_report import write_recorded_report
 
     dataset = read_highd(write_recording(tmp_path / "highd"))
     model = recorded_model(dataset)

@@ -7,7 +7,7 @@ import numpy as np
 from jax.extend.random import threefry_2x32
 from scipy import special, stats
 
-from hybrid.counter_random import erfinv, gumbel, normal, random_words, threefry2x32, uniform
+from hybrid.sim.counter_random import erfinv, gumbel, normal, random_words, threefry2x32, uniform
 
 
 def test_threefry_matches_jax_bit_for_bit():

@@ -8,9 +8,9 @@ import numpy as np
 import pandas as pd
 import pytest
 
-from hybrid.dataset import Dataset, concatenate, neighbour_column
-from hybrid.dataset_io import DatasetWriter, load_dataset, read_manifest
-from hybrid.generate import generate_dataset, session_plan
+from hybrid.data.dataset import Dataset, concatenate, neighbour_column
+from hybrid.data.dataset_io import DatasetWriter, load_dataset, read_manifest
+from hybrid.sim.generate import generate_dataset, session_plan
 
 
 def _dataset(episode_ids=(0, 1, 2, 3), n_frames=7, seed=0) -> Dataset:
@@ -183,7 +183,7 @@ def test_small_chunks_are_simulated_together_and_written_apart(tmp_path, monkeyp
     full block), and each still lands in its own file with its own episodes."""
     import jax
 
-    from hybrid import generate
+    from hybrid.sim import generate
 
     calls = []
     real = generate.simulate_batch_blocks
@@ -215,9 +215,9 @@ def test_chunks_that_straddle_device_blocks_hold_the_same_data_as_one_simulate_b
     first. Its frames must be those of the whole batch simulated at once and flattened the usual way."""
     import jax
 
-    from hybrid.drivers import DEFAULT_POPULATION, stack_drivers
-    from hybrid.generate import records_to_dataset
-    from hybrid.simulator import SimulatorConfig, simulate_batch
+    from hybrid.sim.drivers import DEFAULT_POPULATION, stack_drivers
+    from hybrid.sim.generate import records_to_dataset
+    from hybrid.sim.simulator import SimulatorConfig, simulate_batch
 
     config = SimulatorConfig()
     plan = session_plan(3, 1, 2 / 60)

@@ -4,7 +4,7 @@ import numpy as np
 import pytest
 
 from dynamics import Road, make_state
-from hybrid.features import (
+from hybrid.core.features import (
     STANDARD,
     STANDARD_MEANING,
     FeatureSpec,

@@ -9,8 +9,7 @@ from sklearn.model_selection import cross_val_score
 from sklearn.pipeline import make_pipeline
 from sklearn.preprocessing import StandardScaler
 
-from hybrid.classifier import StaticIntentClassifier
-from hybrid.guards import (
+from hybrid.core.guards import (
     GuardParams,
     guard_in_raw_units,
     guard_log_probs,
@@ -20,7 +19,8 @@ from hybrid.guards import (
     transition_log_matrices,
     weight_penalty,
 )
-from hybrid.modes import CHANGE, KEEP, PREPARE, six_mode_graph, three_mode_graph
+from hybrid.core.modes import CHANGE, KEEP, PREPARE, six_mode_graph, three_mode_graph
+from hybrid.models.estimators import StaticIntentClassifier
 
 GRAPH = three_mode_graph()
 

@@ -8,9 +8,10 @@ import numpy as np
 import pandas as pd
 import pytest
 
-from hybrid.dataset import Dataset
-from hybrid.highd import read_highd
-from hybrid.highd_export import (
+from hybrid.data.dataset import Dataset
+from hybrid.data.recorded.common import lane_changes
+from hybrid.data.recorded.highd import read_highd
+from hybrid.data.recorded.highd_export import (
     EGO_SLOT,
     RECORDING_META_HEADER,
     TRACKS_HEADER,
@@ -18,7 +19,6 @@ from hybrid.highd_export import (
     write_highd,
 )
 from hybrid.metrics import lane_changes as metric_lane_changes
-from hybrid.recorded import lane_changes
 
 DECIMALS = 2
 POSITION_TOLERANCE = 0.5 * 10.0**-DECIMALS + 2e-4  # half a unit of the last decimal, plus float32 at ~1 km
@@ -27,9 +27,9 @@ ID_FACTOR = 1_000_000
 
 @pytest.fixture(scope="module")
 def simulated():
-    from hybrid.generate import session_plan, simulate_dataset
-    from hybrid.scenarios import ScenarioConfig
-    from hybrid.simulator import SimulatorConfig
+    from hybrid.sim.generate import session_plan, simulate_dataset
+    from hybrid.sim.scenarios import ScenarioConfig
+    from hybrid.sim.simulator import SimulatorConfig
 
     config = SimulatorConfig(scenario=ScenarioConfig(duration=20.0))
     dataset = simulate_dataset(0, session_plan(1, 1, 8 * 20.0 / 3600.0, 20.0), config=config)

@@ -12,9 +12,9 @@ from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
 from dynamics import Road
-from hybrid.features import FeatureSpec, episode_features
-from hybrid.highd import NEIGHBOUR_ID_COLUMNS, TRACKS_COLUMNS, read_highd, recording_files
-from hybrid.recorded import NEIGHBOUR_SLOTS, dataset_features, feature_inputs, lane_changes
+from hybrid.core.features import FeatureSpec, episode_features
+from hybrid.data.recorded.common import NEIGHBOUR_SLOTS, dataset_features, feature_inputs, lane_changes
+from hybrid.data.recorded.highd import NEIGHBOUR_ID_COLUMNS, TRACKS_COLUMNS, read_highd, recording_files
 
 RATE = 25.0
 DT = 1 / RATE

@@ -11,9 +11,9 @@ from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
 from dynamics import Road
-from hybrid.features import FeatureSpec, episode_features
-from hybrid.ngsim import NATIVE_COLUMNS, read_ngsim
-from hybrid.recorded import FEET, NEIGHBOUR_SLOTS, feature_inputs, lane_changes
+from hybrid.core.features import FeatureSpec, episode_features
+from hybrid.data.recorded.common import FEET, NEIGHBOUR_SLOTS, feature_inputs, lane_changes
+from hybrid.data.recorded.ngsim import NATIVE_COLUMNS, read_ngsim
 
 W = 12 * FEET  # lane width [m]
 BASE_MS = 1118846980000

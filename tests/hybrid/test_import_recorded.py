@@ -6,7 +6,7 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from hybrid.recorded import (
+from hybrid.data.recorded.common import (
     LabelRule,
     detect_lane_changes,
     ego_kinematics,

@@ -8,12 +8,12 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 from sklearn.model_selection import GroupKFold, cross_validate
+from tests.hybrid.sim.scenarios import simulate_episodes, true_model
 
-from hybrid.classifier import TemporalIntentClassifier, frame_table
-from hybrid.features import STANDARD, FeatureSpec
-from hybrid.model import HybridModel
-from hybrid.model_io import load_model
-from tests.hybrid.scenarios import simulate_episodes, true_model
+from hybrid.core.features import STANDARD, FeatureSpec
+from hybrid.models.estimators import TemporalIntentClassifier, frame_table
+from hybrid.models.hybrid_model import HybridModel
+from hybrid.models.model_file import load_model
 
 
 @pytest.fixture(scope="module")

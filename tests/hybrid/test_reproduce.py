@@ -9,7 +9,8 @@ import pandas as pd
 import pytest
 from sklearn.metrics import accuracy_score
 
-from hybrid.baselines import (
+from hybrid.data.dataset import Dataset
+from hybrid.study.baselines import (
     BASELINES,
     LOGISTIC_REGRESSION,
     RANDOM_FOREST,
@@ -19,9 +20,8 @@ from hybrid.baselines import (
     svm_subsample_cost,
     training_stride,
 )
-from hybrid.dataset import Dataset
-from hybrid.study import HYBRID_FILTERED, HYBRID_SMOOTHED, lateral_offsets, scenario_of_frames
-from hybrid.study_report import FIGURES, TABLES, targets_table
+from hybrid.study.protocol import HYBRID_FILTERED, HYBRID_SMOOTHED, lateral_offsets, scenario_of_frames
+from hybrid.study.report import FIGURES, TABLES, targets_table
 
 
 def _blobs(n_episodes=12, frames=60, seed=0):
@@ -185,7 +185,7 @@ def test_reproduce_quick_writes_every_file(tmp_path):
     assert set(table_one["metric"]) == {"T_P", "dT_P", "dT_LC", "TTC_P", "TTC_LC", "THW_P", "THW_LC"}
     assert not list(out.rglob(".tmp-*"))
     # The tempering table: both hybrid posteriors at every temperature; at the fitted ones they are the headline's.
-    from hybrid.study import QUICK_SCALE, TEMPERATURES
+    from hybrid.study.protocol import QUICK_SCALE, TEMPERATURES
 
     tempering = pd.read_csv(out / "tables" / "tempering.csv")
     fixed = tempering[~tempering["fitted"]]
@@ -208,8 +208,8 @@ def test_reproduce_quick_writes_every_file(tmp_path):
 
 
 def test_label_graph_adds_the_switches_the_labels_make():
-    from hybrid.modes import three_mode_graph
-    from hybrid.study import label_graph
+    from hybrid.core.modes import three_mode_graph
+    from hybrid.study.protocol import label_graph
 
     labels = np.array([[0, 0, 1, 2, 1, 2, 0], [0, 2, 2, 0, 0, 0, 0]])
     allowed = label_graph(labels).allowed
@@ -220,7 +220,7 @@ def test_label_graph_adds_the_switches_the_labels_make():
 
 def test_false_alarm_kinds_on_a_hand_made_episode():
     from hybrid.metrics import false_alarms
-    from hybrid.study import Evaluation, false_alarm_kinds
+    from hybrid.study.protocol import Evaluation, false_alarm_kinds
 
     t = np.arange(0, 30, 0.5)
     mode = np.zeros(t.size, int)
@@ -251,7 +251,7 @@ def test_reproduce_names_a_missing_data_folder(tmp_path, capsys):
 def test_episode_folds_keep_episodes_whole_and_spread_the_rare_mode():
     from sklearn.model_selection import GroupKFold
 
-    from hybrid.baselines import episode_folds
+    from hybrid.study.baselines import episode_folds
 
     # Nine episodes of unequal length, each a third class 1 in its middle; episodes 4, 7 and 8 also end in five
     # frames of the rare class 2. GroupKFold deals episodes by size alone and leaves a fold without class 2.

@@ -14,7 +14,9 @@ import numpy as np
 import pytest
 
 from dynamics.controllers import CHANGE, KEEP, PREPARE
-from hybrid.drivers import (
+from hybrid.data.recorded.common import dataset_features
+from hybrid.metrics import lane_changes
+from hybrid.sim.drivers import (
     DEFAULT_POPULATION,
     GAP_ACCEPTANCE,
     OUT_OF_FAMILY_POPULATION,
@@ -23,13 +25,11 @@ from hybrid.drivers import (
     population_table,
     stack_drivers,
 )
-from hybrid.generate import session_plan, simulate_dataset, summarise
-from hybrid.labelling import MAX_DELAY, MIN_DELAY, LabellingParams, human_labels
-from hybrid.metrics import lane_changes
-from hybrid.recorded import dataset_features
-from hybrid.scenarios import ScenarioConfig
-from hybrid.simulator import SimulatorConfig, simulate_batch
-from hybrid.timing_table import study_table
+from hybrid.sim.generate import session_plan, simulate_dataset, summarise
+from hybrid.sim.labelling import MAX_DELAY, MIN_DELAY, LabellingParams, human_labels
+from hybrid.sim.scenarios import ScenarioConfig
+from hybrid.sim.simulator import SimulatorConfig, simulate_batch
+from hybrid.study.table_one import study_table
 
 ROOT = Path(__file__).resolve().parents[2]
 CHUNK = 50
@@ -84,9 +84,9 @@ def test_results_are_bitwise_identical_on_one_and_four_host_devices(tmp_path):
     script = textwrap.dedent(
         """
         import sys, jax, numpy as np
-        from hybrid.drivers import DEFAULT_POPULATION, stack_drivers
-        from hybrid.scenarios import ScenarioConfig
-        from hybrid.simulator import SimulatorConfig, simulate_batch
+        from hybrid.sim.drivers import DEFAULT_POPULATION, stack_drivers
+        from hybrid.sim.scenarios import ScenarioConfig
+        from hybrid.sim.simulator import SimulatorConfig, simulate_batch
         config = SimulatorConfig(scenario=ScenarioConfig(duration=20.0))
         _, rec = simulate_batch(jax.random.key(3), np.arange(10), np.arange(10) % 5,
                                 stack_drivers(DEFAULT_POPULATION), config)
@@ -235,9 +235,10 @@ def test_json_config_round_trips():
 
 
 def test_model_rollouts_run_in_the_population_scenes():
-    from hybrid.scenarios import ScenarioConfig
-    from hybrid.simulator import simulate_model_batch
-    from tests.hybrid.scenarios import true_model
+    from tests.hybrid.sim.scenarios import true_model
+
+    from hybrid.sim.scenarios import ScenarioConfig
+    from hybrid.sim.simulator import simulate_model_batch
 
     config = SimulatorConfig(scenario=ScenarioConfig(duration=10.0))
     model = true_model()
@@ -265,7 +266,7 @@ class _FakeDevice:
 
 
 def test_default_per_device_batch_by_platform_and_memory():
-    from hybrid.simulator import (
+    from hybrid.sim.simulator import (
         ACCELERATOR_MAX_BATCH,
         PER_DEVICE_BATCH,
         RECORD_BYTES_PER_STEP,
@@ -290,7 +291,7 @@ def test_default_per_device_batch_by_platform_and_memory():
 
 
 def test_record_bytes_per_step_bound_the_record():
-    from hybrid.simulator import RECORD_BYTES_PER_STEP
+    from hybrid.sim.simulator import RECORD_BYTES_PER_STEP
 
     config = SimulatorConfig(scenario=ScenarioConfig(duration=1.0))
     _, record = simulate_batch(jax.random.key(0), np.arange(3), np.zeros(3, np.int32),

@@ -13,9 +13,9 @@ from matplotlib.patches import FancyArrowPatch, StepPatch
 
 from dynamics.road import Road
 from hybrid import metrics
-from hybrid import study_figures as sf
-from hybrid.features import FeatureSpec
-from hybrid.modes import ModeGraph, six_mode_graph, three_mode_graph
+from hybrid.core.features import FeatureSpec
+from hybrid.core.modes import ModeGraph, six_mode_graph, three_mode_graph
+from hybrid.study import figures as sf
 
 PNG_SIGNATURE = b"\x89PNG\r\n\x1a\n"
 MODELS = ("SVM", "RF", "LR")

@@ -1,7 +1,7 @@
 """The study end to end on synthetic drivers: data, baselines, the toolkit's models, every metric.
 
 Protocol (the study's): per driver, train on the first session and test on the second; the baselines' hyper-
-parameters come from cross-validation over the training session's episodes (``hybrid.baselines``). Models:
+parameters come from cross-validation over the training session's episodes (``hybrid.study.baselines``). Models:
 
 * ``SVM``, ``RF``, ``LR``: the study's classifiers (scikit-learn) on the 29 per-frame features of the tracks;
 * ``Guard``: the toolkit's static guard classifier (``StaticIntentClassifier``, the study's LR in JAX);
@@ -26,21 +26,11 @@ import numpy as np
 import pandas as pd
 
 from dynamics.params import VehicleParams
-
-from .baselines import (
-    BASELINES,
-    LOGISTIC_REGRESSION,
-    RANDOM_FOREST,
-    BaselineConfig,
-    fit_baseline,
-    svm_subsample_cost,
-)
-from .classifier import StaticIntentClassifier
-from .dataset import Dataset
-from .drivers import DEFAULT_POPULATION, OUT_OF_FAMILY_POPULATION
-from .features import FeatureSpec
-from .generate import session_plan, simulate_dataset
-from .metrics import (
+from hybrid.core.features import FeatureSpec
+from hybrid.core.modes import ModeGraph, three_mode_graph
+from hybrid.data.dataset import Dataset
+from hybrid.data.recorded.common import dataset_features
+from hybrid.metrics import (
     brier_score,
     confusion_table,
     detect_lane_changes,
@@ -55,12 +45,21 @@ from .metrics import (
     reliability_diagram,
     scenario_accuracy_table,
 )
-from .model import HybridModel
-from .modes import ModeGraph, three_mode_graph
-from .recorded import dataset_features
-from .scenarios import ScenarioConfig
-from .simulator import SimulatorConfig
-from .timing_table import study_table
+from hybrid.models.estimators import StaticIntentClassifier
+from hybrid.models.hybrid_model import HybridModel
+from hybrid.sim.drivers import DEFAULT_POPULATION, OUT_OF_FAMILY_POPULATION
+from hybrid.sim.generate import session_plan, simulate_dataset
+from hybrid.sim.scenarios import ScenarioConfig
+from hybrid.sim.simulator import SimulatorConfig
+from hybrid.study.baselines import (
+    BASELINES,
+    LOGISTIC_REGRESSION,
+    RANDOM_FOREST,
+    BaselineConfig,
+    fit_baseline,
+    svm_subsample_cost,
+)
+from hybrid.study.table_one import study_table
 
 GUARD, HYBRID_FILTERED, HYBRID_SMOOTHED = "Guard", "Hybrid (filtered)", "Hybrid (smoothed)"
 MODELS = (*BASELINES, GUARD, HYBRID_FILTERED, HYBRID_SMOOTHED)
@@ -364,7 +363,7 @@ def false_alarm_kinds(ev: Evaluation, prediction, alarms, after_exit: float = 3.
 
 
 def tempering_table(ev: Evaluation) -> pd.DataFrame:
-    """The hybrid posteriors at each likelihood temperature (``hybrid.posterior``): balanced accuracy against
+    """The hybrid posteriors at each likelihood temperature (``hybrid.core.posterior``): balanced accuracy against
     labels and true modes, ECE against true modes, lane changes detected, mean anticipation, and false alarms per
     10 min of lane keeping (all, and those starting within 3 s after a lane exit). The ``fitted`` rows use each
     driver's temperature from its training residuals; their ``temperature`` is the mean over the drivers."""

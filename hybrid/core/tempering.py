@@ -16,7 +16,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from .mode_dynamics import mode_step
+from hybrid.core.mode_dynamics import mode_step
 
 
 def ar1_temperature(residuals, weights=None) -> float:

@@ -1,5 +1,5 @@
-"""A ``HybridModel`` fitted to a recorded dataset (``hybrid.highd``, ``hybrid.ngsim``), its mode posterior on every
-frame, and the per-manoeuvre evaluation of that posterior against the recorded lane changes.
+"""A ``HybridModel`` fitted to a recorded dataset (``hybrid.data.recorded.highd``, ``hybrid.data.recorded.ngsim``),
+its mode posterior on every frame, and the per-manoeuvre evaluation of that posterior against the recorded lane changes.
 
 * Graph and objective: recorded labels go KEEP -> CHANGE with no PREPARE (nobody pressed a button), so the
   supervised fit (the default) uses ``three_mode_graph(allow_keep_to_change=True)`` and learns the guard into
@@ -29,10 +29,10 @@ from typing import NamedTuple
 
 import numpy as np
 
-from .fitting import LATENT, SUPERVISED
-from .model import HybridModel
-from .modes import three_mode_graph
-from .recorded import feature_inputs, lane_changes
+from hybrid.core.fitting import LATENT, SUPERVISED
+from hybrid.core.modes import three_mode_graph
+from hybrid.data.recorded.common import feature_inputs, lane_changes
+from hybrid.models.hybrid_model import HybridModel
 
 OBJECTIVES = (SUPERVISED, LATENT)
 
@@ -124,7 +124,7 @@ def fit_recorded(
             PREPARE before CHANGE).
         window: window length [s].
         max_windows: most windows fitted on.
-        n_steps, batch_size, polish_steps: as ``hybrid.fitting.fit`` (Adam steps, windows per step, L-BFGS
+        n_steps, batch_size, polish_steps: as ``hybrid.core.fitting.fit`` (Adam steps, windows per step, L-BFGS
             iterations at the end).
         seed: windows drawn and minibatches.
 
@@ -206,7 +206,13 @@ def manoeuvre_evaluation(dataset, prediction, n_modes: int, tolerance: float | N
                          max_horizon: float | None = None):
     """``(detections, alarms, summary)``: per lane change (with an observed lane exit) whether and how early the
     ``prediction [N]`` announced it, the false alarms, and ``hybrid.metrics.manoeuvre_summary`` plus counts."""
-    from .metrics import DEFAULT_MAX_HORIZON, DEFAULT_TOLERANCE, detect_lane_changes, false_alarms, manoeuvre_summary
+    from hybrid.metrics import (
+        DEFAULT_MAX_HORIZON,
+        DEFAULT_TOLERANCE,
+        detect_lane_changes,
+        false_alarms,
+        manoeuvre_summary,
+    )
 
     tolerance = DEFAULT_TOLERANCE if tolerance is None else tolerance
     max_horizon = DEFAULT_MAX_HORIZON if max_horizon is None else max_horizon

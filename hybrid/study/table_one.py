@@ -13,11 +13,10 @@ from __future__ import annotations
 import numpy as np
 
 from dynamics.params import VehicleParams
-
-from .dataset import Dataset
-from .features import FeatureSpec
-from .metrics import driver_means, lane_change_timing, table_one
-from .recorded import dataset_features
+from hybrid.core.features import FeatureSpec
+from hybrid.data.dataset import Dataset
+from hybrid.data.recorded.common import dataset_features
+from hybrid.metrics import driver_means, lane_change_timing, table_one
 
 
 def timing_rows(dataset: Dataset, source: str = "truth", spec: FeatureSpec = FeatureSpec(),

@@ -22,11 +22,10 @@ from dynamics.discretisation import DT
 from dynamics.params import VehicleParams
 from dynamics.road import Road
 from estimation import hmm_filter
-
-from .features import FeatureSpec, Normaliser
-from .guards import GuardParams, transition_log_matrices
-from .mode_dynamics import OBSERVED, ModeDynamicsParams, transition_log_likelihoods
-from .modes import ModeGraph
+from hybrid.core.features import FeatureSpec, Normaliser
+from hybrid.core.guards import GuardParams, transition_log_matrices
+from hybrid.core.mode_dynamics import OBSERVED, ModeDynamicsParams, transition_log_likelihoods
+from hybrid.core.modes import ModeGraph
 
 
 class HybridParams(NamedTuple):

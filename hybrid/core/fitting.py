@@ -11,9 +11,9 @@ import jax.numpy as jnp
 import numpy as np
 import optax
 
-from .features import Normaliser
-from .guards import weight_penalty
-from .joint import Episode, HybridConfig, HybridParams, marginal_log_likelihood, supervised_log_likelihood
+from hybrid.core.features import Normaliser
+from hybrid.core.guards import weight_penalty
+from hybrid.core.joint import Episode, HybridConfig, HybridParams, marginal_log_likelihood, supervised_log_likelihood
 
 SUPERVISED = "supervised"
 LATENT = "latent"

@@ -2,7 +2,7 @@
 
 The study's data were five drivers, two one-hour sessions each, at 60 Hz. ``session_plan`` lays out episodes the
 same way (``episode = (driver * sessions + session) * episodes_per_session + i``); ``simulate_dataset`` runs a
-plan in memory and ``generate_dataset`` streams it to a folder of Parquet chunks (``hybrid.dataset_io``), writing
+plan in memory and ``generate_dataset`` streams it to a folder of Parquet chunks (``hybrid.data.dataset_io``), writing
 one chunk while simulating the next, skipping the chunks an interrupted run already wrote. Episode ``e`` depends
 only on the seed and ``e``, so chunking, resuming and the device count leave the data unchanged.
 """
@@ -21,13 +21,12 @@ import numpy as np
 
 from dynamics.params import VehicleParams
 from dynamics.state import PSI, PY
-
-from .dataset import EGO_CONTROL_COLUMNS, EGO_STATE_COLUMNS, Dataset, concatenate, neighbour_column
-from .dataset_io import DatasetWriter, load_dataset
-from .drivers import DEFAULT_POPULATION, DriverTraits, stack_drivers
-from .labelling import MAX_TRANSITIONS
-from .scenarios import MAX_NEIGHBOURS, scenario_columns
-from .simulator import SimulatorConfig, resolve_per_device_batch, simulate_batch_blocks
+from hybrid.data.dataset import EGO_CONTROL_COLUMNS, EGO_STATE_COLUMNS, Dataset, concatenate, neighbour_column
+from hybrid.data.dataset_io import DatasetWriter, load_dataset
+from hybrid.sim.drivers import DEFAULT_POPULATION, DriverTraits, stack_drivers
+from hybrid.sim.labelling import MAX_TRANSITIONS
+from hybrid.sim.scenarios import MAX_NEIGHBOURS, scenario_columns
+from hybrid.sim.simulator import SimulatorConfig, resolve_per_device_batch, simulate_batch_blocks
 
 
 class SessionPlan(NamedTuple):
@@ -304,7 +303,7 @@ def summarise_folder(root) -> dict:
     """``summarise`` of a dataset folder, reading only the episode tables."""
     import pandas as pd
 
-    from .dataset_io import read_manifest
+    from hybrid.data.dataset_io import read_manifest
 
     manifest = read_manifest(root)
     tables = [pd.read_parquet(f"{root}/{c['episodes']}") for c in manifest["chunks"]]

@@ -1,4 +1,4 @@
-"""What the importers of recorded traffic (``hybrid.highd``, ``hybrid.ngsim``) share.
+"""What the importers of recorded traffic (``hybrid.data.recorded.highd``, ``hybrid.data.recorded.ngsim``) share.
 
 * Reading a table: ``read_table`` wraps ``pandas.read_csv`` with explicit dtypes and turns every problem into a
   ``ValueError`` (or ``FileNotFoundError``) that names the file, the row or column and what was expected.
@@ -32,7 +32,7 @@
   sensor-and-tracker pipeline would hand to the features. They are the same numpy arrays as the truth columns
   (no copy), so treat the frame columns as read-only.
 
-Extra frame columns written by both importers (on top of ``hybrid.dataset``'s): ``source_frame`` (the file's
+Extra frame columns written by both importers (on top of ``hybrid.data.dataset``'s): ``source_frame`` (the file's
 frame number), ``ego_r`` (derived yaw rate [rad/s]), ``ego_accel_x, ego_accel_y`` (road-frame acceleration
 [m/s^2]), ``ego_lane`` (lane from the right), ``source_lane_id`` (the file's lane id), ``lane_change_id`` (-1
 outside CHANGE segments, else the 0-based index of the change within its episode), ``lane_change_direction``
@@ -756,7 +756,7 @@ def _rows_of(dataset, episode) -> slice:
 
 
 def feature_inputs(dataset, episode: int | None = None, source: str = "tracks"):
-    """The arrays ``hybrid.features.episode_features`` takes, for one episode (by id) or all frames.
+    """The arrays ``hybrid.core.features.episode_features`` takes, for one episode (by id) or all frames.
 
     State components a recording does not have (roll angle and rate) are 0 here; they do not enter the
     features.
@@ -779,7 +779,7 @@ def dataset_features(dataset, spec=None, source: str = "tracks", chunk_size: int
     Features are per instant, so frames of all episodes can share a batch; the last chunk is padded to the
     same size, so the features compile once.
     """
-    from hybrid.features import FeatureSpec, episode_features
+    from hybrid.core.features import FeatureSpec, episode_features
 
     spec = FeatureSpec() if spec is None else spec
     if not (isinstance(chunk_size, int) and chunk_size > 0):

@@ -14,8 +14,7 @@ import jax.numpy as jnp
 from dynamics.controllers import DrivingContext
 from dynamics.road import Road, lane_centre
 from dynamics.state import PY, world_observation
-
-from .features import FeatureSpec, lane_geometry, slot_neighbours
+from hybrid.core.features import FeatureSpec, lane_geometry, slot_neighbours
 
 ONE_SIDED_GAP_MARGIN = 15.0
 """With a car on one side only, the chosen gap lies this far behind the car ahead / ahead of the car behind [m]."""

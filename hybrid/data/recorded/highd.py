@@ -1,6 +1,6 @@
 """Importer of highD recordings (``XX_tracks.csv``, ``XX_tracksMeta.csv``, ``XX_recordingMeta.csv``).
 
-``read_highd(path)`` reads one recording or a folder of them into a ``hybrid.dataset.Dataset`` with one episode
+``read_highd(path)`` reads one recording or a folder of them into a ``hybrid.data.dataset.Dataset`` with one episode
 per track (the ego is that vehicle). Conversion to the toolkit's road frame (x along the direction of travel,
 y to the left, lane 0 the rightmost lane):
 
@@ -26,15 +26,16 @@ y to the left, lane 0 the rightmost lane):
 * Time: ``time = frame / frameRate`` [s] (the file's frame number, kept in ``source_frame``); ``dt =
   1 / frameRate`` from recordingMeta (25 Hz in highD; another rate is an error unless ``expected_frame_rate``
   says so).
-* Neighbours: the slots of ``hybrid.recorded.NEIGHBOUR_SLOTS`` are the file's ``precedingId, followingId,
+* Neighbours: the slots of ``hybrid.data.recorded.common.NEIGHBOUR_SLOTS`` are the file's ``precedingId, followingId,
   leftPrecedingId, leftAlongsideId, leftFollowingId, rightPrecedingId, rightAlongsideId, rightFollowingId``.
   highD's left and right are in the direction of travel, so after the flip "left" still means toward the higher
   lane index. Positions and velocities are those recorded for the neighbour at the same frame (centre, road
-  frame); the tracked columns are the same (``hybrid.recorded``).
+  frame); the tracked columns are the same (``hybrid.data.recorded.common``).
 
 Ids: ``episode = recording_id * 1_000_000 + track id``; ``driver`` and ``session`` are the recording id.
 Tracks shorter than ``min_duration`` are left out (counted); they still appear as neighbours of others. Frame
-and episode columns beyond ``hybrid.dataset``'s: see ``hybrid.recorded`` and, for highD, ``dhw`` [m], ``thw``
+and episode columns beyond ``hybrid.data.dataset``'s: see
+``hybrid.data.recorded.common`` and, for highD, ``dhw`` [m], ``thw``
 [s], ``ttc`` [s], ``preceding_vx`` [m/s], ``front_sight_distance``, ``back_sight_distance`` [m]; episode
 columns ``recording_id, track_id, driving_direction, vehicle_class, length, width`` [m] (tracksMeta's ``width``
 and ``height``), ``start_time`` [s], ``n_lanes``, ``lane_width`` [m], ``recorded_lane_changes``.
@@ -49,8 +50,8 @@ from pathlib import Path
 
 import numpy as np
 
-from hybrid.dataset import Dataset
-from hybrid.recorded import (
+from hybrid.data.dataset import Dataset
+from hybrid.data.recorded.common import (
     NEIGHBOUR_SLOTS,
     Column,
     LabelRule,
@@ -409,7 +410,7 @@ def read_highd(
         expected_frame_rate: recordingMeta's ``frameRate`` must equal this [Hz]; ``None`` accepts any (all
             recordings read must still share one rate).
         min_duration: tracks shorter than this are left out of the episodes (counted) [s].
-        label_rule: how lane changes are labelled (``hybrid.recorded.LabelRule``).
+        label_rule: how lane changes are labelled (``hybrid.data.recorded.common.LabelRule``).
         heading_min_speed: below this speed the heading is held [m/s].
 
     Returns:
@@ -460,7 +461,7 @@ def read_highd(
         "neighbour_slots": list(NEIGHBOUR_SLOTS),
         "neighbour_tracks": "recorded: nb*_tracked/track_* are the recorded positions (the truth columns)",
         "label_rule": rule._asdict(),
-        "labels": "mode = label = KEEP/CHANGE derived from the recorded lane changes (hybrid.recorded)",
+        "labels": "mode = label = KEEP/CHANGE derived from the recorded lane changes (hybrid.data.recorded.common)",
         "carriageways": carriageways,
         "import_summary": summary,
     }

@@ -3,11 +3,11 @@
 ``read_ngsim(paths)`` reads the native text files (whitespace-separated, no header, the 18 columns of
 ``NATIVE_COLUMNS`` in that order) or the CSV export (a header row; columns matched by name, case-insensitively,
 with ``Space_Hdwy``/``Time_Hdwy`` for ``Space_Headway``/``Time_Headway``; extra columns such as ``O_Zone`` or
-``Movement`` are ignored; ``Location`` selects the freeway) into a ``hybrid.dataset.Dataset`` with one episode
+``Movement`` are ignored; ``Location`` selects the freeway) into a ``hybrid.data.dataset.Dataset`` with one episode
 per vehicle track. Conversion to the toolkit's road frame (x along the direction of travel, y to the left of
 the right edge, lane 0 the rightmost lane):
 
-* Units: feet to metres (``hybrid.recorded.FEET``).
+* Units: feet to metres (``hybrid.data.recorded.common.FEET``).
 * Centre: ``Local_Y`` is the front centre along the road, so ``px = (Local_Y - v_Length / 2) * FEET``;
   ``Local_X`` is measured from the left edge, so ``py = n_lanes * lane_width - Local_X * FEET`` (the lateral
   coordinate of the front centre is taken as the centre's: the heading is small).
@@ -31,16 +31,19 @@ the right edge, lane 0 the rightmost lane):
   ``smoothing_window`` seconds rounded to an odd number of frames, polynomial order 2, ``mode="interp"``) or,
   with ``smoothing="moving_average"``, a centred moving average (``scipy.ndimage.uniform_filter1d``, edges
   repeated). The smoothed positions are stored; velocities (road frame) and accelerations are their central
-  differences, and heading, body velocities and yaw rate follow (``hybrid.recorded``). ``smoothing=None`` keeps
+  differences, and heading, body velocities and yaw rate follow
+  (``hybrid.data.recorded.common``). ``smoothing=None`` keeps
   the raw positions. The recorded ``v_Vel`` and ``v_Acc`` are kept in ``recorded_speed``, ``recorded_accel``.
-* Neighbours: NGSIM records none in adjacent lanes, so all eight slots of ``hybrid.recorded.NEIGHBOUR_SLOTS``
-  are computed from lanes and smoothed positions at each instant (``hybrid.recorded.neighbours_from_positions``)
+* Neighbours: NGSIM records none in adjacent lanes, so all eight slots of
+  ``hybrid.data.recorded.common.NEIGHBOUR_SLOTS``
+  are computed from lanes and smoothed positions at each instant
+  (``hybrid.data.recorded.common.neighbours_from_positions``)
   among the mainline rows of the same file, short tracks included. The tracked columns are the same values.
 * Sentinels: ``Space_Headway`` and ``Time_Headway`` 0 (no leader) and ``Time_Headway`` 9999.99 (own speed
   zero) become NaN in ``dhw`` [m] and ``thw`` [s].
 
 Extra episode columns: ``vehicle_id, run, vehicle_class`` (``Motorcycle``, ``Car``, ``Truck``), ``length``,
-``width`` [m], ``start_time`` [s], ``location``; lane-change columns as in ``hybrid.recorded``.
+``width`` [m], ``start_time`` [s], ``location``; lane-change columns as in ``hybrid.data.recorded.common``.
 """
 
 from __future__ import annotations
@@ -53,8 +56,8 @@ from pathlib import Path
 
 import numpy as np
 
-from hybrid.dataset import Dataset
-from hybrid.recorded import (
+from hybrid.data.dataset import Dataset
+from hybrid.data.recorded.common import (
     FEET,
     NEIGHBOUR_SLOTS,
     Column,
@@ -374,7 +377,7 @@ def read_ngsim(
         frame_period_ms: expected ``Global_Time`` step per ``Frame_ID`` step [ms].
         reuse_gap_s: a vehicle id seen again after more than this is another vehicle [s].
         min_duration: tracks shorter than this are left out of the episodes (counted) [s].
-        label_rule: how lane changes are labelled (``hybrid.recorded.LabelRule``).
+        label_rule: how lane changes are labelled (``hybrid.data.recorded.common.LabelRule``).
         heading_min_speed: below this speed the heading is held [m/s].
         file_format: ``"auto"`` (commas in the first line mean a CSV export with a header row, else native
             text), ``"csv"`` or ``"text"``.
@@ -439,11 +442,12 @@ def read_ngsim(
         "files": [os.fspath(f) for f in files],
         "neighbour_slots": list(NEIGHBOUR_SLOTS),
         "neighbour_tracks": "recorded: nb*_tracked/track_* are the recorded positions (the truth columns)",
-        "neighbour_rule": "computed from Lane_ID and smoothed positions (hybrid.recorded.neighbours_from_positions)",
+        "neighbour_rule": "computed from Lane_ID and smoothed positions "
+                          "(hybrid.data.recorded.common.neighbours_from_positions)",
         "smoothing": {"method": smoothing, "window_s": smoothing_window, "window_frames": window_frames,
                       "polyorder": polyorder},
         "label_rule": rule._asdict(),
-        "labels": "mode = label = KEEP/CHANGE derived from the recorded lane changes (hybrid.recorded)",
+        "labels": "mode = label = KEEP/CHANGE derived from the recorded lane changes (hybrid.data.recorded.common)",
         "import_summary": summary,
     }
     return Dataset(frames, episodes, meta)

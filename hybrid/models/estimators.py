@@ -13,9 +13,9 @@ import numpy as np
 from sklearn.base import BaseEstimator, ClassifierMixin
 from sklearn.utils.validation import check_is_fitted
 
-from .features import fit_normaliser
-from .guards import static_log_probs
-from .static_classifier import fit_static
+from hybrid.core.features import fit_normaliser
+from hybrid.core.guards import static_log_probs
+from hybrid.core.static_classifier import fit_static
 
 
 class StaticIntentClassifier(ClassifierMixin, BaseEstimator):
@@ -140,10 +140,10 @@ class TemporalIntentClassifier(ClassifierMixin, BaseEstimator):
     ``posterior="smoothed"``.
 
     Args:
-        n_steps, batch_size, l2, polish_steps: passed to the fit (``hybrid.fitting.fit``).
+        n_steps, batch_size, l2, polish_steps: passed to the fit (``hybrid.core.fitting.fit``).
         posterior: ``"filtered"`` (causal, one frame of latency) or ``"smoothed"`` (offline).
         likelihood_temperature: ``"fitted"`` (estimated from the training residuals, ``HybridModel.fit``) or a
-            number > 0 (``hybrid.posterior``; 1 counts every step as independent evidence), e.g. to choose it by
+            number > 0 (``hybrid.core.posterior``; 1 counts every step as independent evidence), e.g. to choose it by
             cross-validation.
     """
 
@@ -181,8 +181,8 @@ class TemporalIntentClassifier(ClassifierMixin, BaseEstimator):
         return parts, jax.tree_util.tree_map(lambda *a: jnp.stack(a), *episodes)
 
     def fit(self, X, y):
-        from .model import HybridModel
-        from .posterior import check_likelihood_temperature
+        from hybrid.core.posterior import check_likelihood_temperature
+        from hybrid.models.hybrid_model import HybridModel
 
         if self.posterior not in ("filtered", "smoothed"):
             raise ValueError(f"posterior must be 'filtered' or 'smoothed', got {self.posterior!r}")
@@ -226,7 +226,7 @@ class TemporalIntentClassifier(ClassifierMixin, BaseEstimator):
         import jax
         import jax.numpy as jnp
 
-        from .guards import guard_log_probs
+        from hybrid.core.guards import guard_log_probs
 
         check_is_fitted(self, "model_")
         parts, batch = self._episodes(X)

@@ -23,8 +23,8 @@ import numpy as np
 import pyarrow as pa
 import pyarrow.parquet as pq
 
-from .dataset import Dataset, concatenate, frame_units
-from .files import atomic_write
+from hybrid.data.dataset import Dataset, concatenate, frame_units
+from hybrid.data.files import atomic_write
 
 SCHEMA = "hybrid-intent/dataset"
 SCHEMA_VERSION = 1

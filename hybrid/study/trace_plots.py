@@ -17,7 +17,7 @@ matplotlib.use("Agg")
 import matplotlib.pyplot as plt
 import numpy as np
 
-from .plots import MODE_COLOURS, save_figure
+from hybrid.study.plots import MODE_COLOURS, save_figure
 
 LINE_COLOURS = ("#1f5fa8", "#e08a14", "#c0282d")
 """Line colours of the first three modes (KEEP, PREPARE, CHANGE); further modes take matplotlib's cycle."""

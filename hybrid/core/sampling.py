@@ -13,12 +13,11 @@ import jax
 import jax.numpy as jnp
 
 from dynamics.params import VehicleParams
-
-from .environment import environment
-from .features import Normaliser, features
-from .guards import guard_log_probs
-from .joint import HybridConfig, HybridParams
-from .mode_dynamics import mode_step
+from hybrid.core.environment import environment
+from hybrid.core.features import Normaliser, features
+from hybrid.core.guards import guard_log_probs
+from hybrid.core.joint import HybridConfig, HybridParams
+from hybrid.core.mode_dynamics import mode_step
 
 
 class Rollout(NamedTuple):

@@ -16,7 +16,7 @@ One step of one episode (the time loop of ``_rollout``):
 This is the frame convention of the hybrid model: the mode recorded at frame k drives the step from k to k+1,
 and the guard at frame k (features z_k) gives the mode of frame k+1. ``lax.scan`` runs over time, ``vmap`` over
 episodes; ``simulate_batch`` splits the episode axis over ``jax.devices()``. Every random draw comes from
-``fold_in(key, episode_index)`` (in the time loop by counter: frame and stream, ``hybrid.counter_random``), so
+``fold_in(key, episode_index)`` (in the time loop by counter: frame and stream, ``hybrid.sim.counter_random``), so
 results do not depend on which episodes share a batch or on the device count.
 ``simulate_model_batch`` rolls out a fitted ``HybridModel`` in the same scenes.
 """
@@ -47,15 +47,14 @@ from estimation.tracks import (
     initial_axis_track_carry,
     split_axes,
 )
-
-from . import counter_random
-from .drivers import GAP_ACCEPTANCE, DriverParams, select_driver
-from .environment import environment
-from .features import FeatureSpec, features, lane_geometry
-from .guards import guard_row_log_probs
-from .labelling import LabelEvents, human_labels
-from .modes import three_mode_graph
-from .scenarios import MAX_NEIGHBOURS, Scenario, ScenarioConfig, sample_scenario
+from hybrid.core.environment import environment
+from hybrid.core.features import FeatureSpec, features, lane_geometry
+from hybrid.core.guards import guard_row_log_probs
+from hybrid.core.modes import three_mode_graph
+from hybrid.sim import counter_random
+from hybrid.sim.drivers import GAP_ACCEPTANCE, DriverParams, select_driver
+from hybrid.sim.labelling import LabelEvents, human_labels
+from hybrid.sim.scenarios import MAX_NEIGHBOURS, Scenario, ScenarioConfig, sample_scenario
 
 _ALLOWED = three_mode_graph().allowed
 
@@ -420,7 +419,7 @@ def _rollout(keys, scenarios: Scenario, x0, config: SimulatorConfig, vehicle: Ve
     step k and travel in the carry: read from memory by their many consumers (slots, features, context,
     hazards) instead of being fused into, and so recomputed in, each of them. The tracks are updated on the
     whole batch at once, one flat array per quantity (``_update_tracks``). Random draws come from the
-    episode's key by counter (``hybrid.counter_random``: frame, stream), made per block of ``BLOCK_STEPS`` steps.
+    episode's key by counter (``hybrid.sim.counter_random``: frame, stream), made per block of ``BLOCK_STEPS`` steps.
     Each step writes its record into ``[B, T, ...]`` buffers carried through the loop.
     """
     dtype = x0.dtype
@@ -568,7 +567,7 @@ class _ModelCarry(NamedTuple):
 def _simulate_model(keys, scenarios: Scenario, params, hybrid_config, normaliser, config: SimulatorConfig,
                     vehicle: VehicleParams, sensing) -> EpisodeRecord:
     """Episodes of a fitted hybrid model, all arrays with a leading ``[B]`` axis."""
-    from .mode_dynamics import mode_step
+    from hybrid.core.mode_dynamics import mode_step
 
     dtype = jnp.result_type(float)
     x0 = jax.vmap(_initial_ego, in_axes=(0, None, None))(scenarios, config.road, dtype)

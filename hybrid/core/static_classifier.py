@@ -10,7 +10,7 @@ import jax
 import jax.numpy as jnp
 import optax
 
-from .guards import StaticParams, init_static, static_log_probs
+from hybrid.core.guards import StaticParams, init_static, static_log_probs
 
 
 def static_loss(params: StaticParams, z, labels, inverse_c):

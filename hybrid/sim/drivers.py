@@ -22,7 +22,7 @@ once the headway has stayed below ``prepare_headway`` for ``reaction_time``, giv
 is at least ``min_behind_ttc`` away in time, again after ``reaction_time``, and ends the change at
 ``settle_offset``. Models fitted to logistic drivers are tested on it as data they were not shaped for.
 
-Both press buttons as a human does: see ``hybrid.labelling``.
+Both press buttons as a human does: see ``hybrid.sim.labelling``.
 """
 
 from __future__ import annotations
@@ -37,10 +37,9 @@ from dynamics.controllers import CHANGE, KEEP, PREPARE, ControllerParams, defaul
 from dynamics.discretisation import DT
 from dynamics.params import VehicleParams
 from dynamics.traffic import IDMParams
-
-from .features import FeatureSpec
-from .guards import GuardParams
-from .labelling import LabellingParams
+from hybrid.core.features import FeatureSpec
+from hybrid.core.guards import GuardParams
+from hybrid.sim.labelling import LabellingParams
 
 LOGISTIC, GAP_ACCEPTANCE = 0, 1
 DRIVER_KINDS = ("logistic", "gap_acceptance")

@@ -6,7 +6,7 @@ table, posterior traces around lane changes, the anticipation figure and a summa
 * ``model.npz``: the fitted ``HybridModel`` (``HybridModel.load`` reads it).
 * ``posterior.parquet`` (or ``posterior.csv``): one row per frame: ``episode, frame, time`` [s], ``label`` (the
   recorded KEEP/CHANGE), ``lane_change_id``, ``filtered_<MODE>`` and ``smoothed_<MODE>`` for each mode, and
-  ``predicted`` (the filter's most probable mode, what the evaluation scores); see ``hybrid.recorded_fit``.
+  ``predicted`` (the filter's most probable mode, what the evaluation scores); see ``hybrid.study.recorded_fit``.
 * ``lane_changes.csv``: one row per lane change with an observed lane exit: ``episode, index_in_episode,
   direction`` (+1 left), ``onset_time, lane_crossing_time, lane_exit_time`` [s], ``detected``,
   ``alert_start_time`` and ``anticipation_time`` [s] (NaN when missed).
@@ -25,7 +25,7 @@ from pathlib import Path
 
 import numpy as np
 
-from .files import atomic_write, json_safe
+from hybrid.data.files import atomic_write, json_safe
 
 
 def posterior_table(dataset, filtered, smoothed, mode_names):
@@ -68,7 +68,7 @@ def write_recorded_report(
     """Write the files of the module docstring to ``out``; returns the summary written (with ``files``).
     ``likelihood_temperature``: the one the posterior was computed at (default the model's own), recorded in the
     summary beside the model's fitted one."""
-    from .trace_plots import plot_anticipation, plot_mode_trace
+    from hybrid.study.trace_plots import plot_anticipation, plot_mode_trace
 
     if posterior_format not in ("parquet", "csv"):
         raise ValueError(f"posterior_format must be 'parquet' or 'csv', got {posterior_format!r}")

@@ -13,8 +13,7 @@ import numpy as np
 from dynamics.controllers import MODE_NAMES
 from dynamics.road import Road
 from dynamics.state import PSI, PY, ROLL, STEER, VX
-
-from .files import atomic_write
+from hybrid.data.files import atomic_write
 
 MODE_COLOURS = ("#dfe8f5", "#fbe3c4", "#f6c9c9")
 

@@ -22,10 +22,9 @@ import numpy as np
 
 from dynamics.params import VehicleParams
 from dynamics.road import Road
-
-from .features import FeatureSpec, Normaliser
-from .modes import ModeGraph
-from .posterior import check_likelihood_temperature
+from hybrid.core.features import FeatureSpec, Normaliser
+from hybrid.core.modes import ModeGraph
+from hybrid.core.posterior import check_likelihood_temperature
 
 SCHEMA = "hybrid-intent/model"
 SCHEMA_VERSION = 2
@@ -85,8 +84,7 @@ def load_model(path, expected_spec: FeatureSpec | None = None):
     """Read a model; ``expected_spec`` (optional) must equal the file's feature spec."""
     from dynamics.controller_design import GainSchedule
     from dynamics.controllers import ControllerParams
-
-    from .model import HybridModel
+    from hybrid.models.hybrid_model import HybridModel
 
     path = Path(path)
     if not path.exists():

@@ -8,7 +8,7 @@ per-step log likelihoods (the mode dynamics), which ``estimation``'s discrete-mo
 the model as written, which treats the motion residuals of successive steps as independent; at 60 Hz they are
 not, so each step's evidence is counted several times over and the posterior is overconfident. A temperature
 ``tau`` weighs each step as ``1 / tau`` of one; the guard's transition probabilities are unchanged.
-``hybrid.tempering.residual_temperature`` estimates ``tau`` from the training residuals, ``HybridModel.fit``
+``hybrid.core.tempering.residual_temperature`` estimates ``tau`` from the training residuals, ``HybridModel.fit``
 stores it as the model's default, and the study's ``tempering`` table shows what it does on the synthetic
 drivers.
 """
@@ -22,12 +22,11 @@ import jax.numpy as jnp
 import numpy as np
 
 from estimation import hmm_online_start, hmm_online_step, hmm_smoother, hmm_viterbi
-
-from .environment import environment
-from .features import features
-from .guards import guard_log_probs
-from .joint import Episode, HybridConfig, HybridParams, episode_terms
-from .mode_dynamics import transition_log_likelihoods
+from hybrid.core.environment import environment
+from hybrid.core.features import features
+from hybrid.core.guards import guard_log_probs
+from hybrid.core.joint import Episode, HybridConfig, HybridParams, episode_terms
+from hybrid.core.mode_dynamics import transition_log_likelihoods
 
 
 class Posterior(NamedTuple):

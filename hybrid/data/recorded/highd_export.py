@@ -1,5 +1,5 @@
 """Export of a dataset in highD's format (``XX_tracks.csv``, ``XX_tracksMeta.csv``, ``XX_recordingMeta.csv``), so
-that tools made for highD read the toolkit's data; ``hybrid.highd.read_highd`` reads it back.
+that tools made for highD read the toolkit's data; ``hybrid.data.recorded.highd.read_highd`` reads it back.
 
 ``write_highd(dataset, folder, recording_id)`` writes one recording in which every vehicle of every episode is a
 highD track: the ego, and each neighbour slot over each run of frames in which it is present (``nb{i}_present``,
@@ -27,11 +27,12 @@ the truth columns; a slot that disappears and comes back gets a new track). Layo
   columns are body-frame) and flip sign with the axes; accelerations are central differences of the velocities.
 * Lanes: ``laneId`` is highD's numbering (1 above the first upper marking, increasing with y; direction 1
   ``laneId = lane + 2``, direction 2 ``laneId = n_upper + n_lower - lane`` with lane 0 the right lane in the
-  direction of travel), of the centre as written, with ``hybrid.recorded.lane_of`` (a centre on a marking is in
+  direction of travel), of the centre as written, with
+  ``hybrid.data.recorded.common.lane_of`` (a centre on a marking is in
   the lane to its left; a centre off the carriageway is in its outermost lane), so the import finds no
   disagreement between ``laneId`` and the markings.
 * Neighbours: ``precedingId, followingId, left/right Preceding/Alongside/FollowingId`` of every track from the
-  positions of all vehicles of its frame (``hybrid.recorded.neighbours_from_positions``; left = toward the
+  positions of all vehicles of its frame (``hybrid.data.recorded.common.neighbours_from_positions``; left = toward the
   higher lane index, as highD's left in the direction of travel), 0 where none. ``dhw`` is the bumper-to-bumper
   gap to the preceding vehicle (at least one unit of the last written decimal, so it never reads as the
   sentinel), ``thw = dhw / |xVelocity|``, ``ttc = dhw / (closing speed)`` while closing in, ``precedingXVelocity``
@@ -44,7 +45,8 @@ the truth columns; a slot that disappears and comes back gets a new track). Layo
   the last decimal (5 mm, 5 mm/s at 2 decimals) of the dataset's values, plus the float32 rounding of its
   columns (about 1e-4 m at 1 km). Lane markings are written exactly (shortest round-trip repr).
 * What does not come back: highD records the velocity, not the heading, so an import's heading is the direction
-  of motion and its body-frame velocity is the speed with zero side slip (``hybrid.recorded.ego_kinematics``);
+  of motion and its body-frame velocity is the speed with zero side slip
+  (``hybrid.data.recorded.common.ego_kinematics``);
   the road-frame velocity round-trips. Modes and labels are not part of highD (an import derives KEEP/CHANGE from
   the lane changes). The sidecar ``XX_hybridIntent.json`` (schema ``SCHEMA``, version ``SCHEMA_VERSION``; highD
   tools ignore it) maps every track id back to its episode and slot and records the layout and the options.
@@ -64,9 +66,9 @@ from typing import NamedTuple
 
 import numpy as np
 
-from hybrid.dataset import Dataset, neighbour_column
-from hybrid.highd import NEIGHBOUR_ID_COLUMNS
-from hybrid.recorded import episode_gradient, episode_starts, lane_of, neighbours_from_positions
+from hybrid.data.dataset import Dataset, neighbour_column
+from hybrid.data.recorded.common import episode_gradient, episode_starts, lane_of, neighbours_from_positions
+from hybrid.data.recorded.highd import NEIGHBOUR_ID_COLUMNS
 
 SCHEMA = "hybrid-intent/highd-export"
 SCHEMA_VERSION = 1
@@ -231,7 +233,7 @@ def write_highd(
         decimals: decimals of every float written (highD writes 2).
         ego_size: ego ``(length, width)`` [m]; default the episode columns ``length``, ``width`` if the dataset
             has them (first episode), else ``dynamics.params.VehicleParams``'s box.
-        neighbour_size: neighbours' ``(length, width)`` [m]; default ``hybrid.simulator.SimulatorConfig``'s.
+        neighbour_size: neighbours' ``(length, width)`` [m]; default ``hybrid.sim.simulator.SimulatorConfig``'s.
         vehicle_class: tracksMeta ``class`` of every track (``"Car"`` or ``"Truck"``).
         gap_frames: empty frames between two episodes.
         recording_meta: overrides of ``DEFAULT_RECORDING_META``.
@@ -249,10 +251,10 @@ def write_highd(
     import pandas as pd
 
     from dynamics.params import VehicleParams
-    from hybrid.simulator import SimulatorConfig
+    from hybrid.sim.simulator import SimulatorConfig
 
     if not isinstance(dataset, Dataset):
-        raise TypeError(f"dataset must be a hybrid.dataset.Dataset, got {type(dataset).__name__}")
+        raise TypeError(f"dataset must be a hybrid.data.dataset.Dataset, got {type(dataset).__name__}")
     if dataset.n_frames == 0:
         raise ValueError("dataset holds no frames; there is nothing to write")
     if not (isinstance(recording_id, int | np.integer) and 0 <= recording_id < 2**31):

@@ -10,17 +10,23 @@ from dynamics.controllers import ControllerParams, default_controller_params
 from dynamics.discretisation import DT
 from dynamics.params import VehicleParams
 from dynamics.road import Road
-
-from .environment import episode_environment
-from .features import FeatureSpec, Normaliser, _episode_features, check_episode, episode_features, fit_normaliser
-from .fitting import SUPERVISED, fit
-from .guards import init_guard
-from .joint import Episode, HybridConfig, HybridParams
-from .mode_dynamics import OBSERVED, default_mode_dynamics
-from .modes import ModeGraph, three_mode_graph
-from .posterior import StreamingPosterior, check_likelihood_temperature, episode_posterior
-from .sampling import sample_rollout
-from .tempering import residual_temperature
+from hybrid.core.environment import episode_environment
+from hybrid.core.features import (
+    FeatureSpec,
+    Normaliser,
+    _episode_features,
+    check_episode,
+    episode_features,
+    fit_normaliser,
+)
+from hybrid.core.fitting import SUPERVISED, fit
+from hybrid.core.guards import init_guard
+from hybrid.core.joint import Episode, HybridConfig, HybridParams
+from hybrid.core.mode_dynamics import OBSERVED, default_mode_dynamics
+from hybrid.core.modes import ModeGraph, three_mode_graph
+from hybrid.core.posterior import StreamingPosterior, check_likelihood_temperature, episode_posterior
+from hybrid.core.sampling import sample_rollout
+from hybrid.core.tempering import residual_temperature
 
 
 @jax.jit(static_argnames=("road", "spec"))
@@ -64,7 +70,7 @@ class HybridModel:
         observed: ego state components the dynamics likelihood uses.
 
     Attributes:
-        likelihood_temperature: the posterior's default temperature (``hybrid.posterior``); 1 until ``fit``
+        likelihood_temperature: the posterior's default temperature (``hybrid.core.posterior``); 1 until ``fit``
             estimates it, saved with the model.
     """
 
@@ -176,10 +182,10 @@ class HybridModel:
         fit_temperature: bool = True,
         **options,
     ):
-        """Fit on batched episodes (leading axis); options as ``hybrid.fitting.fit``. Returns ``self``.
+        """Fit on batched episodes (leading axis); options as ``hybrid.core.fitting.fit``. Returns ``self``.
 
         With ``fit_temperature``, ``likelihood_temperature`` is then estimated from the training residuals
-        (``hybrid.tempering.residual_temperature``: under the labels for the supervised objective, under the fitted
+        (``hybrid.core.tempering.residual_temperature``: under the labels for the supervised objective, under the fitted
         model's Viterbi path otherwise); without, it is set to 1.
         """
         if refit_normaliser:
@@ -204,7 +210,7 @@ class HybridModel:
 
     def posterior(self, episode: Episode, likelihood_temperature=None):
         """Filter, smoother and Viterbi for one episode, or a batch (leading axis). ``likelihood_temperature``
-        (> 0) divides each step's dynamics log likelihood (``hybrid.posterior``): 1 is the posterior of the model
+        (> 0) divides each step's dynamics log likelihood (``hybrid.core.posterior``): 1 is the posterior of the model
         as written, larger values trust the motion less against the guard; default the model's own
         ``likelihood_temperature`` (estimated by ``fit``, 1 for a model that was not fitted)."""
         tau = check_likelihood_temperature(self._temperature(likelihood_temperature))
@@ -221,7 +227,7 @@ class HybridModel:
         return self.likelihood_temperature if likelihood_temperature is None else likelihood_temperature
 
     def sample(self, key, initial_state, initial_mode, positions, velocities, present):
-        """Roll out the model (``hybrid.sampling.sample_rollout``); batch with leading axes on all arguments."""
+        """Roll out the model (``hybrid.core.sampling.sample_rollout``); batch with leading axes on all arguments."""
         initial_state = jnp.asarray(initial_state)
         return _sample(
             key,
@@ -238,14 +244,14 @@ class HybridModel:
         )
 
     def save(self, path):
-        """Write the fitted model to ``path`` (``.npz``) atomically; see ``hybrid.model_io``."""
-        from .model_io import save_model
+        """Write the fitted model to ``path`` (``.npz``) atomically; see ``hybrid.models.model_file``."""
+        from hybrid.models.model_file import save_model
 
         return save_model(self, path)
 
     @classmethod
     def load(cls, path) -> HybridModel:
         """Read a model written by ``save``; a corrupt or mismatched file gets a clear error."""
-        from .model_io import load_model
+        from hybrid.models.model_file import load_model
 
         return load_model(path)

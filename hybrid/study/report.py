@@ -20,14 +20,13 @@ import numpy as np
 import pandas as pd
 
 from dynamics.controllers import MODE_NAMES
-
-from . import study_figures as figures
-from .baselines import BASELINES, LOGISTIC_REGRESSION
-from .files import atomic_text, json_safe
-from .metrics import KSResult, scenario_accuracy_table
-from .modes import three_mode_graph
-from .study import HYBRID_FILTERED, HYBRID_SMOOTHED, StudyResult
-from .trace_plots import plot_mode_trace
+from hybrid.core.modes import three_mode_graph
+from hybrid.data.files import atomic_text, json_safe
+from hybrid.metrics import KSResult, scenario_accuracy_table
+from hybrid.study import figures as figures
+from hybrid.study.baselines import BASELINES, LOGISTIC_REGRESSION
+from hybrid.study.protocol import HYBRID_FILTERED, HYBRID_SMOOTHED, StudyResult
+from hybrid.study.trace_plots import plot_mode_trace
 
 PAPER_ACCURACY = (0.85, 0.92)
 TARGET_MARGIN = 0.03

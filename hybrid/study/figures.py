@@ -1,7 +1,7 @@
 """Figures of the study's reproduction, drawn from what ``hybrid.metrics`` returns.
 
 Each figure is a function ``plot_xxx(..., path=None)`` that returns the matplotlib figure, or, given ``path``,
-writes it as a PNG atomically (``hybrid.plots.save_figure``) and returns the path. The inputs are the tables of
+writes it as a PNG atomically (``hybrid.study.plots.save_figure``) and returns the path. The inputs are the tables of
 ``hybrid.metrics`` as they come; a table that is empty or lacks a column gets a ``ValueError`` naming the
 argument and the column, a wrong type a ``TypeError``.
 
@@ -34,11 +34,10 @@ from matplotlib.patches import FancyArrowPatch, FancyBboxPatch, Patch, Rectangle
 
 from dynamics.controllers import MODE_NAMES
 from dynamics.road import Road, check_road
-
-from .features import FeatureSpec
-from .metrics.timing import METRIC_UNITS, PAPER_TABLE_ONE, TIMING_METRICS
-from .modes import ModeGraph
-from .plots import MODE_COLOURS, save_figure
+from hybrid.core.features import FeatureSpec
+from hybrid.core.modes import ModeGraph
+from hybrid.metrics.timing import METRIC_UNITS, PAPER_TABLE_ONE, TIMING_METRICS
+from hybrid.study.plots import MODE_COLOURS, save_figure
 
 __all__ = [
     "plot_confusion_matrices",
@@ -223,7 +222,7 @@ def plot_mode_diagram(graph: ModeGraph, path=None, *, self_loops: bool = True, t
     edge that would cross another mode's box bends around it.
     """
     if not isinstance(graph, ModeGraph):
-        raise TypeError(f"graph must be a ModeGraph (hybrid.modes), got {type(graph).__name__}")
+        raise TypeError(f"graph must be a ModeGraph (hybrid.core.modes), got {type(graph).__name__}")
     names = tuple(str(n) for n in graph.names)
     k = len(names)
     allowed = np.asarray(graph.allowed)
@@ -431,7 +430,7 @@ def plot_feature_grid(spec: FeatureSpec = FeatureSpec(), path=None, *, road: Roa
     and the detection boundary a line with gid ``"detection"``.
     """
     if not isinstance(spec, FeatureSpec):
-        raise TypeError(f"spec must be a FeatureSpec (hybrid.features), got {type(spec).__name__}")
+        raise TypeError(f"spec must be a FeatureSpec (hybrid.core.features), got {type(spec).__name__}")
     spec.check()
     check_road(road)
     if road.n_lanes < 2:
