@@ -11,15 +11,24 @@ from pathlib import Path
 import numpy as np
 
 
+def _umask() -> int:
+    """The process's file-creation mask (read by setting it and putting it back)."""
+    mask = os.umask(0o022)
+    os.umask(mask)
+    return mask
+
+
 def atomic_write(path, write: Callable[[str], object]) -> Path:
     """Write ``path`` atomically: ``write(tmp)`` fills a temporary file in the same folder, which is then renamed
-    over ``path`` (readers see the old file or the whole new one, never a part). Returns ``path``."""
+    over ``path`` (readers see the old file or the whole new one, never a part). The file gets the permissions an
+    ordinary ``open(path, "w")`` would give (``0o666`` less the umask). Returns ``path``."""
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
     fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=".tmp-", suffix=path.suffix)
     os.close(fd)
     try:
         write(tmp)
+        os.chmod(tmp, 0o666 & ~_umask())
         os.replace(tmp, path)
     finally:
         if os.path.exists(tmp):
