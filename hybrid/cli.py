@@ -124,10 +124,10 @@ def _fit_recorded(args) -> int:
 
     if args.ngsim is not None and (args.recordings is not None or args.direction is not None):
         return fail("--recordings and --direction select highD recordings; NGSIM takes --location")
+    from hybrid.data.recorded.highd import FrameRateError, read_highd
+
     try:
         if args.highd is not None:
-            from hybrid.data.recorded.highd import read_highd
-
             dataset = read_highd(args.highd, args.recordings, driving_direction=args.direction,
                                  expected_frame_rate=None if args.any_frame_rate else 25.0)
             source = {"format": "highD", "path": str(args.highd), "recordings": args.recordings,
@@ -137,9 +137,10 @@ def _fit_recorded(args) -> int:
 
             dataset = read_ngsim(args.ngsim if len(args.ngsim) > 1 else args.ngsim[0], location=args.location)
             source = {"format": "NGSIM", "paths": [str(p) for p in args.ngsim], "location": args.location}
+    except FrameRateError as err:
+        return fail(f"{err} (on the command line: --any-frame-rate)")
     except (FileNotFoundError, ValueError) as err:
-        hint = " (on the command line: --any-frame-rate)" if "expected_frame_rate=None" in str(err) else ""
-        return fail(f"{err}{hint}")
+        return fail(err)
     if dataset.n_episodes == 0:
         return fail("the recording holds no episode long enough to use (see its import summary)")
     from hybrid.study.recorded_fit import dataset_posterior, fit_recorded, manoeuvre_evaluation

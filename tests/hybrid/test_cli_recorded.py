@@ -112,7 +112,7 @@ def test_bad_input_gets_a_clear_error_and_exit_code_2(tmp_path, capsys, run):
     tracks.to_csv(broken / "01_tracks.csv", index=False)
     assert main(["fit-recorded", "--highd", str(broken), "--out", str(tmp_path / "out")]) == 2
     err = capsys.readouterr().err
-    assert "01_tracks.csv" in err and "laneId" in err
+    assert "01_tracks.csv" in err and "laneId" in err and "--any-frame-rate" not in err
 
     fast = write_recording(tmp_path / "fast", frame_rate=60.0)
     assert main(["fit-recorded", "--highd", str(fast), "--out", str(tmp_path / "out")]) == 2

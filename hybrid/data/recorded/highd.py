@@ -186,8 +186,12 @@ def _markings(path, text, column: str) -> np.ndarray:
     return values
 
 
-def _fail(path, row, column, message) -> ValueError:
-    return ValueError(f"{os.fspath(path)}, row {row} (line {row + 2}), column {column!r}: {message}")
+class FrameRateError(ValueError):
+    """A recording's ``frameRate`` is not the one ``read_highd`` was told to expect."""
+
+
+def _fail(path, row, column, message, kind: type[ValueError] = ValueError) -> ValueError:
+    return kind(f"{os.fspath(path)}, row {row} (line {row + 2}), column {column!r}: {message}")
 
 
 def _read_recording(files, directions, expected_frame_rate, min_duration, rule, heading_min_speed):
@@ -203,7 +207,7 @@ def _read_recording(files, directions, expected_frame_rate, min_duration, rule, 
         raise _fail(
             recording_path, 0, "frameRate",
             f"{frame_rate:g} Hz, expected {expected_frame_rate:g} Hz (highD records at 25 Hz; pass "
-            "expected_frame_rate=None to accept another rate)",
+            "expected_frame_rate=None to accept another rate)", FrameRateError,
         )
     if not 0 <= recording_id < 2**31:
         raise _fail(recording_path, 0, "id", f"{recording_id} is not a recording id in [0, 2^31)")
@@ -418,8 +422,9 @@ def read_highd(
 
     Raises:
         FileNotFoundError: a file is missing.
-        ValueError: a file is empty, lacks a column, has a cell of the wrong type, an unexpected frame rate,
-            inconsistent tracks, or the carriageways read have different numbers of lanes.
+        FrameRateError: a recording's frame rate is not ``expected_frame_rate`` (a ``ValueError``).
+        ValueError: a file is empty, lacks a column, has a cell of the wrong type, inconsistent tracks, or the
+            carriageways read have different numbers of lanes.
     """
     if driving_direction not in (None, 1, 2):
         raise ValueError(f"driving_direction must be None, 1 or 2, got {driving_direction!r}")
