@@ -7,6 +7,11 @@ from typing import NamedTuple
 import numpy as np
 import pandas as pd
 
+KEEP, PREPARE, CHANGE = 0, 1, 2
+"""The modes as integers (the toolkit's convention, ``dynamics.controllers``'s values)."""
+
+MODE_NAMES = ("KEEP", "PREPARE", "CHANGE")
+
 UNKNOWN = -1
 """Mode or label value of a frame whose mode is not known (the datasets' convention)."""
 
@@ -199,3 +204,18 @@ def event_codes(layout: EpisodeLayout, n_events: int, episode, event_episode, na
     if codes.shape[0] != n_events:
         raise ValueError(f"{name} must have one id per lane change ({n_events}), got {codes.shape[0]}")
     return codes
+
+
+def check_lanes(road) -> tuple[int, float]:
+    """``(n_lanes, lane_width [m])`` of a road (any object with those two attributes, e.g. ``dynamics.road.Road``),
+    or a ``TypeError`` / ``ValueError`` naming the bad field."""
+    try:
+        n_lanes, lane_width = road.n_lanes, road.lane_width
+    except AttributeError as err:
+        raise TypeError(f"road must be a Road (n_lanes, lane_width), got {type(road).__name__}") from err
+    if isinstance(n_lanes, bool) or int(n_lanes) != n_lanes or n_lanes < 1:
+        raise ValueError(f"Road.n_lanes must be an integer >= 1, got {n_lanes!r}")
+    lane_width = float(lane_width)
+    if not (np.isfinite(lane_width) and lane_width > 0.0):
+        raise ValueError(f"Road.lane_width must be positive and finite, got {lane_width!r}")
+    return int(n_lanes), lane_width

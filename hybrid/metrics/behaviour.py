@@ -14,9 +14,7 @@ import numpy as np
 import pandas as pd
 from scipy.stats import ks_2samp
 
-from dynamics.controllers import KEEP, MODE_NAMES, PREPARE
-
-from ._checks import as_modes, as_vector
+from ._checks import KEEP, MODE_NAMES, PREPARE, as_modes, as_vector
 
 
 class KSResult(NamedTuple):

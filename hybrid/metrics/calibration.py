@@ -16,9 +16,7 @@ import pandas as pd
 from sklearn.calibration import calibration_curve
 from sklearn.metrics import brier_score_loss
 
-from dynamics.controllers import MODE_NAMES
-
-from ._checks import as_modes
+from ._checks import MODE_NAMES, as_modes
 
 DEFAULT_ECE_BINS = 15
 """Equal-width confidence bins of the ECE and the reliability diagram."""

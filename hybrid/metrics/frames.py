@@ -14,9 +14,7 @@ import numpy as np
 import pandas as pd
 from sklearn.metrics import accuracy_score, balanced_accuracy_score, confusion_matrix, f1_score
 
-from dynamics.controllers import MODE_NAMES
-
-from ._checks import UNKNOWN, as_ids, as_modes
+from ._checks import MODE_NAMES, UNKNOWN, as_ids, as_modes
 
 SCORE_COLUMNS = ("n_frames", "accuracy", "balanced_accuracy", "macro_f1")
 

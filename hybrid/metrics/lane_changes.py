@@ -19,9 +19,7 @@ from __future__ import annotations
 import numpy as np
 import pandas as pd
 
-from dynamics.road import Road, check_road
-
-from ._checks import as_vector, check_positive, episode_layout
+from ._checks import as_vector, check_lanes, check_positive, episode_layout
 
 LANE_CHANGE_COLUMNS = (
     "exit_time",
@@ -39,20 +37,21 @@ def box_half_extent(psi: np.ndarray, length: float, width: float) -> np.ndarray:
     return 0.5 * (length * np.abs(np.sin(psi)) + width * np.abs(np.cos(psi)))
 
 
-def lane_margin(road: Road, lane: np.ndarray, y: np.ndarray, half: np.ndarray) -> np.ndarray:
+def lane_margin(road, lane: np.ndarray, y: np.ndarray, half: np.ndarray) -> np.ndarray:
     """Signed distance [m] from the box to the nearer edge of ``lane``: >= 0 while the box is fully inside."""
     right_edge = lane * road.lane_width
     return np.minimum(y - half - right_edge, right_edge + road.lane_width - (y + half))
 
 
-def lane_changes(time, y, psi, road: Road, length, width, *, episode=None) -> pd.DataFrame:
+def lane_changes(time, y, psi, road, length, width, *, episode=None) -> pd.DataFrame:
     """Every completed lane change in one episode (or in each episode of flat frames, with ``episode``).
 
     Args:
         time: ``[T]`` frame times [s], strictly increasing (within each episode).
         y: ``[T]`` lateral position of the box centre [m] (road frame: y to the left of the right edge).
         psi: ``[T]`` heading relative to the road [rad].
-        road: the road (``dynamics.road.Road``); lane 0 is the right lane.
+        road: the road (``dynamics.road.Road``, or anything with ``n_lanes`` and ``lane_width`` [m]); lane 0 is
+            the right lane.
         length, width: bounding-box size [m].
         episode: optional ``[T]`` episode id per frame; episodes contiguous, each sorted by time.
 
@@ -64,7 +63,7 @@ def lane_changes(time, y, psi, road: Road, length, width, *, episode=None) -> pd
         ``settled`` (the box got fully inside the destination lane before the episode ended). Row indices count
         over the arrays passed in (over all episodes).
     """
-    check_road(road)
+    check_lanes(road)
     time = as_vector(time, "time")
     n = time.shape[0]
     y = as_vector(y, "y", length=n)

@@ -24,9 +24,8 @@ from typing import NamedTuple
 import numpy as np
 import pandas as pd
 
-from dynamics.controllers import KEEP
-
 from ._checks import (
+    KEEP,
     EpisodeLayout,
     as_modes,
     as_vector,

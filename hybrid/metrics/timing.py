@@ -28,10 +28,10 @@ from typing import NamedTuple
 import numpy as np
 import pandas as pd
 
-from dynamics.controllers import CHANGE, KEEP, PREPARE
-from dynamics.road import Road
-
 from ._checks import (
+    CHANGE,
+    KEEP,
+    PREPARE,
     as_ids,
     as_modes,
     as_vector,
@@ -119,15 +119,59 @@ def label_timing(
     max_lead = check_positive(max_lead, "max_lead")
     drivers = None if driver is None else _driver_per_frame(driver, layout, n)
 
-    change_first, _ = runs(label == CHANGE, layout)
-    prepare = label == PREPARE
-    prepare_first, prepare_last = runs(prepare, layout)
-    prepare_start = run_first_of_frame(prepare, prepare_first)
+    onsets = _label_onsets(time, label, layout, exit_time, crossing_time, exit_code, max_lead)
+    change_time = _at(time, onsets.change)
+    prepare_time = _at(time, onsets.prepare)
+    rows = {
+        "exit_time": exit_time,
+        "crossing_time": crossing_time,
+        "change_onset_time": change_time,
+        "prepare_onset_time": prepare_time,
+        "has_change_label": onsets.has_change,
+        "has_prepare_label": onsets.has_prepare,
+        "censored": onsets.censored,
+        "T_P": change_time - prepare_time,
+        "dT_P": exit_time - prepare_time,
+        "dT_LC": exit_time - change_time,
+        "TTC_P": _at(ttc, onsets.prepare),
+        "TTC_LC": _at(ttc, onsets.change),
+        "THW_P": _at(thw, onsets.prepare),
+        "THW_LC": _at(thw, onsets.change),
+    }
+    n_events = exit_time.shape[0]
+    event_rows = layout.start[exit_code] if n_events else np.zeros(0, dtype=np.int64)
+    table = _with_ids(pd.DataFrame(rows), episode, layout.ids[exit_code] if n_events else [], drivers, event_rows)
+    aborted_table = _aborted_preparations(time, label, layout, ttc, thw, episode, drivers)
+    return LabelTiming(table, aborted_table)
 
-    previous_crossing = np.full(exit_time.shape[0], -np.inf)
+
+class _LabelOnsets(NamedTuple):
+    """Per lane change: the rows of its CHANGE and PREPARE label onsets (-1: none or censored) and flags."""
+
+    change: np.ndarray
+    prepare: np.ndarray
+    has_change: np.ndarray
+    has_prepare: np.ndarray
+    censored: np.ndarray
+
+
+def _previous_crossings(exit_time: np.ndarray, crossing_time: np.ndarray, exit_code: np.ndarray) -> np.ndarray:
+    """``[E]`` crossing time [s] of the lane change before each one in the same episode (``-inf`` for the first)."""
+    previous = np.full(exit_time.shape[0], -np.inf)
     order = np.lexsort((exit_time, exit_code))
     same = exit_code[order][1:] == exit_code[order][:-1]
-    previous_crossing[order[1:][same]] = crossing_time[order[:-1][same]]
+    previous[order[1:][same]] = crossing_time[order[:-1][same]]
+    return previous
+
+
+def _label_onsets(time, label, layout, exit_time, crossing_time, exit_code, max_lead: float) -> _LabelOnsets:
+    """Match each lane change to its CHANGE label run (the onset nearest the exit within ``max_lead`` before it,
+    after the previous crossing and not after this crossing) and that run's preceding PREPARE run."""
+    change_first, _ = runs(label == CHANGE, layout)
+    prepare = label == PREPARE
+    prepare_first, _ = runs(prepare, layout)
+    prepare_start = run_first_of_frame(prepare, prepare_first)
+    previous_crossing = _previous_crossings(exit_time, crossing_time, exit_code)
 
     n_events = exit_time.shape[0]
     change_onset = np.full(n_events, -1, dtype=np.int64)
@@ -156,28 +200,13 @@ def label_timing(
                 censored[e] = True
             else:
                 prepare_onset[e] = p_on
+    return _LabelOnsets(change_onset, prepare_onset, has_change, has_prepare, censored)
 
-    change_time = _at(time, change_onset)
-    prepare_time = _at(time, prepare_onset)
-    rows = {
-        "exit_time": exit_time,
-        "crossing_time": crossing_time,
-        "change_onset_time": change_time,
-        "prepare_onset_time": prepare_time,
-        "has_change_label": has_change,
-        "has_prepare_label": has_prepare,
-        "censored": censored,
-        "T_P": change_time - prepare_time,
-        "dT_P": exit_time - prepare_time,
-        "dT_LC": exit_time - change_time,
-        "TTC_P": _at(ttc, prepare_onset),
-        "TTC_LC": _at(ttc, change_onset),
-        "THW_P": _at(thw, prepare_onset),
-        "THW_LC": _at(thw, change_onset),
-    }
-    event_rows = layout.start[exit_code] if n_events else np.zeros(0, dtype=np.int64)
-    table = _with_ids(pd.DataFrame(rows), episode, layout.ids[exit_code] if n_events else [], drivers, event_rows)
 
+def _aborted_preparations(time, label, layout, ttc, thw, episode, drivers) -> pd.DataFrame:
+    """One row per PREPARE label run that ends back in KEEP within its episode (``label_timing``'s second table)."""
+    n = time.shape[0]
+    prepare_first, prepare_last = runs(label == PREPARE, layout)
     following = prepare_last + 1
     followed = following < layout.stop[layout.code[prepare_first]] if prepare_first.size else np.zeros(0, bool)
     aborted = followed & (label[np.minimum(following, n - 1)] == KEEP) if prepare_first.size else followed
@@ -192,8 +221,7 @@ def label_timing(
             "THW": thw[first],
         }
     )
-    aborted_table = _with_ids(aborted_table, episode, layout.ids[layout.code[first]], drivers, first)
-    return LabelTiming(table, aborted_table)
+    return _with_ids(aborted_table, episode, layout.ids[layout.code[first]], drivers, first)
 
 
 def lane_change_timing(
@@ -201,7 +229,7 @@ def lane_change_timing(
     y,
     psi,
     label,
-    road: Road,
+    road,
     length,
     width,
     *,

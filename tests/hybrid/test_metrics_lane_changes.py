@@ -134,3 +134,23 @@ def test_bad_input():
         lane_changes(t, y, np.full(10, np.nan), ROAD, LENGTH, WIDTH)
     with pytest.raises(ValueError, match="episode must be contiguous"):
         lane_changes(t, y, np.zeros(10), ROAD, LENGTH, WIDTH, episode=np.array([0, 0, 1, 1, 0, 0, 2, 2, 2, 2]))
+
+
+def test_road_is_checked_without_dynamics():
+    t = np.arange(10) / 60.0
+    y = np.full_like(t, 1.85)
+    with pytest.raises(TypeError, match="road must be a Road"):
+        lane_changes(t, y, np.zeros_like(t), object(), LENGTH, WIDTH)
+    with pytest.raises(ValueError, match=r"Road\.n_lanes"):
+        lane_changes(t, y, np.zeros_like(t), Road(n_lanes=0), LENGTH, WIDTH)
+    with pytest.raises(ValueError, match=r"Road\.lane_width"):
+        lane_changes(t, y, np.zeros_like(t), Road(lane_width=-3.7), LENGTH, WIDTH)
+
+
+def test_metrics_modes_are_the_toolkits():
+    from dynamics import controllers
+    from hybrid.metrics import _checks
+
+    ours = (_checks.KEEP, _checks.PREPARE, _checks.CHANGE)
+    assert ours == (controllers.KEEP, controllers.PREPARE, controllers.CHANGE)
+    assert _checks.MODE_NAMES == controllers.MODE_NAMES
