@@ -4,7 +4,7 @@ A synthetic highD recording (20 min at 25 Hz, 2 x 3 lanes over 420 m, about 10^6
 thousand vehicles, 15 % of them changing lanes, neighbour ids and headways consistent with the positions) is
 written to a temporary folder in the highD format, values rounded to 2 decimals as in the dataset. A fresh
 process then times ``hybrid.data.recorded.highd.read_highd`` and
-``hybrid.data.recorded.common.dataset_features`` (all frames in chunks of 65536, one compile) and reports rows per
+``hybrid.data.inputs.dataset_features`` (all frames in chunks of 65536, one compile) and reports rows per
 second and its peak resident memory (``ru_maxrss``). For scale:
 ``pandas.read_csv`` of tracks.csv alone with the pyarrow engine.
 
@@ -30,8 +30,9 @@ sys.path.insert(0, os.path.dirname(HERE))
 
 from common import append_results, machine_description, markdown_table, time_call, write_json  # noqa: E402
 
-from hybrid.data.recorded.common import lane_of, neighbours_from_positions  # noqa: E402
 from hybrid.data.recorded.highd import NEIGHBOUR_ID_COLUMNS  # noqa: E402
+from hybrid.data.recorded.lanes import lane_of  # noqa: E402
+from hybrid.data.recorded.neighbours import neighbours_from_positions  # noqa: E402
 
 RATE = 25.0
 ROAD_LENGTH = 420.0
@@ -152,7 +153,7 @@ def measure(folder: str, repeats: int) -> dict:
     import pandas as pd
 
     from hybrid.core.features import FeatureSpec
-    from hybrid.data.recorded.common import dataset_features
+    from hybrid.data.inputs import dataset_features
     from hybrid.data.recorded.highd import read_highd
 
     def rss_mib():

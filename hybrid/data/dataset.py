@@ -66,6 +66,12 @@ REQUIRED_FRAME_COLUMNS = ("episode", "frame", "time", "ego_px", "ego_py", "ego_p
                           "label", "driver", "session")
 REQUIRED_EPISODE_COLUMNS = ("episode", "driver", "session", "n_frames")
 
+NEIGHBOUR_LENGTH = 4.5
+"""Length of a neighbour's box [m] where the data give none (the neighbour columns hold centres only); the
+simulator's neighbours have this box."""
+NEIGHBOUR_WIDTH = 1.8
+"""Width of a neighbour's box [m] where the data give none (see ``NEIGHBOUR_LENGTH``)."""
+
 
 def neighbour_column(slot: int, quantity: str) -> str:
     """Name of a neighbour column, e.g. ``neighbour_column(0, "track_x") == "nb0_track_x"``."""

@@ -15,7 +15,7 @@ import numpy as np
 from dynamics.params import VehicleParams
 from hybrid.core.features import FeatureSpec
 from hybrid.data.dataset import Dataset
-from hybrid.data.recorded.common import dataset_features
+from hybrid.data.inputs import dataset_features
 from hybrid.metrics import driver_means, lane_change_timing, table_one
 
 

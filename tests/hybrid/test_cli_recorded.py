@@ -9,7 +9,7 @@ import pandas as pd
 import pytest
 
 from hybrid.cli import main
-from hybrid.data.recorded.common import feature_inputs
+from hybrid.data.inputs import feature_inputs
 from hybrid.data.recorded.highd import read_highd
 from hybrid.models.hybrid_model import HybridModel
 from tests.hybrid.test_import_highd import write_recording
@@ -136,7 +136,7 @@ def test_bad_input_gets_a_clear_error_and_exit_code_2(tmp_path, capsys, run):
 
 
 def test_windows_hold_every_lane_change_and_the_objective_picks_the_graph(tmp_path):
-    from hybrid.data.recorded.common import lane_changes
+    from hybrid.data.inputs import dataset_lane_changes
     from hybrid.study.recorded_fit import recorded_model, training_windows
 
     dataset = read_highd(write_recording(tmp_path))
@@ -144,7 +144,7 @@ def test_windows_hold_every_lane_change_and_the_objective_picks_the_graph(tmp_pa
     assert n_around == 2 and len(starts) == 2 + 4 * 2  # two lane changes, then two 50-frame tiles per track
     time = dataset.frames["time"]
     episode = dataset.frames["episode"]
-    for e, crossing in zip(*(lane_changes(dataset)[k] for k in ("episode", "lane_crossing_time")), strict=True):
+    for e, crossing in zip(*(dataset_lane_changes(dataset)[k] for k in ("episode", "lane_crossing_time")), strict=True):
         inside = [s for s in starts[:n_around] if episode[s] == e and time[s] < crossing < time[s + 49]]
         assert len(inside) == 1
     assert np.all(episode[starts] == episode[starts + 49])  # no window spans two episodes

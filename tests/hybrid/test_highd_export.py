@@ -9,7 +9,7 @@ import pandas as pd
 import pytest
 
 from hybrid.data.dataset import Dataset
-from hybrid.data.recorded.common import lane_changes
+from hybrid.data.inputs import dataset_lane_changes
 from hybrid.data.recorded.highd import read_highd
 from hybrid.data.recorded.highd_export import (
     EGO_SLOT,
@@ -27,9 +27,9 @@ ID_FACTOR = 1_000_000
 
 @pytest.fixture(scope="module")
 def simulated():
+    from hybrid.sim.config import SimulatorConfig
     from hybrid.sim.generate import session_plan, simulate_dataset
     from hybrid.sim.scenarios import ScenarioConfig
-    from hybrid.sim.simulator import SimulatorConfig
 
     config = SimulatorConfig(scenario=ScenarioConfig(duration=20.0))
     dataset = simulate_dataset(0, session_plan(1, 1, 8 * 20.0 / 3600.0, 20.0), config=config)
@@ -164,7 +164,7 @@ def test_round_trip_keeps_the_neighbours(simulated, exported):
 
 def test_round_trip_keeps_the_lane_changes(simulated, exported):
     export, imported = exported
-    changes = lane_changes(imported)
+    changes = dataset_lane_changes(imported)
     egos = export.tracks[export.tracks["slot"] == EGO_SLOT]
     ego_episodes = 7 * ID_FACTOR + egos["id"].to_numpy()
     mine = np.isin(changes["episode"], ego_episodes)
@@ -189,7 +189,7 @@ def test_bad_input_is_named(simulated, tmp_path):
     write_highd(simulated.select_episodes([0]), tmp_path, 1)
     with pytest.raises(FileExistsError, match="overwrite=True"):
         write_highd(simulated.select_episodes([0]), tmp_path, 1)
-    with pytest.raises(TypeError, match=r"hybrid\.dataset\.Dataset"):
+    with pytest.raises(TypeError, match=r"hybrid\.data\.dataset\.Dataset"):
         write_highd(simulated.to_pandas(), tmp_path, 2)
     with pytest.raises(ValueError, match="driving_direction"):
         write_highd(simulated, tmp_path, 2, driving_direction=3)

@@ -13,8 +13,9 @@ from hypothesis import strategies as st
 
 from dynamics import Road
 from hybrid.core.features import FeatureSpec, episode_features
-from hybrid.data.recorded.common import NEIGHBOUR_SLOTS, dataset_features, feature_inputs, lane_changes
+from hybrid.data.inputs import dataset_features, dataset_lane_changes, feature_inputs
 from hybrid.data.recorded.highd import NEIGHBOUR_ID_COLUMNS, TRACKS_COLUMNS, read_highd, recording_files
+from hybrid.data.recorded.neighbours import NEIGHBOUR_SLOTS
 
 RATE = 25.0
 DT = 1 / RATE
@@ -200,7 +201,7 @@ def test_lane_changes_moments_and_labels(recording):
         np.testing.assert_array_equal(f["label"], f["mode"])
         np.testing.assert_array_equal(f["lane_change_id"], np.where(moving, 0, -1))
     assert set(np.unique(ds.frames["mode"])) == {0, 2}  # never PREPARE
-    table = lane_changes(ds)
+    table = dataset_lane_changes(ds)
     np.testing.assert_array_equal(table["episode"], [1_000_001, 1_000_003])
     np.testing.assert_array_equal(table["direction"], [1, -1])
     np.testing.assert_allclose(table["onset_time"], [T1_START, T3_START])

@@ -12,8 +12,9 @@ from hypothesis import strategies as st
 
 from dynamics import Road
 from hybrid.core.features import FeatureSpec, episode_features
-from hybrid.data.recorded.common import FEET, NEIGHBOUR_SLOTS, feature_inputs, lane_changes
-from hybrid.data.recorded.ngsim import NATIVE_COLUMNS, read_ngsim
+from hybrid.data.inputs import dataset_lane_changes, feature_inputs
+from hybrid.data.recorded.neighbours import NEIGHBOUR_SLOTS
+from hybrid.data.recorded.ngsim import FEET, NATIVE_COLUMNS, read_ngsim
 
 W = 12 * FEET  # lane width [m]
 BASE_MS = 1118846980000
@@ -151,7 +152,7 @@ def test_lane_change_moments_and_labels(files):
     np.testing.assert_array_equal(f1["lane_change_direction"], np.where(change, -1, 0))
     f5 = frames_of(ds, 5000)
     np.testing.assert_array_equal(f5["mode"], np.where((T >= 1.0 - 1e-9) & (T <= 4.1 + 1e-9), 2, 0))
-    table = lane_changes(ds)
+    table = dataset_lane_changes(ds)
     np.testing.assert_array_equal(table["episode"], [1000, 5000])
     np.testing.assert_allclose(table["onset_time"], [2.0, 1.0], atol=1e-9)
     np.testing.assert_allclose(table["settle_time"], [5.1, 4.1], atol=1e-9)

@@ -6,14 +6,11 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from hybrid.data.recorded.common import (
-    LabelRule,
-    detect_lane_changes,
-    ego_kinematics,
-    episode_gradient,
-    lane_of,
-    neighbours_from_positions,
-)
+from hybrid.data.recorded.episodes import episode_gradient
+from hybrid.data.recorded.kinematics import ego_kinematics
+from hybrid.data.recorded.lane_change_labels import LabelRule, label_lane_changes
+from hybrid.data.recorded.lanes import lane_of
+from hybrid.data.recorded.neighbours import neighbours_from_positions
 
 
 def brute_force_slots(instant, lane, x, half, n_lanes):
@@ -73,7 +70,7 @@ def test_two_lane_changes_in_one_motion_do_not_overlap():
     vy = np.where((t >= 2.0) & (t < 9.4), 1.0, 0.0)
     lane = lane_of(y, boundaries[0])
     starts = np.array([0])
-    changes, frames = detect_lane_changes(t, y, vy, lane, np.full(400, 0.9), boundaries, np.zeros(400, int),
+    changes, frames = label_lane_changes(t, y, vy, lane, np.full(400, 0.9), boundaries, np.zeros(400, int),
                                           starts, LabelRule(0.2))
     assert list(changes.direction) == [1, 1] and list(changes.index_in_episode) == [0, 1]
     np.testing.assert_allclose(changes.crossing_time, [2.0 + 1.85, 2.0 + 5.55], atol=1e-9)
@@ -90,7 +87,7 @@ def test_changes_never_cross_episode_boundaries():
     t = np.r_[np.arange(10), np.arange(10)] * 0.1
     lane = np.r_[np.zeros(10, int), np.ones(10, int)]  # a new episode in another lane is no lane change
     y = np.where(lane == 0, 1.85, 5.55)
-    changes, frames = detect_lane_changes(t, y, np.zeros(20), lane, np.full(20, 0.9), np.array([[0, 3.7, 7.4]]),
+    changes, frames = label_lane_changes(t, y, np.zeros(20), lane, np.full(20, 0.9), np.array([[0, 3.7, 7.4]]),
                                           np.zeros(20, int), np.array([0, 10]))
     assert len(changes.row) == 0 and not frames.mode.any()
 

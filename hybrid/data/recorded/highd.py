@@ -24,21 +24,21 @@ y to the left, lane 0 the rightmost lane):
 * Sentinels: neighbour ids 0 are empty slots, ``dhw``, ``thw``, ``ttc`` equal to 0 (and
   ``precedingXVelocity`` without a preceding vehicle) become NaN.
 * Time: ``time = frame / frameRate`` [s] (the file's frame number, kept in ``source_frame``); ``dt =
-  1 / frameRate`` from recordingMeta (25 Hz in highD; another rate is an error unless ``expected_frame_rate``
-  says so).
-* Neighbours: the slots of ``hybrid.data.recorded.common.NEIGHBOUR_SLOTS`` are the file's ``precedingId, followingId,
-  leftPrecedingId, leftAlongsideId, leftFollowingId, rightPrecedingId, rightAlongsideId, rightFollowingId``.
-  highD's left and right are in the direction of travel, so after the flip "left" still means toward the higher
-  lane index. Positions and velocities are those recorded for the neighbour at the same frame (centre, road
-  frame); the tracked columns are the same (``hybrid.data.recorded.common``).
+  1 / frameRate`` from recordingMeta (``HIGHD_FRAME_RATE``, 25 Hz, in highD; another rate is an error unless
+  ``expected_frame_rate`` says so).
+* Neighbours: the slots of ``hybrid.data.recorded.neighbours.NEIGHBOUR_SLOTS`` are the file's ``precedingId,
+  followingId, leftPrecedingId, leftAlongsideId, leftFollowingId, rightPrecedingId, rightAlongsideId,
+  rightFollowingId``. highD's left and right are in the direction of travel, so after the flip "left" still
+  means toward the higher lane index. Positions and velocities are those recorded for the neighbour at the same
+  frame (centre, road frame); the tracked columns are the same (``hybrid.data.recorded.neighbours``).
 
 Ids: ``episode = recording_id * 1_000_000 + track id``; ``driver`` and ``session`` are the recording id.
 Tracks shorter than ``min_duration`` are left out (counted); they still appear as neighbours of others. Frame
-and episode columns beyond ``hybrid.data.dataset``'s: see
-``hybrid.data.recorded.common`` and, for highD, ``dhw`` [m], ``thw``
-[s], ``ttc`` [s], ``preceding_vx`` [m/s], ``front_sight_distance``, ``back_sight_distance`` [m]; episode
-columns ``recording_id, track_id, driving_direction, vehicle_class, length, width`` [m] (tracksMeta's ``width``
-and ``height``), ``start_time`` [s], ``n_lanes``, ``lane_width`` [m], ``recorded_lane_changes``.
+and episode columns beyond ``hybrid.data.dataset``'s: see ``hybrid.data.recorded.frame_columns``,
+``hybrid.data.recorded.lane_change_labels`` and, for highD, ``dhw`` [m], ``thw`` [s], ``ttc`` [s],
+``preceding_vx`` [m/s], ``front_sight_distance``, ``back_sight_distance`` [m]; episode columns ``recording_id,
+track_id, driving_direction, vehicle_class, length, width`` [m] (tracksMeta's ``width`` and ``height``),
+``start_time`` [s], ``n_lanes``, ``lane_width`` [m], ``recorded_lane_changes``.
 """
 
 from __future__ import annotations
@@ -47,28 +47,23 @@ import math
 import os
 import re
 from pathlib import Path
+from typing import NamedTuple
 
 import numpy as np
 
 from hybrid.data.dataset import Dataset
-from hybrid.data.recorded.common import (
-    NEIGHBOUR_SLOTS,
-    Column,
+from hybrid.data.recorded.episodes import episode_starts, min_frames
+from hybrid.data.recorded.frame_columns import concatenate_columns, ego_frame_columns, select_rows
+from hybrid.data.recorded.kinematics import ego_kinematics
+from hybrid.data.recorded.lane_change_labels import (
     LabelRule,
-    concatenate_columns,
-    detect_lane_changes,
-    ego_frame_columns,
-    ego_kinematics,
     episode_lane_change_columns,
-    episode_starts,
     kept_rows_summary,
-    lane_of,
-    min_frames,
-    neighbour_columns,
-    read_table,
-    road_from_boundaries,
-    select_rows,
+    label_lane_changes,
 )
+from hybrid.data.recorded.lanes import lane_of, road_from_boundaries
+from hybrid.data.recorded.neighbours import NEIGHBOUR_SLOTS, neighbour_columns
+from hybrid.data.recorded.tables import Column, read_table
 
 NEIGHBOUR_ID_COLUMNS = (
     "precedingId",
@@ -121,6 +116,8 @@ RECORDING_META_COLUMNS = (
     Column("lowerLaneMarkings", "str"),
 )
 EPISODE_ID_FACTOR = 1_000_000
+HIGHD_FRAME_RATE = 25.0
+"""The rate highD records at [Hz]: what ``read_highd`` expects of a recording's ``frameRate`` by default."""
 _FILE_PATTERN = re.compile(r"^(\d+)_(tracks|tracksMeta|recordingMeta)\.csv$")
 
 
@@ -194,57 +191,82 @@ def _fail(path, row, column, message, kind: type[ValueError] = ValueError) -> Va
     return kind(f"{os.fspath(path)}, row {row} (line {row + 2}), column {column!r}: {message}")
 
 
-def _read_recording(files, directions, expected_frame_rate, min_duration, rule, heading_min_speed):
-    _, tracks_path, meta_path, recording_path = files
-    recording = read_table(recording_path, RECORDING_META_COLUMNS, what="highD recordingMeta")
+class _RecordingMeta(NamedTuple):
+    """recordingMeta's one row: the recording id, ``frame_rate`` [Hz], the ``upper`` and ``lower`` lane markings
+    of the image [m] and ``boundaries``, the markings of each carriageway (drivingDirection 1, 2) from its right
+    edge in the direction of travel [m]."""
+
+    recording_id: int
+    frame_rate: float
+    upper: np.ndarray
+    lower: np.ndarray
+    boundaries: dict
+
+
+def _read_recording_meta(path, expected_frame_rate: float | None) -> _RecordingMeta:
+    """recordingMeta, checked: one row, a positive frame rate (``expected_frame_rate`` unless None), an id in
+    ``[0, 2^31)`` and increasing lane markings."""
+    recording = read_table(path, RECORDING_META_COLUMNS, what="highD recordingMeta")
     if len(recording) != 1:
-        raise ValueError(f"{recording_path}: expected one data row, found {len(recording)}")
+        raise ValueError(f"{path}: expected one data row, found {len(recording)}")
     recording_id = int(recording["id"].iloc[0])
     frame_rate = float(recording["frameRate"].iloc[0])
     if not (math.isfinite(frame_rate) and frame_rate > 0):
-        raise _fail(recording_path, 0, "frameRate", f"{frame_rate!r} is not a positive frame rate [Hz]")
+        raise _fail(path, 0, "frameRate", f"{frame_rate!r} is not a positive frame rate [Hz]")
     if expected_frame_rate is not None and abs(frame_rate - expected_frame_rate) > 1e-9 * expected_frame_rate:
         raise _fail(
-            recording_path, 0, "frameRate",
-            f"{frame_rate:g} Hz, expected {expected_frame_rate:g} Hz (highD records at 25 Hz; pass "
-            "expected_frame_rate=None to accept another rate)", FrameRateError,
+            path, 0, "frameRate",
+            f"{frame_rate:g} Hz, expected {expected_frame_rate:g} Hz (highD records at {HIGHD_FRAME_RATE:g} Hz; "
+            "pass expected_frame_rate=None to accept another rate)", FrameRateError,
         )
     if not 0 <= recording_id < 2**31:
-        raise _fail(recording_path, 0, "id", f"{recording_id} is not a recording id in [0, 2^31)")
-    upper = _markings(recording_path, recording["upperLaneMarkings"].iloc[0], "upperLaneMarkings")
-    lower = _markings(recording_path, recording["lowerLaneMarkings"].iloc[0], "lowerLaneMarkings")
+        raise _fail(path, 0, "id", f"{recording_id} is not a recording id in [0, 2^31)")
+    upper = _markings(path, recording["upperLaneMarkings"].iloc[0], "upperLaneMarkings")
+    lower = _markings(path, recording["lowerLaneMarkings"].iloc[0], "lowerLaneMarkings")
     boundaries = {1: upper - upper[0], 2: lower[-1] - lower[::-1]}
+    return _RecordingMeta(recording_id, frame_rate, upper, lower, boundaries)
 
-    meta = read_table(meta_path, TRACKS_META_COLUMNS, what="highD tracksMeta")
+
+def _read_tracks_meta(path):
+    """tracksMeta sorted by track id, and the file row of each sorted row (for messages); checked: ids unique
+    in ``[0, 10^6)``, drivingDirection 1 or 2, ``numFrames = finalFrame - initialFrame + 1``, positive sizes."""
+    meta = read_table(path, TRACKS_META_COLUMNS, what="highD tracksMeta")
     meta_id = meta["id"].to_numpy()
     order = np.argsort(meta_id, kind="stable")
     meta = meta.iloc[order].reset_index(drop=True)
-    meta_row = order  # row in the file, for messages
+    meta_row = order
     meta_id = meta_id[order]
     repeated = np.flatnonzero(np.diff(meta_id) == 0)
     if len(repeated):
-        raise _fail(meta_path, int(meta_row[repeated[0] + 1]), "id", f"track id {meta_id[repeated[0]]} repeats")
+        raise _fail(path, int(meta_row[repeated[0] + 1]), "id", f"track id {meta_id[repeated[0]]} repeats")
     if meta_id[0] < 0 or meta_id[-1] >= EPISODE_ID_FACTOR:
         bad = 0 if meta_id[0] < 0 else len(meta_id) - 1
-        raise _fail(meta_path, int(meta_row[bad]), "id", f"{meta_id[bad]} is not a track id in [0, 10^6)")
+        raise _fail(path, int(meta_row[bad]), "id", f"{meta_id[bad]} is not a track id in [0, 10^6)")
     direction = meta["drivingDirection"].to_numpy()
     bad = np.flatnonzero(~np.isin(direction, (1, 2)))
     if len(bad):
-        raise _fail(meta_path, int(meta_row[bad[0]]), "drivingDirection", f"{direction[bad[0]]} is not 1 or 2")
+        raise _fail(path, int(meta_row[bad[0]]), "drivingDirection", f"{direction[bad[0]]} is not 1 or 2")
     initial, final = meta["initialFrame"].to_numpy(), meta["finalFrame"].to_numpy()
     count = meta["numFrames"].to_numpy()
     bad = np.flatnonzero(count != final - initial + 1)
     if len(bad):
         b = bad[0]
-        raise _fail(meta_path, int(meta_row[b]), "numFrames",
+        raise _fail(path, int(meta_row[b]), "numFrames",
                     f"{count[b]} frames, expected finalFrame - initialFrame + 1 = {final[b] - initial[b] + 1}")
     for name in ("width", "height"):
         values = meta[name].to_numpy()
         bad = np.flatnonzero(~(values > 0))
         if len(bad):
-            raise _fail(meta_path, int(meta_row[bad[0]]), name, f"{values[bad[0]]!r} is not a positive size [m]")
+            raise _fail(path, int(meta_row[bad[0]]), name, f"{values[bad[0]]!r} is not a positive size [m]")
+    return meta, meta_row
 
-    tracks = read_table(tracks_path, TRACKS_COLUMNS, what="highD tracks")
+
+def _read_tracks(path, meta_path, meta, meta_row):
+    """tracks sorted by track id then frame, the file row of each sorted row, and the first row of each track
+    ``[E]``; checked against tracksMeta (``meta``, sorted by id): every track known, present and ``numFrames``
+    long, its frames from ``initialFrame`` without gaps or repeats."""
+    meta_id, initial, count = (meta[c].to_numpy() for c in ("id", "initialFrame", "numFrames"))
+    tracks = read_table(path, TRACKS_COLUMNS, what="highD tracks")
     track_id = tracks["id"].to_numpy()
     frame = tracks["frame"].to_numpy()
     source_row = np.arange(len(tracks))
@@ -257,49 +279,47 @@ def _read_recording(files, directions, expected_frame_rate, min_duration, rule, 
     known = (position < len(meta_id)) & (meta_id[np.minimum(position, len(meta_id) - 1)] == track_id)
     if not known.all():
         r = int(np.flatnonzero(~known)[0])
-        raise _fail(tracks_path, int(source_row[r]), "id", f"track {track_id[r]} is not in {meta_path.name}")
+        raise _fail(path, int(source_row[r]), "id", f"track {track_id[r]} is not in {meta_path.name}")
     starts = episode_starts(track_id)
     if len(starts) != len(meta_id):
         absent = np.setdiff1d(meta_id, track_id[starts])[0]
         raise _fail(meta_path, int(meta_row[np.searchsorted(meta_id, absent)]), "id",
-                    f"track {absent} has no rows in {tracks_path.name}")
+                    f"track {absent} has no rows in {path.name}")
     counts = np.diff(np.r_[starts, len(track_id)])
     bad = np.flatnonzero(counts != count)
     if len(bad):
         b = bad[0]
-        raise _fail(tracks_path, int(source_row[starts[b]]), "frame",
+        raise _fail(path, int(source_row[starts[b]]), "frame",
                     f"track {meta_id[b]} has {counts[b]} rows, {meta_path.name} says numFrames = {count[b]}")
     expected_frame = np.repeat(initial, counts) + (np.arange(len(frame)) - np.repeat(starts, counts))
     bad = np.flatnonzero(frame != expected_frame)
     if len(bad):
         r = bad[0]
-        raise _fail(tracks_path, int(source_row[r]), "frame",
+        raise _fail(path, int(source_row[r]), "frame",
                     f"track {track_id[r]} has frame {frame[r]}, expected {expected_frame[r]} (frames from "
                     f"initialFrame {initial[position[r]]} without gaps or repeats)")
+    return tracks, source_row, starts
 
-    rows_read, tracks_read = len(track_id), len(meta_id)
-    row_direction = np.repeat(direction, counts)
-    included_track = np.isin(direction, directions)
-    included = np.repeat(included_track, counts)
-    summary = {
-        "rows_read": rows_read,
-        "tracks_read": tracks_read,
-        "rows_other_direction": int(np.sum(~included)),
-        "tracks_other_direction": int(np.sum(~included_track)),
-    }
-    if not included.all():
-        tracks = tracks.iloc[np.flatnonzero(included)].reset_index(drop=True)
-        meta = meta.iloc[np.flatnonzero(included_track)].reset_index(drop=True)
-        track_id, frame, row_direction = track_id[included], frame[included], row_direction[included]
-        meta_id, direction, initial, final, count = (
-            a[included_track] for a in (meta_id, direction, initial, final, count))
-        counts = count
-        starts = np.r_[0, np.cumsum(counts)[:-1]].astype(np.int64) if len(counts) else np.zeros(0, np.int64)
-    n = len(track_id)
-    dt = 1.0 / frame_rate
-    time = frame / frame_rate
 
-    col = {name: tracks[name].to_numpy() for name in tracks.columns}
+class _RoadFrame(NamedTuple):
+    """Every row in the toolkit's road frame (module docstring), each ``[N]``: centre ``px, py`` [m], velocity
+    ``vx, vy`` [m/s], acceleration ``ax, ay`` [m/s^2], ``lane`` from the markings, ``source_lane`` from the
+    file's laneId, and ``flip`` (-1 on the upper carriageway, whose x axis points against the motion)."""
+
+    px: np.ndarray
+    py: np.ndarray
+    vx: np.ndarray
+    vy: np.ndarray
+    ax: np.ndarray
+    ay: np.ndarray
+    lane: np.ndarray
+    source_lane: np.ndarray
+    flip: np.ndarray
+
+
+def _road_frame(col: dict, row_direction: np.ndarray, recording: _RecordingMeta) -> _RoadFrame:
+    """The rows of ``col`` (tracks' columns ``[N]``) in the road frame of their carriageway."""
+    upper, lower, boundaries = recording.upper, recording.lower, recording.boundaries
     up = row_direction == 1
     flip = np.where(up, -1.0, 1.0)
     x_centre = col["x"] + 0.5 * col["width"]
@@ -309,89 +329,136 @@ def _read_recording(files, directions, expected_frame_rate, min_duration, rule, 
     vx, vy = flip * col["xVelocity"], -flip * col["yVelocity"]
     ax, ay = flip * col["xAcceleration"], -flip * col["yAcceleration"]
     lane = np.where(up, lane_of(py, boundaries[1]), lane_of(py, boundaries[2]))
-    right_edge_width = np.where(up, boundaries[1][-1], boundaries[2][-1])
     source_lane = np.where(up, col["laneId"] - 2, len(upper) + len(lower) - col["laneId"])
-    summary["rows_off_carriageway"] = int(np.sum((py < 0) | (py > right_edge_width)))
-    summary["lane_id_disagreements"] = int(np.sum(source_lane != lane))
+    return _RoadFrame(px, py, vx, vy, ax, ay, lane, source_lane, flip)
 
-    first_row_of_track = starts
-    neighbour_rows = np.full((n, len(NEIGHBOUR_ID_COLUMNS)), -1, np.int64)
+
+def _neighbour_rows(col: dict, tracks_path, file_row, meta_id, initial, final, starts) -> tuple[np.ndarray, int]:
+    """``([N, 8] rows of the neighbours in NEIGHBOUR_SLOTS, -1 if none; how many references found no row)``.
+
+    A reference is resolved when its track was read (same direction selection) and covers the row's frame;
+    ``file_row [N]`` is each row's row in the tracks file, for messages.
+    """
+    frame = col["frame"]
+    neighbour_rows = np.full((len(frame), len(NEIGHBOUR_ID_COLUMNS)), -1, np.int64)
     unresolved = 0
     for slot, name in enumerate(NEIGHBOUR_ID_COLUMNS):
         other = col[name]
         negative = np.flatnonzero(other < 0)
         if len(negative):
             r = negative[0]
-            raise _fail(tracks_path, int(source_row[np.flatnonzero(included)[r]]), name,
-                        f"{other[r]} is not a track id (0 = none)")
+            raise _fail(tracks_path, int(file_row[r]), name, f"{other[r]} is not a track id (0 = none)")
         wanted = other > 0
         pos = np.minimum(np.searchsorted(meta_id, other), max(len(meta_id) - 1, 0))
         found = wanted & (meta_id[pos] == other) & (frame >= initial[pos]) & (frame <= final[pos])
-        neighbour_rows[:, slot] = np.where(found, first_row_of_track[pos] + frame - initial[pos], -1)
+        neighbour_rows[:, slot] = np.where(found, starts[pos] + frame - initial[pos], -1)
         unresolved += int(np.sum(wanted & ~found))
-    summary["unresolved_neighbour_references"] = unresolved
+    return neighbour_rows, unresolved
 
-    kin = ego_kinematics(vx, vy, starts, dt, heading_min_speed)
+
+def _read_recording(files, directions, expected_frame_rate, min_duration, rule, heading_min_speed):
+    _, tracks_path, meta_path, recording_path = files
+    recording = _read_recording_meta(recording_path, expected_frame_rate)
+    recording_id, frame_rate = recording.recording_id, recording.frame_rate
+    meta, meta_row = _read_tracks_meta(meta_path)
+    tracks, source_row, starts = _read_tracks(tracks_path, meta_path, meta, meta_row)
+    counts = np.diff(np.r_[starts, len(tracks)])
+
+    included_track = np.isin(meta["drivingDirection"].to_numpy(), directions)
+    included = np.repeat(included_track, counts)
+    summary = {
+        "rows_read": len(tracks),
+        "tracks_read": len(meta),
+        "rows_other_direction": int(np.sum(~included)),
+        "tracks_other_direction": int(np.sum(~included_track)),
+    }
+    if not included.all():
+        tracks = tracks.iloc[np.flatnonzero(included)].reset_index(drop=True)
+        meta = meta.iloc[np.flatnonzero(included_track)].reset_index(drop=True)
+        counts = meta["numFrames"].to_numpy()
+        starts = np.r_[0, np.cumsum(counts)[:-1]].astype(np.int64) if len(counts) else np.zeros(0, np.int64)
+    meta_id, direction, initial, final = (meta[c].to_numpy() for c in ("id", "drivingDirection", "initialFrame",
+                                                                       "finalFrame"))
+    col = {name: tracks[name].to_numpy() for name in tracks.columns}
+    track_id, frame = col["id"], col["frame"]
+    row_direction = np.repeat(direction, counts)
+    time = frame / frame_rate
+
+    road = _road_frame(col, row_direction, recording)
+    right_edge_width = np.where(row_direction == 1, recording.boundaries[1][-1], recording.boundaries[2][-1])
+    summary["rows_off_carriageway"] = int(np.sum((road.py < 0) | (road.py > right_edge_width)))
+    summary["lane_id_disagreements"] = int(np.sum(road.source_lane != road.lane))
+    neighbour_rows, summary["unresolved_neighbour_references"] = _neighbour_rows(
+        col, tracks_path, source_row[included], meta_id, initial, final, starts
+    )
+
+    kin = ego_kinematics(road.vx, road.vy, starts, 1.0 / frame_rate, heading_min_speed)
+    upper, lower = recording.upper, recording.lower
     boundary_table = np.full((2, max(len(upper), len(lower))), np.nan)
-    boundary_table[0, : len(upper)] = boundaries[1]
-    boundary_table[1, : len(lower)] = boundaries[2]
-    changes, labels = detect_lane_changes(
-        time, py, vy, lane, 0.5 * col["height"], boundary_table, row_direction - 1, starts, rule
+    boundary_table[0, : len(upper)] = recording.boundaries[1]
+    boundary_table[1, : len(lower)] = recording.boundaries[2]
+    changes, labels = label_lane_changes(
+        time, road.py, road.vy, road.lane, 0.5 * col["height"], boundary_table, row_direction - 1, starts, rule
     )
 
     def sentinel(values, absent):
         return np.where(absent, np.nan, values).astype(np.float32)
 
-    episode_of_row = recording_id * EPISODE_ID_FACTOR + track_id
     frames = {
-        **ego_frame_columns(episode_of_row, starts, counts, time, frame, px, py, kin, ax, ay, lane, col["laneId"],
-                            labels, recording_id),
+        **ego_frame_columns(recording_id * EPISODE_ID_FACTOR + track_id, starts, counts, time, frame, road.px,
+                            road.py, kin, road.ax, road.ay, road.lane, col["laneId"], labels, recording_id),
         "dhw": sentinel(col["dhw"], col["dhw"] == 0),
         "thw": sentinel(col["thw"], col["thw"] == 0),
         "ttc": sentinel(col["ttc"], col["ttc"] == 0),
-        "preceding_vx": sentinel(flip * col["precedingXVelocity"], col["precedingId"] == 0),
+        "preceding_vx": sentinel(road.flip * col["precedingXVelocity"], col["precedingId"] == 0),
         "front_sight_distance": col["frontSightDistance"].astype(np.float32),
         "back_sight_distance": col["backSightDistance"].astype(np.float32),
     }
-
     shortest = min_frames(min_duration, frame_rate)
-    kept_track = count >= shortest
+    kept_track = counts >= shortest
     keep = np.repeat(kept_track, counts)
-    widths = {d: np.diff(b) for d, b in boundaries.items()}
-    lane_changes_all = episode_lane_change_columns(changes, starts, n)
-    episodes = {
+    episodes = _episode_columns(meta, recording, changes, starts, len(track_id))
+    summary.update(kept_rows_summary(kept_track, keep, shortest, changes))
+    widths = {d: np.diff(b) for d, b in recording.boundaries.items()}
+    carriageways = [
+        {"recording_id": recording_id, "driving_direction": d, "markings": recording.boundaries[d].tolist(),
+         "lane_widths": widths[d].tolist()}
+        for d in directions
+    ]
+    neighbours = neighbour_columns(neighbour_rows[keep], road.px, road.py, road.vx, road.vy, track_id)
+    return {
+        "frames": {**select_rows(frames, keep), **neighbours},
+        "episodes": {k: v[kept_track] for k, v in episodes.items()},
+        "summary": summary,
+        "frame_rate": frame_rate,
+        "carriageways": carriageways,
+        "files": [os.fspath(f) for f in (tracks_path, meta_path, recording_path)],
+        "recording_id": recording_id,
+    }
+
+
+def _episode_columns(meta, recording: _RecordingMeta, changes, starts: np.ndarray, n: int) -> dict:
+    """The episode columns ``[E]`` of the tracks in ``meta`` (module docstring), ``n`` their rows in all."""
+    meta_id, direction = meta["id"].to_numpy(), meta["drivingDirection"].to_numpy()
+    recording_id = recording.recording_id
+    widths = {d: np.diff(b) for d, b in recording.boundaries.items()}
+    return {
         "episode": recording_id * EPISODE_ID_FACTOR + meta_id,
         "driver": np.full(len(meta_id), recording_id, np.int32),
         "session": np.full(len(meta_id), recording_id, np.int32),
-        "n_frames": count.astype(np.int64),
+        "n_frames": meta["numFrames"].to_numpy().astype(np.int64),
         "recording_id": np.full(len(meta_id), recording_id, np.int32),
         "track_id": meta_id,
         "driving_direction": direction.astype(np.int8),
         "vehicle_class": meta["class"].astype(str).to_numpy(dtype=str),
         "length": meta["width"].to_numpy(),
         "width": meta["height"].to_numpy(),
-        "start_time": initial / frame_rate,
-        "n_lanes": np.where(direction == 1, len(upper) - 1, len(lower) - 1).astype(np.int32),
+        "start_time": meta["initialFrame"].to_numpy() / recording.frame_rate,
+        "n_lanes": np.where(direction == 1, len(recording.upper) - 1, len(recording.lower) - 1).astype(np.int32),
         "lane_width": np.where(direction == 1, widths[1].mean(), widths[2].mean()),
         "recorded_lane_changes": (meta["numLaneChanges"].to_numpy() if "numLaneChanges" in meta
                                   else np.full(len(meta_id), -1)),
-        **lane_changes_all,
-    }
-    summary.update(kept_rows_summary(kept_track, keep, shortest, changes))
-    carriageways = [
-        {"recording_id": recording_id, "driving_direction": d, "markings": boundaries[d].tolist(),
-         "lane_widths": widths[d].tolist()}
-        for d in directions
-    ]
-    files_read = [os.fspath(f) for f in (tracks_path, meta_path, recording_path)]
-    return {
-        "frames": {**select_rows(frames, keep), **neighbour_columns(neighbour_rows[keep], px, py, vx, vy, track_id)},
-        "episodes": {k: v[kept_track] for k, v in episodes.items()},
-        "summary": summary,
-        "frame_rate": frame_rate,
-        "carriageways": carriageways,
-        "files": files_read,
-        "recording_id": recording_id,
+        **episode_lane_change_columns(changes, starts, n),
     }
 
 
@@ -400,7 +467,7 @@ def read_highd(
     recordings=None,
     *,
     driving_direction: int | None = None,
-    expected_frame_rate: float | None = 25.0,
+    expected_frame_rate: float | None = HIGHD_FRAME_RATE,
     min_duration: float = 1.0,
     label_rule: LabelRule | None = None,
     heading_min_speed: float = 1.0,
@@ -414,7 +481,7 @@ def read_highd(
         expected_frame_rate: recordingMeta's ``frameRate`` must equal this [Hz]; ``None`` accepts any (all
             recordings read must still share one rate).
         min_duration: tracks shorter than this are left out of the episodes (counted) [s].
-        label_rule: how lane changes are labelled (``hybrid.data.recorded.common.LabelRule``).
+        label_rule: how lane changes are labelled (``hybrid.data.recorded.lane_change_labels.LabelRule``).
         heading_min_speed: below this speed the heading is held [m/s].
 
     Returns:
@@ -466,7 +533,8 @@ def read_highd(
         "neighbour_slots": list(NEIGHBOUR_SLOTS),
         "neighbour_tracks": "recorded: nb*_tracked/track_* are the recorded positions (the truth columns)",
         "label_rule": rule._asdict(),
-        "labels": "mode = label = KEEP/CHANGE derived from the recorded lane changes (hybrid.data.recorded.common)",
+        "labels": "mode = label = KEEP/CHANGE derived from the recorded lane changes "
+                  "(hybrid.data.recorded.lane_change_labels)",
         "carriageways": carriageways,
         "import_summary": summary,
     }

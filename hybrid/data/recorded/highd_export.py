@@ -27,48 +27,48 @@ the truth columns; a slot that disappears and comes back gets a new track). Layo
   columns are body-frame) and flip sign with the axes; accelerations are central differences of the velocities.
 * Lanes: ``laneId`` is highD's numbering (1 above the first upper marking, increasing with y; direction 1
   ``laneId = lane + 2``, direction 2 ``laneId = n_upper + n_lower - lane`` with lane 0 the right lane in the
-  direction of travel), of the centre as written, with
-  ``hybrid.data.recorded.common.lane_of`` (a centre on a marking is in
-  the lane to its left; a centre off the carriageway is in its outermost lane), so the import finds no
-  disagreement between ``laneId`` and the markings.
+  direction of travel), of the centre as written, with ``hybrid.data.recorded.lanes.lane_of`` (a centre on a
+  marking is in the lane to its left; a centre off the carriageway is in its outermost lane), so the import
+  finds no disagreement between ``laneId`` and the markings.
 * Neighbours: ``precedingId, followingId, left/right Preceding/Alongside/FollowingId`` of every track from the
-  positions of all vehicles of its frame (``hybrid.data.recorded.common.neighbours_from_positions``; left = toward the
-  higher lane index, as highD's left in the direction of travel), 0 where none. ``dhw`` is the bumper-to-bumper
-  gap to the preceding vehicle (at least one unit of the last written decimal, so it never reads as the
-  sentinel), ``thw = dhw / |xVelocity|``, ``ttc = dhw / (closing speed)`` while closing in, ``precedingXVelocity``
-  the preceding vehicle's ``xVelocity``; all 0 where undefined (highD's sentinels). tracksMeta's ``minDHW,
-  minTHW, minTTC`` are -1 where undefined; ``numLaneChanges`` counts changes of ``laneId``; ``class`` is
-  ``vehicle_class``. ``frontSightDistance`` and ``backSightDistance`` are measured to the ends of the section
-  ``[0, section_length]`` that holds every box.
+  positions of all vehicles of its frame (``hybrid.data.recorded.neighbours.neighbours_from_positions``; left =
+  toward the higher lane index, as highD's left in the direction of travel), 0 where none. ``dhw`` is the
+  bumper-to-bumper gap to the preceding vehicle (at least one unit of the last written decimal, so it never reads as
+  the sentinel), ``thw = dhw / |xVelocity|``, ``ttc = dhw / (closing speed)`` while closing in,
+  ``precedingXVelocity`` the preceding vehicle's ``xVelocity``; all 0 where undefined (highD's sentinels).
+  tracksMeta's ``minDHW, minTHW, minTTC`` are -1 where undefined; ``numLaneChanges`` counts changes of ``laneId``;
+  ``class`` is ``vehicle_class``. ``frontSightDistance`` and ``backSightDistance`` are measured to the ends of the
+  section ``[0, section_length]`` that holds every box.
 * Precision: every float is written with ``decimals`` decimals (2 by default, as highD's files), positions
   rounded after the box size, so the centres, velocities and sizes an import reads are within half a unit of
   the last decimal (5 mm, 5 mm/s at 2 decimals) of the dataset's values, plus the float32 rounding of its
   columns (about 1e-4 m at 1 km). Lane markings are written exactly (shortest round-trip repr).
-* What does not come back: highD records the velocity, not the heading, so an import's heading is the direction
-  of motion and its body-frame velocity is the speed with zero side slip
-  (``hybrid.data.recorded.common.ego_kinematics``);
-  the road-frame velocity round-trips. Modes and labels are not part of highD (an import derives KEEP/CHANGE from
-  the lane changes). The sidecar ``XX_hybridIntent.json`` (schema ``SCHEMA``, version ``SCHEMA_VERSION``; highD
-  tools ignore it) maps every track id back to its episode and slot and records the layout and the options.
+* What does not come back: highD records the velocity, not the heading, so an import's heading is the direction of
+  motion and its body-frame velocity is the speed with zero side slip
+  (``hybrid.data.recorded.kinematics.ego_kinematics``); the road-frame velocity round-trips. Modes and labels are
+  not part of highD (an import derives KEEP/CHANGE from the lane changes). The sidecar ``XX_hybridIntent.json``
+  (schema ``SCHEMA``, version ``SCHEMA_VERSION``; highD tools ignore it) maps every track id back to its episode and
+  slot and records the layout and the options.
 
-The files are written atomically (temporary files in the folder, then renamed; ``XX_tracks.csv``, by which
-readers find a recording, last).
+The files are written all or nothing (each to a temporary file in the folder, then all renamed;
+``XX_tracks.csv``, by which readers find a recording, last), with the permissions the umask gives.
 """
 
 from __future__ import annotations
 
 import json
 import math
-import os
-import tempfile
 from pathlib import Path
 from typing import NamedTuple
 
 import numpy as np
 
-from hybrid.data.dataset import Dataset, neighbour_column
-from hybrid.data.recorded.common import episode_gradient, episode_starts, lane_of, neighbours_from_positions
+from hybrid.data.dataset import NEIGHBOUR_LENGTH, NEIGHBOUR_WIDTH, Dataset, neighbour_column
+from hybrid.data.files import atomic_write
+from hybrid.data.recorded.episodes import episode_gradient, episode_starts
 from hybrid.data.recorded.highd import NEIGHBOUR_ID_COLUMNS
+from hybrid.data.recorded.lanes import lane_of
+from hybrid.data.recorded.neighbours import neighbours_from_positions
 
 SCHEMA = "hybrid-intent/highd-export"
 SCHEMA_VERSION = 1
@@ -196,15 +196,14 @@ def _vehicle_rows(dataset: Dataset, ego_size, neighbour_size):
     return table
 
 
-def _atomic_text(path: Path, text: str) -> Path:
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=".tmp-", suffix=path.suffix)
-    with os.fdopen(fd, "w", newline="") as handle:
-        handle.write(text)
-    return Path(tmp)
-
-
 def _fmt(value: float) -> str:
     return np.format_float_positional(float(value), trim="-")
+
+
+def _rounded(values, decimals: int) -> np.ndarray:
+    """``values`` rounded to ``decimals`` decimals, as written (``+ 0.0``: no ``-0.00`` in the files)."""
+    scale = 10.0**decimals
+    return np.round(np.asarray(values, np.float64) * scale) / scale + 0.0
 
 
 def write_highd(
@@ -233,7 +232,8 @@ def write_highd(
         decimals: decimals of every float written (highD writes 2).
         ego_size: ego ``(length, width)`` [m]; default the episode columns ``length``, ``width`` if the dataset
             has them (first episode), else ``dynamics.params.VehicleParams``'s box.
-        neighbour_size: neighbours' ``(length, width)`` [m]; default ``hybrid.sim.simulator.SimulatorConfig``'s.
+        neighbour_size: neighbours' ``(length, width)`` [m]; default ``hybrid.data.dataset.NEIGHBOUR_LENGTH``,
+            ``NEIGHBOUR_WIDTH`` (the simulator's neighbours).
         vehicle_class: tracksMeta ``class`` of every track (``"Car"`` or ``"Truck"``).
         gap_frames: empty frames between two episodes.
         recording_meta: overrides of ``DEFAULT_RECORDING_META``.
@@ -248,11 +248,61 @@ def write_highd(
             frames not ``dt`` apart, or a vehicle driving backwards.
         FileExistsError: the recording's files exist and ``overwrite`` is False.
     """
-    import pandas as pd
+    fields = _check_arguments(dataset, recording_id, driving_direction, decimals, gap_frames, vehicle_class,
+                              recording_meta)
+    ego_size, neighbour_size = _vehicle_sizes(dataset, ego_size, neighbour_size)
+    _check_time_steps(dataset)
+    dt = dataset.dt
+    frame_rate = float(np.round(1.0 / dt, 9))
+    v = _vehicle_rows(dataset, ego_size, neighbour_size)
+    track_starts = episode_starts(v["track"])
+    counts = np.diff(np.r_[track_starts, len(v["track"])])
+    first_frame = 1 + np.r_[0, np.cumsum(dataset.episodes["n_frames"] + gap_frames)[:-1]].astype(np.int64)
+    frame = first_frame[v["episode_index"]] + np.asarray(dataset.frames["frame"], np.int64)[v["row"]]
+    _check_forward(dataset, v)
+    image = _image(v, dataset.road, driving_direction, decimals, ego_size, neighbour_size)
+    track_id = (v["track"] + 1).astype(np.int64)
+    headways = _headways(frame, track_id, image, int(dataset.road.n_lanes), decimals)
+    tracks = _tracks_table(frame, track_id, image, headways, track_starts, dt, decimals)
+    tracks_meta, travelled = _tracks_meta_table(frame, track_id, image, headways, track_starts, counts,
+                                                vehicle_class, driving_direction, decimals)
+    n_frames_total = int(first_frame[-1] + dataset.episodes["n_frames"][-1] - 1)
+    recording = _recording_meta_table(recording_id, frame_rate, fields, image, n_frames_total, travelled, counts,
+                                      vehicle_class, decimals)
+    track_table = _track_table(dataset, v, track_id, frame, track_starts, counts)
+    sidecar = {
+        "schema": SCHEMA,
+        "schema_version": SCHEMA_VERSION,
+        "recording_id": int(recording_id),
+        "frame_rate": frame_rate,
+        "driving_direction": int(driving_direction),
+        "decimals": int(decimals),
+        "px_offset": image.px_offset,
+        "gap_frames": int(gap_frames),
+        "ego_size": list(ego_size),
+        "neighbour_size": list(neighbour_size),
+        "upper_lane_markings": image.upper.tolist(),
+        "lower_lane_markings": image.lower.tolist(),
+        "episodes": {
+            "episode": dataset.episodes["episode"].tolist(),
+            "first_frame": first_frame.tolist(),
+            "n_frames": dataset.episodes["n_frames"].tolist(),
+        },
+        "tracks": {k: track_table[k].tolist() for k in ("id", "episode", "slot")},
+        "source": {"source": dataset.meta.get("source"), "dt": dt, "road": dataset.meta["road"],
+                   "n_neighbours": dataset.n_neighbours},
+    }
+    paths = _write_recording(folder, recording_id, tracks, tracks_meta, recording, sidecar, decimals, overwrite)
+    return HighDExport(
+        paths["tracks.csv"], paths["tracksMeta.csv"], paths["recordingMeta.csv"], paths["hybridIntent.json"],
+        track_table, first_frame, frame_rate, image.px_offset, (image.upper, image.lower),
+    )
 
-    from dynamics.params import VehicleParams
-    from hybrid.sim.simulator import SimulatorConfig
 
+def _check_arguments(dataset, recording_id, driving_direction, decimals, gap_frames, vehicle_class,
+                     recording_meta) -> dict:
+    """``write_highd``'s arguments, checked; returns the recordingMeta fields (``DEFAULT_RECORDING_META`` with
+    ``recording_meta``'s overrides)."""
     if not isinstance(dataset, Dataset):
         raise TypeError(f"dataset must be a hybrid.data.dataset.Dataset, got {type(dataset).__name__}")
     if dataset.n_frames == 0:
@@ -271,10 +321,16 @@ def write_highd(
     unknown = sorted(set(extra) - set(DEFAULT_RECORDING_META))
     if unknown:
         raise ValueError(f"recording_meta may set {sorted(DEFAULT_RECORDING_META)}, not {unknown}")
-    fields = {**DEFAULT_RECORDING_META, **extra}
     road = dataset.road
     if not (int(road.n_lanes) >= 1 and math.isfinite(road.lane_width) and road.lane_width > 0):
         raise ValueError(f"the dataset's road must have lanes of positive width, got {dataset.meta['road']!r}")
+    return {**DEFAULT_RECORDING_META, **extra}
+
+
+def _vehicle_sizes(dataset: Dataset, ego_size, neighbour_size) -> tuple[tuple, tuple]:
+    """``(ego_size, neighbour_size)``, each ``(length, width)`` [m], the defaults filled in, checked."""
+    from dynamics.params import VehicleParams
+
     if ego_size is None:
         if "length" in dataset.episodes and "width" in dataset.episodes:
             ego_size = (dataset.episodes["length"][0], dataset.episodes["width"][0])
@@ -282,15 +338,14 @@ def write_highd(
             vehicle = VehicleParams()
             ego_size = (vehicle.length, vehicle.width)
     if neighbour_size is None:
-        config = SimulatorConfig()
-        neighbour_size = (config.neighbour_length, config.neighbour_width)
-    ego_size = _check_size(ego_size, "ego_size")
-    neighbour_size = _check_size(neighbour_size, "neighbour_size")
+        neighbour_size = (NEIGHBOUR_LENGTH, NEIGHBOUR_WIDTH)
+    return _check_size(ego_size, "ego_size"), _check_size(neighbour_size, "neighbour_size")
 
+
+def _check_time_steps(dataset: Dataset) -> None:
+    """The frames of every episode must be ``dt`` apart."""
     dt = dataset.dt
-    frame_rate = float(np.round(1.0 / dt, 9))
-    bounds = dataset.episode_bounds
-    starts = bounds[:-1]
+    starts = dataset.episode_bounds[:-1]
     time = np.asarray(dataset.frames["time"], np.float64)
     step = np.diff(time)
     inside = np.ones(len(step), bool)
@@ -303,13 +358,9 @@ def write_highd(
             f"{dataset.frames['episode'][r]}), not by dt = {dt:.6g} s; highD frames are equally spaced"
         )
 
-    v = _vehicle_rows(dataset, ego_size, neighbour_size)
-    track_starts = episode_starts(v["track"])
-    n_tracks = len(track_starts)
-    counts = np.diff(np.r_[track_starts, len(v["track"])])
-    first_frame = 1 + np.r_[0, np.cumsum(dataset.episodes["n_frames"] + gap_frames)[:-1]].astype(np.int64)
-    local = np.asarray(dataset.frames["frame"], np.int64)
-    frame = first_frame[v["episode_index"]] + local[v["row"]]
+
+def _check_forward(dataset: Dataset, v: dict) -> None:
+    """No vehicle may drive backwards (a highD carriageway has one direction of travel)."""
     backwards = np.flatnonzero(v["vx"] < -0.1)
     if len(backwards):
         b = backwards[0]
@@ -320,20 +371,41 @@ def write_highd(
             f"{dataset.frames['episode'][r]}); a highD carriageway has one direction of travel"
         )
 
-    # ----- geometry: markings, sizes, positions as written ----------------------------------------------------
+
+class _Image(NamedTuple):
+    """The vehicle rows as written, in the image frame (module docstring): lane markings ``upper, lower`` [m],
+    box sizes ``length, width`` and upper-left corners ``x, y`` [m] (rounded), the centre as an importer reads it
+    (``x_read`` in the image, ``px_read`` in the road frame) [m], ``lane`` and ``lane_id``, velocities [m/s],
+    ``sign`` (-1 on the upper carriageway) and ``px_offset`` [m]."""
+
+    upper: np.ndarray
+    lower: np.ndarray
+    length: np.ndarray
+    width: np.ndarray
+    x: np.ndarray
+    y: np.ndarray
+    x_read: np.ndarray
+    px_read: np.ndarray
+    lane: np.ndarray
+    lane_id: np.ndarray
+    x_velocity: np.ndarray
+    y_velocity: np.ndarray
+    vx: np.ndarray
+    vy: np.ndarray
+    sign: float
+    px_offset: float
+
+
+def _image(v: dict, road, driving_direction: int, decimals: int, ego_size, neighbour_size) -> _Image:
+    """The markings, boxes, positions and lanes as written, from the vehicle rows ``v`` (``_vehicle_rows``)."""
     n_lanes, lane_width = int(road.n_lanes), float(road.lane_width)
     upper = MARGIN + lane_width * np.arange(n_lanes + 1)
     lower = upper[-1] + MEDIAN + lane_width * np.arange(n_lanes + 1)
     # the markings as an importer parses them
     upper = np.array([float(_fmt(m)) for m in upper])
     lower = np.array([float(_fmt(m)) for m in lower])
-    scale = 10.0**decimals
-
-    def rounded(values):
-        return np.round(np.asarray(values, np.float64) * scale) / scale + 0.0  # + 0.0: no "-0.00" in the files
-
-    length = rounded(v["length"])
-    width = rounded(v["width"])
+    length = _rounded(v["length"], decimals)
+    width = _rounded(v["width"], decimals)
     if np.any(length <= 0) or np.any(width <= 0):
         raise ValueError(f"vehicle sizes {ego_size}, {neighbour_size} round to 0 at {decimals} decimals")
     up = driving_direction == 1
@@ -346,55 +418,85 @@ def write_highd(
         x_shift = float(math.ceil(-np.min(v["px"] - 0.5 * length)))
         x_centre = v["px"] + x_shift
         y_centre = lower[-1] - v["py"]
-    x = rounded(x_centre - 0.5 * length)
-    y = rounded(y_centre - 0.5 * width)
+    x = _rounded(x_centre - 0.5 * length, decimals)
+    y = _rounded(y_centre - 0.5 * width, decimals)
     x_read = x + 0.5 * length
     y_read = y + 0.5 * width
-    px_read = sign * x_read
     py_read = (y_read - upper[0]) if up else (lower[-1] - y_read)
     boundaries = (upper - upper[0]) if up else (lower[-1] - lower[::-1])
     lane = lane_of(py_read, boundaries)
     lane_id = lane + 2 if up else len(upper) + len(lower) - lane
-    x_velocity = rounded(sign * v["vx"])
-    y_velocity = rounded(-sign * v["vy"])
-    x_acceleration = rounded(sign * episode_gradient(v["vx"], track_starts, dt))
-    y_acceleration = rounded(-sign * episode_gradient(v["vy"], track_starts, dt))
-    section = float(math.ceil(np.max(x + length)))
-    front_sight = rounded(section - x_read if not up else x_read)
-    back_sight = rounded(x_read if not up else section - x_read)
+    return _Image(
+        upper, lower, length, width, x, y, x_read, sign * x_read, lane, lane_id,
+        _rounded(sign * v["vx"], decimals), _rounded(-sign * v["vy"], decimals), v["vx"], v["vy"], sign,
+        x_shift if not up else -x_shift,
+    )
 
-    # ----- neighbours and headways -------------------------------------------------------------------------------
-    track_id = (v["track"] + 1).astype(np.int64)
-    neighbour_rows = neighbours_from_positions(frame, lane, px_read, length, n_lanes)
+
+class _Headways(NamedTuple):
+    """Per vehicle row: neighbour track ``ids`` ``[N, 8]`` (0 = none) and, to the preceding vehicle, ``dhw``
+    [m], ``thw``, ``ttc`` [s] and ``preceding_velocity`` [m/s] (0 where undefined, highD's sentinel)."""
+
+    ids: np.ndarray
+    dhw: np.ndarray
+    thw: np.ndarray
+    ttc: np.ndarray
+    preceding_velocity: np.ndarray
+
+
+def _headways(frame: np.ndarray, track_id: np.ndarray, image: _Image, n_lanes: int, decimals: int) -> _Headways:
+    """Neighbours of every vehicle row among the vehicles of its frame, and the headways to the preceding one."""
+    neighbour_rows = neighbours_from_positions(frame, image.lane, image.px_read, image.length, n_lanes)
     ids = np.where(neighbour_rows >= 0, track_id[np.maximum(neighbour_rows, 0)], 0)
     preceding = neighbour_rows[:, 0]
     has_preceding = preceding >= 0
     p = np.maximum(preceding, 0)
-    unit = 1.0 / scale
+    unit = 1.0 / 10.0**decimals
+    length, px_read, x_velocity = image.length, image.px_read, image.x_velocity
     gap = (px_read[p] - 0.5 * length[p]) - (px_read + 0.5 * length)
-    dhw = np.where(has_preceding, np.maximum(rounded(gap), unit), 0.0)
+    dhw = np.where(has_preceding, np.maximum(_rounded(gap, decimals), unit), 0.0)
     speed = np.abs(x_velocity)
     thw = np.where(has_preceding & (speed > 0), dhw / np.where(speed > 0, speed, 1.0), 0.0)
     closing = speed - np.abs(x_velocity[p])
     ttc = np.where(has_preceding & (closing > 0), dhw / np.where(closing > 0, closing, 1.0), 0.0)
-    thw, ttc = rounded(thw), rounded(ttc)
+    thw, ttc = _rounded(thw, decimals), _rounded(ttc, decimals)
     thw = np.where(has_preceding & (speed > 0), np.maximum(thw, unit), 0.0)
     ttc = np.where(has_preceding & (closing > 0), np.maximum(ttc, unit), 0.0)
     preceding_velocity = np.where(has_preceding, x_velocity[p], 0.0)
+    return _Headways(ids, dhw, thw, ttc, preceding_velocity)
 
-    tracks = pd.DataFrame(
+
+def _tracks_table(frame, track_id, image: _Image, headways: _Headways, track_starts, dt: float, decimals: int):
+    """``XX_tracks.csv``: one row per vehicle and frame, highD's 25 columns."""
+    import pandas as pd
+
+    up = image.sign < 0
+    x_acceleration = _rounded(image.sign * episode_gradient(image.vx, track_starts, dt), decimals)
+    y_acceleration = _rounded(-image.sign * episode_gradient(image.vy, track_starts, dt), decimals)
+    section = float(math.ceil(np.max(image.x + image.length)))
+    x_read = image.x_read
+    front_sight = _rounded(section - x_read if not up else x_read, decimals)
+    back_sight = _rounded(x_read if not up else section - x_read, decimals)
+    return pd.DataFrame(
         {
-            "frame": frame, "id": track_id, "x": x, "y": y, "width": length, "height": width,
-            "xVelocity": x_velocity, "yVelocity": y_velocity, "xAcceleration": x_acceleration,
-            "yAcceleration": y_acceleration, "frontSightDistance": front_sight, "backSightDistance": back_sight,
-            "dhw": dhw, "thw": thw, "ttc": ttc, "precedingXVelocity": preceding_velocity,
-            **{name: ids[:, i] for i, name in enumerate(NEIGHBOUR_ID_COLUMNS)},
-            "laneId": lane_id,
+            "frame": frame, "id": track_id, "x": image.x, "y": image.y, "width": image.length,
+            "height": image.width, "xVelocity": image.x_velocity, "yVelocity": image.y_velocity,
+            "xAcceleration": x_acceleration, "yAcceleration": y_acceleration, "frontSightDistance": front_sight,
+            "backSightDistance": back_sight, "dhw": headways.dhw, "thw": headways.thw, "ttc": headways.ttc,
+            "precedingXVelocity": headways.preceding_velocity,
+            **{name: headways.ids[:, i] for i, name in enumerate(NEIGHBOUR_ID_COLUMNS)},
+            "laneId": image.lane_id,
         },
         columns=list(TRACKS_HEADER),
     )
 
-    # ----- per track ---------------------------------------------------------------------------------------------
+
+def _tracks_meta_table(frame, track_id, image: _Image, headways: _Headways, track_starts, counts, vehicle_class,
+                       driving_direction: int, decimals: int):
+    """``(XX_tracksMeta.csv`` table, one row per track with highD's 16 columns; ``[K]`` distance each track
+    travelled [m])."""
+    import pandas as pd
+
     def per_track(values, how):
         return np.array([how(values[s : s + c]) for s, c in zip(track_starts, counts, strict=True)])
 
@@ -402,32 +504,41 @@ def write_highd(
         values = values[values > 0]
         return float(values.min()) if len(values) else -1.0
 
-    travelled = per_track(sign * x_read, lambda a: abs(a[-1] - a[0]))
-    lane_changes = per_track(lane_id, lambda a: int(np.sum(a[1:] != a[:-1])))
+    speed = np.abs(image.x_velocity)
+    travelled = per_track(image.sign * image.x_read, lambda a: abs(a[-1] - a[0]))
+    lane_changes = per_track(image.lane_id, lambda a: int(np.sum(a[1:] != a[:-1])))
     meta = pd.DataFrame(
         {
             "id": track_id[track_starts],
-            "width": length[track_starts],
-            "height": width[track_starts],
+            "width": image.length[track_starts],
+            "height": image.width[track_starts],
             "initialFrame": frame[track_starts],
             "finalFrame": frame[track_starts + counts - 1],
             "numFrames": counts,
             "class": vehicle_class,
             "drivingDirection": driving_direction,
-            "traveledDistance": rounded(travelled),
+            "traveledDistance": _rounded(travelled, decimals),
             "minXVelocity": per_track(speed, np.min),
             "maxXVelocity": per_track(speed, np.max),
-            "meanXVelocity": rounded(per_track(speed, np.mean)),
-            "minDHW": per_track(dhw, min_or_minus_one),
-            "minTHW": per_track(thw, min_or_minus_one),
-            "minTTC": per_track(ttc, min_or_minus_one),
+            "meanXVelocity": _rounded(per_track(speed, np.mean), decimals),
+            "minDHW": per_track(headways.dhw, min_or_minus_one),
+            "minTHW": per_track(headways.thw, min_or_minus_one),
+            "minTTC": per_track(headways.ttc, min_or_minus_one),
             "numLaneChanges": lane_changes,
         },
         columns=list(TRACKS_META_HEADER),
     )
-    n_frames_total = int(first_frame[-1] + dataset.episodes["n_frames"][-1] - 1)
+    return meta, travelled
+
+
+def _recording_meta_table(recording_id, frame_rate: float, fields: dict, image: _Image, n_frames_total: int,
+                          travelled, counts, vehicle_class: str, decimals: int):
+    """``XX_recordingMeta.csv``: one row, highD's 15 columns."""
+    import pandas as pd
+
+    n_tracks = len(counts)
     n_cars = n_tracks if vehicle_class == "Car" else 0
-    recording = pd.DataFrame(
+    return pd.DataFrame(
         {
             "id": [int(recording_id)],
             "frameRate": [_fmt(frame_rate)],
@@ -442,13 +553,18 @@ def write_highd(
             "numVehicles": [n_tracks],
             "numCars": [n_cars],
             "numTrucks": [n_tracks - n_cars],
-            "upperLaneMarkings": [";".join(_fmt(m) for m in upper)],
-            "lowerLaneMarkings": [";".join(_fmt(m) for m in lower)],
+            "upperLaneMarkings": [";".join(_fmt(m) for m in image.upper)],
+            "lowerLaneMarkings": [";".join(_fmt(m) for m in image.lower)],
         },
         columns=list(RECORDING_META_HEADER),
     )
-    px_offset = x_shift if not up else -x_shift
-    track_table = pd.DataFrame(
+
+
+def _track_table(dataset: Dataset, v: dict, track_id, frame, track_starts, counts):
+    """``HighDExport.tracks``: where each track comes from (episode, slot, first dataset row) and its frames."""
+    import pandas as pd
+
+    return pd.DataFrame(
         {
             "id": track_id[track_starts],
             "episode": dataset.episodes["episode"][v["episode_index"][track_starts]],
@@ -458,29 +574,12 @@ def write_highd(
             "first_row": v["row"][track_starts],
         }
     )
-    sidecar = {
-        "schema": SCHEMA,
-        "schema_version": SCHEMA_VERSION,
-        "recording_id": int(recording_id),
-        "frame_rate": frame_rate,
-        "driving_direction": int(driving_direction),
-        "decimals": int(decimals),
-        "px_offset": px_offset,
-        "gap_frames": int(gap_frames),
-        "ego_size": list(ego_size),
-        "neighbour_size": list(neighbour_size),
-        "upper_lane_markings": upper.tolist(),
-        "lower_lane_markings": lower.tolist(),
-        "episodes": {
-            "episode": dataset.episodes["episode"].tolist(),
-            "first_frame": first_frame.tolist(),
-            "n_frames": dataset.episodes["n_frames"].tolist(),
-        },
-        "tracks": {k: track_table[k].tolist() for k in ("id", "episode", "slot")},
-        "source": {"source": dataset.meta.get("source"), "dt": dt, "road": dataset.meta["road"],
-                   "n_neighbours": dataset.n_neighbours},
-    }
 
+
+def _write_recording(folder, recording_id, tracks, tracks_meta, recording, sidecar: dict, decimals: int,
+                     overwrite: bool) -> dict:
+    """Write the recording's four files, ``XX_tracks.csv`` last (readers find a recording by it); returns their
+    paths by kind (``"tracks.csv"``, ...)."""
     folder = Path(folder)
     folder.mkdir(parents=True, exist_ok=True)
     prefix = f"{int(recording_id):02d}"
@@ -491,22 +590,26 @@ def write_highd(
         raise FileExistsError(f"highD recording {prefix} exists in {folder} ({existing}); pass overwrite=True")
     float_format = f"%.{int(decimals)}f"
     texts = {
-        "tracksMeta.csv": meta.to_csv(index=False, float_format=float_format, lineterminator="\n"),
+        "tracksMeta.csv": tracks_meta.to_csv(index=False, float_format=float_format, lineterminator="\n"),
         "recordingMeta.csv": recording.to_csv(index=False, float_format=float_format, lineterminator="\n"),
         "hybridIntent.json": json.dumps(sidecar, indent=1) + "\n",
         "tracks.csv": tracks.to_csv(index=False, float_format=float_format, lineterminator="\n"),
     }
-    temporary = {}
-    try:
-        for kind, text in texts.items():
-            temporary[kind] = _atomic_text(paths[kind], text)
-        for kind in texts:  # tracks.csv last: readers find a recording by it
-            os.replace(temporary.pop(kind), paths[kind])
-    finally:
-        for tmp in temporary.values():
-            if tmp.exists():
-                tmp.unlink()
-    return HighDExport(
-        paths["tracks.csv"], paths["tracksMeta.csv"], paths["recordingMeta.csv"], paths["hybridIntent.json"],
-        track_table, first_frame, frame_rate, px_offset, (upper, lower),
-    )
+    _write_together([(paths[kind], texts[kind]) for kind in reversed(texts)])
+    return paths
+
+
+def _write_together(files: list[tuple[Path, str]]) -> None:
+    """Write ``[(path, text), ...]`` all or nothing: every text goes to its temporary file
+    (``hybrid.data.files.atomic_write``) before any is renamed over its path; the renames go from the last file
+    to the first, so the first appears last. A failed write leaves no file changed."""
+    if not files:
+        return
+    (path, text), rest = files[0], files[1:]
+
+    def write(tmp):
+        with open(tmp, "w", newline="") as handle:
+            handle.write(text)
+        _write_together(rest)
+
+    atomic_write(path, write)

@@ -7,7 +7,7 @@ with ``Space_Hdwy``/``Time_Hdwy`` for ``Space_Headway``/``Time_Headway``; extra 
 per vehicle track. Conversion to the toolkit's road frame (x along the direction of travel, y to the left of
 the right edge, lane 0 the rightmost lane):
 
-* Units: feet to metres (``hybrid.data.recorded.common.FEET``).
+* Units: feet to metres (``FEET``).
 * Centre: ``Local_Y`` is the front centre along the road, so ``px = (Local_Y - v_Length / 2) * FEET``;
   ``Local_X`` is measured from the left edge, so ``py = n_lanes * lane_width - Local_X * FEET`` (the lateral
   coordinate of the front centre is taken as the centre's: the heading is small).
@@ -31,19 +31,19 @@ the right edge, lane 0 the rightmost lane):
   ``smoothing_window`` seconds rounded to an odd number of frames, polynomial order 2, ``mode="interp"``) or,
   with ``smoothing="moving_average"``, a centred moving average (``scipy.ndimage.uniform_filter1d``, edges
   repeated). The smoothed positions are stored; velocities (road frame) and accelerations are their central
-  differences, and heading, body velocities and yaw rate follow
-  (``hybrid.data.recorded.common``). ``smoothing=None`` keeps
-  the raw positions. The recorded ``v_Vel`` and ``v_Acc`` are kept in ``recorded_speed``, ``recorded_accel``.
+  differences, and heading, body velocities and yaw rate follow (``hybrid.data.recorded.kinematics``).
+  ``smoothing=None`` keeps the raw positions. The recorded ``v_Vel`` and ``v_Acc`` are kept in
+  ``recorded_speed``, ``recorded_accel``.
 * Neighbours: NGSIM records none in adjacent lanes, so all eight slots of
-  ``hybrid.data.recorded.common.NEIGHBOUR_SLOTS``
-  are computed from lanes and smoothed positions at each instant
-  (``hybrid.data.recorded.common.neighbours_from_positions``)
-  among the mainline rows of the same file, short tracks included. The tracked columns are the same values.
+  ``hybrid.data.recorded.neighbours.NEIGHBOUR_SLOTS`` are computed from lanes and smoothed positions at each
+  instant (``hybrid.data.recorded.neighbours.neighbours_from_positions``) among the mainline rows of the same
+  file, short tracks included. The tracked columns are the same values.
 * Sentinels: ``Space_Headway`` and ``Time_Headway`` 0 (no leader) and ``Time_Headway`` 9999.99 (own speed
   zero) become NaN in ``dhw`` [m] and ``thw`` [s].
 
 Extra episode columns: ``vehicle_id, run, vehicle_class`` (``Motorcycle``, ``Car``, ``Truck``), ``length``,
-``width`` [m], ``start_time`` [s], ``location``; lane-change columns as in ``hybrid.data.recorded.common``.
+``width`` [m], ``start_time`` [s], ``location``; lane-change columns as in
+``hybrid.data.recorded.lane_change_labels``.
 """
 
 from __future__ import annotations
@@ -57,25 +57,20 @@ from pathlib import Path
 import numpy as np
 
 from hybrid.data.dataset import Dataset
-from hybrid.data.recorded.common import (
-    FEET,
-    NEIGHBOUR_SLOTS,
-    Column,
+from hybrid.data.recorded.episodes import episode_gradient, min_frames
+from hybrid.data.recorded.frame_columns import concatenate_columns, ego_frame_columns, select_rows
+from hybrid.data.recorded.kinematics import ego_kinematics
+from hybrid.data.recorded.lane_change_labels import (
     LabelRule,
-    concatenate_columns,
-    detect_lane_changes,
-    ego_frame_columns,
-    ego_kinematics,
-    episode_gradient,
     episode_lane_change_columns,
     kept_rows_summary,
-    min_frames,
-    neighbour_columns,
-    neighbours_from_positions,
-    read_table,
-    row_location,
-    select_rows,
+    label_lane_changes,
 )
+from hybrid.data.recorded.neighbours import NEIGHBOUR_SLOTS, neighbour_columns, neighbours_from_positions
+from hybrid.data.recorded.tables import Column, read_table, row_location
+
+FEET = 0.3048
+"""Metres per foot (NGSIM's unit of length)."""
 
 NATIVE_COLUMNS = (
     Column("Vehicle_ID", "int"),
@@ -170,7 +165,9 @@ def _smooth(values, starts, counts, method, window, polyorder):
     return out
 
 
-def _read_file(path, session, options):
+def _read_trajectories(path, options):
+    """The file's table (CSV export or native text), its rows of the location asked for (a CSV's ``Location``
+    column); returns ``(table, header, location, summary)``."""
     header = _is_csv(path) if options["file_format"] == "auto" else options["file_format"] == "csv"
     if header:
         table = read_table(path, CSV_COLUMNS, what="NGSIM trajectory (CSV)", aliases=CSV_ALIASES)
@@ -192,23 +189,29 @@ def _read_file(path, session, options):
         table = table[keep]
     else:
         summary["rows_other_location"] = 0
-    n_lanes = options["n_lanes"]
-    if n_lanes is None:
-        if location not in MAINLINE_LANES:
-            raise ValueError(
-                f"{path}: cannot tell the number of mainline lanes: location is {location!r}; pass location= "
-                f"(one of {sorted(MAINLINE_LANES)}) or n_lanes="
-            )
-        n_lanes = MAINLINE_LANES[location]
+    return table, header, location, summary
 
+
+def _mainline_lanes(path, location, n_lanes) -> int:
+    """``n_lanes`` if given, else the number of mainline lanes of ``location``."""
+    if n_lanes is not None:
+        return n_lanes
+    if location not in MAINLINE_LANES:
+        raise ValueError(
+            f"{path}: cannot tell the number of mainline lanes: location is {location!r}; pass location= "
+            f"(one of {sorted(MAINLINE_LANES)}) or n_lanes="
+        )
+    return MAINLINE_LANES[location]
+
+
+def _sorted_rows(path, table, header: bool) -> tuple[np.ndarray, dict]:
+    """``(file_row [N], columns)``: the rows sorted by vehicle then time, with their rows in the file; checked:
+    vehicle ids in ``[0, 10^6)``, positive sizes."""
     file_row = table.index.to_numpy()
-    vehicle = table["Vehicle_ID"].to_numpy()
-    clock = table["Global_Time"].to_numpy()
-    order = np.lexsort((clock, vehicle))
-    file_row, vehicle, clock = file_row[order], vehicle[order], clock[order]
+    order = np.lexsort((table["Global_Time"].to_numpy(), table["Vehicle_ID"].to_numpy()))
+    file_row = file_row[order]
     col = {name: table[name].to_numpy()[order] for name in table.columns if name != "Location"}
-    frame_id = col["Frame_ID"]
-
+    vehicle = col["Vehicle_ID"]
     bad = np.flatnonzero((vehicle < 0) | (vehicle >= EPISODE_SESSION_FACTOR))
     if len(bad):
         r = bad[0]
@@ -220,9 +223,14 @@ def _read_file(path, session, options):
             r = bad[0]
             raise ValueError(f"{row_location(path, file_row[r], header)}, column {name!r}: {col[name][r]!r} is not a "
                              "positive size [ft]")
+    return file_row, col
 
-    same_vehicle = vehicle[1:] == vehicle[:-1]
-    repeat = np.flatnonzero(same_vehicle & (clock[1:] == clock[:-1]))
+
+def _drop_repeated_rows(path, header: bool, file_row: np.ndarray, col: dict) -> tuple[np.ndarray, dict, int]:
+    """The rows without exact repeats of a vehicle at one instant (``(file_row, columns, rows dropped)``); a
+    repeat with other values is an error."""
+    vehicle, clock = col["Vehicle_ID"], col["Global_Time"]
+    repeat = np.flatnonzero((vehicle[1:] == vehicle[:-1]) & (clock[1:] == clock[:-1]))
     drop = np.zeros(len(vehicle), bool)
     for r in repeat:
         differing = [n for n, v in col.items() if not (v[r] == v[r + 1] or (v[r] != v[r] and v[r + 1] != v[r + 1]))]
@@ -233,17 +241,18 @@ def _read_file(path, session, options):
                 "instant"
             )
         drop[r + 1] = True
-    summary["duplicate_rows_dropped"] = int(drop.sum())
     if drop.any():
         keep = ~drop
-        file_row, vehicle, clock, frame_id = file_row[keep], vehicle[keep], clock[keep], frame_id[keep]
-        col = {n: v[keep] for n, v in col.items()}
-        same_vehicle = vehicle[1:] == vehicle[:-1]
+        file_row, col = file_row[keep], {n: v[keep] for n, v in col.items()}
+    return file_row, col, int(drop.sum())
 
-    period = options["frame_period_ms"]
+
+def _check_clock(path, header: bool, file_row: np.ndarray, col: dict, period: int, reuse_gap_s: float) -> None:
+    """Consecutive rows of a vehicle (closer than ``reuse_gap_s``) must be ``period`` ms apart per Frame_ID."""
+    vehicle, clock = col["Vehicle_ID"], col["Global_Time"]
     step_ms = np.diff(clock)
-    step_frames = np.diff(frame_id)
-    near = same_vehicle & (step_ms <= options["reuse_gap_s"] * 1000)
+    step_frames = np.diff(col["Frame_ID"])
+    near = (vehicle[1:] == vehicle[:-1]) & (step_ms <= reuse_gap_s * 1000)
     bad = np.flatnonzero(near & (step_ms != period * step_frames))
     if len(bad):
         r = bad[0]
@@ -253,19 +262,20 @@ def _read_file(path, session, options):
             f"{period} ms per frame ({1000 / period:g} Hz; pass frame_period_ms= for another rate)"
         )
 
-    lane_id = col["Lane_ID"]
-    mainline = (lane_id >= 1) & (lane_id <= n_lanes)
-    excluded_ids, excluded_counts = np.unique(lane_id[~mainline], return_counts=True)
-    summary["rows_excluded_lanes"] = int(np.sum(~mainline))
-    summary["rows_by_excluded_lane_id"] = {int(i): int(c) for i, c in zip(excluded_ids, excluded_counts,
-                                                                          strict=True)}
-    summary["vehicles_with_excluded_rows"] = len(np.unique(vehicle[~mainline]))
-    file_row, vehicle, clock = file_row[mainline], vehicle[mainline], clock[mainline]
-    col = {n: v[mainline] for n, v in col.items()}
-    n = len(vehicle)
-    if n == 0:
-        raise ValueError(f"{path}: no rows in the mainline lanes Lane_ID 1 ... {n_lanes}")
 
+def _excluded_lanes(col: dict, mainline: np.ndarray) -> dict:
+    """Summary of the rows outside the mainline lanes, by lane id."""
+    excluded_ids, excluded_counts = np.unique(col["Lane_ID"][~mainline], return_counts=True)
+    return {
+        "rows_excluded_lanes": int(np.sum(~mainline)),
+        "rows_by_excluded_lane_id": {int(i): int(c) for i, c in zip(excluded_ids, excluded_counts, strict=True)},
+        "vehicles_with_excluded_rows": len(np.unique(col["Vehicle_ID"][~mainline])),
+    }
+
+
+def _track_runs(path, header: bool, file_row, vehicle, clock, period: int) -> tuple[np.ndarray, np.ndarray]:
+    """``(starts [E], run [N])``: tracks are a vehicle's runs of rows ``period`` ms apart; ``run`` numbers the
+    runs of each vehicle from 0."""
     new_run = np.r_[True, (vehicle[1:] != vehicle[:-1]) | (np.diff(clock) != period)]
     run_number = np.cumsum(new_run) - 1
     new_vehicle = np.r_[True, vehicle[1:] != vehicle[:-1]]
@@ -274,31 +284,47 @@ def _read_file(path, session, options):
         r = int(np.argmax(run))
         raise ValueError(f"{row_location(path, file_row[r], header)}: vehicle {vehicle[r]} has more than "
                          f"{EPISODE_VEHICLE_FACTOR} separate tracks in this file")
-    starts = np.flatnonzero(new_run).astype(np.int64)
+    return np.flatnonzero(new_run).astype(np.int64), run
+
+
+def _read_file(path, session, options):
+    table, header, location, summary = _read_trajectories(path, options)
+    n_lanes = _mainline_lanes(path, location, options["n_lanes"])
+    file_row, col = _sorted_rows(path, table, header)
+    file_row, col, summary["duplicate_rows_dropped"] = _drop_repeated_rows(path, header, file_row, col)
+    period = options["frame_period_ms"]
+    _check_clock(path, header, file_row, col, period, options["reuse_gap_s"])
+
+    mainline = (col["Lane_ID"] >= 1) & (col["Lane_ID"] <= n_lanes)
+    summary.update(_excluded_lanes(col, mainline))
+    file_row, col = file_row[mainline], {n: v[mainline] for n, v in col.items()}
+    vehicle, clock, lane_id = col["Vehicle_ID"], col["Global_Time"], col["Lane_ID"]
+    n = len(vehicle)
+    if n == 0:
+        raise ValueError(f"{path}: no rows in the mainline lanes Lane_ID 1 ... {n_lanes}")
+    starts, run = _track_runs(path, header, file_row, vehicle, clock, period)
     counts = np.diff(np.r_[starts, n])
     summary["vehicles"] = len(np.unique(vehicle))
     summary["tracks"] = len(starts)
     summary["vehicles_split_into_runs"] = int(np.sum(run[starts] == 1))
 
     dt = period / 1000.0
-    lane_width = options["lane_width"]
     length = col["v_Length"] * FEET
     width = col["v_Width"] * FEET
     raw_x = col["Local_Y"] * FEET - 0.5 * length
-    raw_y = n_lanes * lane_width - col["Local_X"] * FEET
-    window = options["window_frames"]
-    px = _smooth(raw_x, starts, counts, options["smoothing"], window, options["polyorder"])
-    py = _smooth(raw_y, starts, counts, options["smoothing"], window, options["polyorder"])
+    raw_y = n_lanes * options["lane_width"] - col["Local_X"] * FEET
+    smoothing = (options["smoothing"], options["window_frames"], options["polyorder"])
+    px, py = _smooth(raw_x, starts, counts, *smoothing), _smooth(raw_y, starts, counts, *smoothing)
     vx, vy = episode_gradient(px, starts, dt), episode_gradient(py, starts, dt)
     ax, ay = episode_gradient(vx, starts, dt), episode_gradient(vy, starts, dt)
     kin = ego_kinematics(vx, vy, starts, dt, options["heading_min_speed"])
-    lane = n_lanes - lane_id[mainline]
+    lane = n_lanes - lane_id
     time = (clock - clock.min()) / 1000.0
 
     instant = (clock - clock.min()) // period
     neighbour_rows = neighbours_from_positions(instant, lane, px, length, n_lanes)
-    boundaries = (np.arange(n_lanes + 1) * lane_width)[None, :]
-    changes, labels = detect_lane_changes(
+    boundaries = (np.arange(n_lanes + 1) * options["lane_width"])[None, :]
+    changes, labels = label_lane_changes(
         time, py, vy, lane, 0.5 * width, boundaries, np.zeros(n, np.int64), starts, options["label_rule"]
     )
     episode_of_row = (session * EPISODE_SESSION_FACTOR + vehicle) * EPISODE_VEHICLE_FACTOR + run
@@ -310,13 +336,12 @@ def _read_file(path, session, options):
     thw = optional("Time_Headway")
     frames = {
         **ego_frame_columns(episode_of_row, starts, counts, time, col["Frame_ID"], px, py, kin, ax, ay, lane,
-                            lane_id[mainline], labels, session),
+                            lane_id, labels, session),
         "recorded_speed": optional("v_Vel", FEET),
         "recorded_accel": optional("v_Acc", FEET),
         "dhw": np.where(dhw > 0, dhw, np.nan).astype(np.float32),
         "thw": np.where((thw > 0) & (thw < TIME_HEADWAY_STANDSTILL), thw, np.nan).astype(np.float32),
     }
-
     shortest = min_frames(options["min_duration"], 1000.0 / period)
     kept_track = counts >= shortest
     keep = np.repeat(kept_track, counts)
@@ -377,7 +402,7 @@ def read_ngsim(
         frame_period_ms: expected ``Global_Time`` step per ``Frame_ID`` step [ms].
         reuse_gap_s: a vehicle id seen again after more than this is another vehicle [s].
         min_duration: tracks shorter than this are left out of the episodes (counted) [s].
-        label_rule: how lane changes are labelled (``hybrid.data.recorded.common.LabelRule``).
+        label_rule: how lane changes are labelled (``hybrid.data.recorded.lane_change_labels.LabelRule``).
         heading_min_speed: below this speed the heading is held [m/s].
         file_format: ``"auto"`` (commas in the first line mean a CSV export with a header row, else native
             text), ``"csv"`` or ``"text"``.
@@ -390,23 +415,8 @@ def read_ngsim(
         ValueError: a file is empty, lacks a column, has a cell of the wrong type, repeats a vehicle at one
             instant with other values, or its ``Global_Time`` does not advance ``frame_period_ms`` per frame.
     """
-    if smoothing not in (None, "savgol", "moving_average"):
-        raise ValueError(f"smoothing must be 'savgol', 'moving_average' or None, got {smoothing!r}")
-    if file_format not in ("auto", "csv", "text"):
-        raise ValueError(f"file_format must be 'auto', 'csv' or 'text', got {file_format!r}")
-    if not (isinstance(frame_period_ms, int) and frame_period_ms > 0):
-        raise ValueError(f"frame_period_ms must be a positive int [ms], got {frame_period_ms!r}")
-    if not (isinstance(lane_width, int | float) and math.isfinite(lane_width) and lane_width > 0):
-        raise ValueError(f"lane_width must be a finite number > 0 [m], got {lane_width!r}")
-    if n_lanes is not None and not (isinstance(n_lanes, int) and n_lanes >= 1):
-        raise ValueError(f"n_lanes must be an int >= 1, got {n_lanes!r}")
-    if not (isinstance(smoothing_window, int | float) and smoothing_window > 0):
-        raise ValueError(f"smoothing_window must be a number of seconds > 0, got {smoothing_window!r}")
-    if not (isinstance(polyorder, int) and polyorder >= 0):
-        raise ValueError(f"polyorder must be an int >= 0, got {polyorder!r}")
-    if not (isinstance(reuse_gap_s, int | float) and reuse_gap_s > 0):
-        raise ValueError(f"reuse_gap_s must be a number of seconds > 0, got {reuse_gap_s!r}")
-    min_frames(min_duration, 1000.0 / frame_period_ms)
+    _check_arguments(smoothing, file_format, frame_period_ms, lane_width, n_lanes, smoothing_window, polyorder,
+                     reuse_gap_s, min_duration)
     rule = (LabelRule() if label_rule is None else label_rule).check()
     window_frames = round(smoothing_window * 1000.0 / frame_period_ms) | 1
     files = _files(paths)
@@ -443,14 +453,37 @@ def read_ngsim(
         "neighbour_slots": list(NEIGHBOUR_SLOTS),
         "neighbour_tracks": "recorded: nb*_tracked/track_* are the recorded positions (the truth columns)",
         "neighbour_rule": "computed from Lane_ID and smoothed positions "
-                          "(hybrid.data.recorded.common.neighbours_from_positions)",
+                          "(hybrid.data.recorded.neighbours.neighbours_from_positions)",
         "smoothing": {"method": smoothing, "window_s": smoothing_window, "window_frames": window_frames,
                       "polyorder": polyorder},
         "label_rule": rule._asdict(),
-        "labels": "mode = label = KEEP/CHANGE derived from the recorded lane changes (hybrid.data.recorded.common)",
+        "labels": "mode = label = KEEP/CHANGE derived from the recorded lane changes "
+                  "(hybrid.data.recorded.lane_change_labels)",
         "import_summary": summary,
     }
     return Dataset(frames, episodes, meta)
+
+
+def _check_arguments(smoothing, file_format, frame_period_ms, lane_width, n_lanes, smoothing_window, polyorder,
+                     reuse_gap_s, min_duration) -> None:
+    """``read_ngsim``'s options, checked (its docstring)."""
+    if smoothing not in (None, "savgol", "moving_average"):
+        raise ValueError(f"smoothing must be 'savgol', 'moving_average' or None, got {smoothing!r}")
+    if file_format not in ("auto", "csv", "text"):
+        raise ValueError(f"file_format must be 'auto', 'csv' or 'text', got {file_format!r}")
+    if not (isinstance(frame_period_ms, int) and frame_period_ms > 0):
+        raise ValueError(f"frame_period_ms must be a positive int [ms], got {frame_period_ms!r}")
+    if not (isinstance(lane_width, int | float) and math.isfinite(lane_width) and lane_width > 0):
+        raise ValueError(f"lane_width must be a finite number > 0 [m], got {lane_width!r}")
+    if n_lanes is not None and not (isinstance(n_lanes, int) and n_lanes >= 1):
+        raise ValueError(f"n_lanes must be an int >= 1, got {n_lanes!r}")
+    if not (isinstance(smoothing_window, int | float) and smoothing_window > 0):
+        raise ValueError(f"smoothing_window must be a number of seconds > 0, got {smoothing_window!r}")
+    if not (isinstance(polyorder, int) and polyorder >= 0):
+        raise ValueError(f"polyorder must be an int >= 0, got {polyorder!r}")
+    if not (isinstance(reuse_gap_s, int | float) and reuse_gap_s > 0):
+        raise ValueError(f"reuse_gap_s must be a number of seconds > 0, got {reuse_gap_s!r}")
+    min_frames(min_duration, 1000.0 / frame_period_ms)
 
 
 def _total(parts: Sequence[dict]) -> dict:
