@@ -30,7 +30,7 @@ sys.path.insert(0, os.path.dirname(HERE))
 
 from common import append_results, machine_description, markdown_table, time_call, write_json  # noqa: E402
 
-from hybrid.data.recorded.highd import NEIGHBOUR_ID_COLUMNS  # noqa: E402
+from hybrid.data.recorded.highd_format import NEIGHBOUR_ID_COLUMNS  # noqa: E402
 from hybrid.data.recorded.lanes import lane_of  # noqa: E402
 from hybrid.data.recorded.neighbours import neighbours_from_positions  # noqa: E402
 

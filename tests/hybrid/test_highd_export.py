@@ -3,6 +3,8 @@ the original ego and neighbour positions, velocities, lanes and lane-change mome
 files; the files have highD's columns and conventions; bad input is named."""
 
 import json
+import os
+import stat
 
 import numpy as np
 import pandas as pd
@@ -11,13 +13,8 @@ import pytest
 from hybrid.data.dataset import Dataset
 from hybrid.data.inputs import dataset_lane_changes
 from hybrid.data.recorded.highd import read_highd
-from hybrid.data.recorded.highd_export import (
-    EGO_SLOT,
-    RECORDING_META_HEADER,
-    TRACKS_HEADER,
-    TRACKS_META_HEADER,
-    write_highd,
-)
+from hybrid.data.recorded.highd_export import EGO_SLOT, write_highd
+from hybrid.data.recorded.highd_format import RECORDING_META_HEADER, TRACKS_HEADER, TRACKS_META_HEADER
 from hybrid.metrics import lane_changes as metric_lane_changes
 
 DECIMALS = 2
@@ -183,6 +180,17 @@ def test_round_trip_keeps_the_lane_changes(simulated, exported):
         np.testing.assert_allclose(got["lane_crossing_time"] - start, want["crossing_time"], atol=0.01)
         np.testing.assert_allclose(got["lane_exit_time"] - start, want["exit_time"], atol=0.01)
         assert np.array_equal(got["direction"], np.sign(want["destination_lane"] - want["origin_lane"]))
+
+
+def test_the_files_are_readable_by_others_under_umask_022(simulated, tmp_path):
+    previous = os.umask(0o022)
+    try:
+        export = write_highd(simulated.select_episodes([0]), tmp_path, 3)
+    finally:
+        os.umask(previous)
+    paths = (export.tracks_path, export.tracks_meta_path, export.recording_meta_path, export.sidecar_path)
+    assert sorted(tmp_path.iterdir()) == sorted(paths)  # no temporary file left behind
+    assert [stat.S_IMODE(p.stat().st_mode) for p in paths] == [0o644] * 4
 
 
 def test_bad_input_is_named(simulated, tmp_path):

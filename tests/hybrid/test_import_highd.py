@@ -14,7 +14,8 @@ from hypothesis import strategies as st
 from dynamics import Road
 from hybrid.core.features import FeatureSpec, episode_features
 from hybrid.data.inputs import dataset_features, dataset_lane_changes, feature_inputs
-from hybrid.data.recorded.highd import NEIGHBOUR_ID_COLUMNS, TRACKS_COLUMNS, read_highd, recording_files
+from hybrid.data.recorded.highd import read_highd
+from hybrid.data.recorded.highd_format import NEIGHBOUR_ID_COLUMNS, TRACKS_COLUMNS, recording_files
 from hybrid.data.recorded.neighbours import NEIGHBOUR_SLOTS
 
 RATE = 25.0

@@ -13,18 +13,18 @@ the truth columns; a slot that disappears and comes back gets a new track). Layo
   dataset's own rate ``1 / dt`` (60 Hz for simulated data; pass ``expected_frame_rate=None`` to ``read_highd``);
   ``time = frame / frameRate`` on import, so an episode's times come back shifted by ``first_frame / frameRate``
   (the episode column ``start_time`` of the import).
-* Image frame: the vehicles drive on one carriageway, ``driving_direction`` 2 (default: the lower one, moving
-  +x) or 1 (the upper one, moving -x). Both carriageways have the dataset's lanes (``upperLaneMarkings``,
-  ``lowerLaneMarkings`` in recordingMeta: ``MARGIN`` m from the image top, then ``n_lanes`` lanes of
-  ``lane_width``, a median of ``MEDIAN`` m, the other carriageway). Road to image, centre ``(px, py)``:
+* Image frame: the vehicles drive on one carriageway, ``driving_direction`` 2 (default: the lower one, moving +x) or
+  1 (the upper one, moving -x). Both carriageways have the dataset's lanes (``upperLaneMarkings``,
+  ``lowerLaneMarkings`` in recordingMeta: ``highd_layout.MARGIN`` m from the image top, then ``n_lanes`` lanes of
+  ``lane_width``, a median of ``highd_layout.MEDIAN`` m, the other carriageway). Road to image, centre ``(px, py)``:
   direction 2 ``x_c = px + x_shift``, ``y_c = m_last - py`` (``m_last`` the lowest lower marking, the right edge);
-  direction 1 ``x_c = x_shift - px``, ``y_c = m_first + py`` (``m_first`` the highest upper marking). ``x_shift``
-  is the whole number of metres that puts every bounding box at ``x >= 0``; importing gives ``px + px_offset``
-  with ``px_offset = x_shift`` (direction 2) or ``-x_shift`` (direction 1), reported in ``HighDExport``.
-  ``x, y`` are the **upper-left corner** of the axis-aligned bounding box (``x_c - width / 2``, ``y_c - height /
-  2``; highD's ``width`` is the vehicle length along x, ``height`` its width), y points down. Velocities and
-  accelerations are road-frame (``vx cos(psi) - vy sin(psi)``, ``vx sin(psi) + vy cos(psi)`` for the ego, whose
-  columns are body-frame) and flip sign with the axes; accelerations are central differences of the velocities.
+  direction 1 ``x_c = x_shift - px``, ``y_c = m_first + py`` (``m_first`` the highest upper marking). ``x_shift`` is
+  the whole number of metres that puts every bounding box at ``x >= 0``; importing gives ``px + px_offset`` with
+  ``px_offset = x_shift`` (direction 2) or ``-x_shift`` (direction 1), reported in ``HighDExport``. ``x, y`` are the
+  **upper-left corner** of the axis-aligned bounding box (``x_c - width / 2``, ``y_c - height / 2``; highD's
+  ``width`` is the vehicle length along x, ``height`` its width), y points down. Velocities and accelerations are
+  road-frame (``vx cos(psi) - vy sin(psi)``, ``vx sin(psi) + vy cos(psi)`` for the ego, whose columns are
+  body-frame) and flip sign with the axes; accelerations are central differences of the velocities.
 * Lanes: ``laneId`` is highD's numbering (1 above the first upper marking, increasing with y; direction 1
   ``laneId = lane + 2``, direction 2 ``laneId = n_upper + n_lower - lane`` with lane 0 the right lane in the
   direction of travel), of the centre as written, with ``hybrid.data.recorded.lanes.lane_of`` (a centre on a
@@ -66,37 +66,26 @@ import numpy as np
 from hybrid.data.dataset import NEIGHBOUR_LENGTH, NEIGHBOUR_WIDTH, Dataset, neighbour_column
 from hybrid.data.files import atomic_write
 from hybrid.data.recorded.episodes import episode_gradient, episode_starts
-from hybrid.data.recorded.highd import NEIGHBOUR_ID_COLUMNS
-from hybrid.data.recorded.lanes import lane_of
-from hybrid.data.recorded.neighbours import neighbours_from_positions
+from hybrid.data.recorded.highd_format import (
+    NEIGHBOUR_ID_COLUMNS,
+    RECORDING_META_HEADER,
+    TRACKS_HEADER,
+    TRACKS_META_HEADER,
+)
+from hybrid.data.recorded.highd_layout import (
+    Headways,
+    ImageLayout,
+    as_written,
+    image_layout,
+    neighbours_and_headways,
+    shortest_decimal,
+)
 
 SCHEMA = "hybrid-intent/highd-export"
 SCHEMA_VERSION = 1
-MARGIN = 2.0
-"""Distance from the image top to the first upper lane marking [m]."""
-MEDIAN = 4.0
-"""Distance between the two carriageways [m]."""
 EGO_SLOT = -1
 """``slot`` of the ego's track in ``HighDExport.tracks``."""
 
-TRACKS_HEADER = (
-    "frame", "id", "x", "y", "width", "height", "xVelocity", "yVelocity", "xAcceleration", "yAcceleration",
-    "frontSightDistance", "backSightDistance", "dhw", "thw", "ttc", "precedingXVelocity", *NEIGHBOUR_ID_COLUMNS,
-    "laneId",
-)
-"""highD's 25 columns of ``XX_tracks.csv``, in its order."""
-TRACKS_META_HEADER = (
-    "id", "width", "height", "initialFrame", "finalFrame", "numFrames", "class", "drivingDirection",
-    "traveledDistance", "minXVelocity", "maxXVelocity", "meanXVelocity", "minDHW", "minTHW", "minTTC",
-    "numLaneChanges",
-)
-"""highD's 16 columns of ``XX_tracksMeta.csv``."""
-RECORDING_META_HEADER = (
-    "id", "frameRate", "locationId", "speedLimit", "month", "weekDay", "startTime", "duration",
-    "totalDrivenDistance", "totalDrivenTime", "numVehicles", "numCars", "numTrucks", "upperLaneMarkings",
-    "lowerLaneMarkings",
-)
-"""highD's 15 columns of ``XX_recordingMeta.csv``."""
 DEFAULT_RECORDING_META = {"locationId": 0, "speedLimit": -1.0, "month": 1, "weekDay": "Mon", "startTime": "00:00"}
 """recordingMeta fields the dataset does not determine (``locationId`` 0: not one of highD's locations;
 ``speedLimit`` -1: none); override them with ``recording_meta``."""
@@ -196,16 +185,6 @@ def _vehicle_rows(dataset: Dataset, ego_size, neighbour_size):
     return table
 
 
-def _fmt(value: float) -> str:
-    return np.format_float_positional(float(value), trim="-")
-
-
-def _rounded(values, decimals: int) -> np.ndarray:
-    """``values`` rounded to ``decimals`` decimals, as written (``+ 0.0``: no ``-0.00`` in the files)."""
-    scale = 10.0**decimals
-    return np.round(np.asarray(values, np.float64) * scale) / scale + 0.0
-
-
 def write_highd(
     dataset: Dataset,
     folder,
@@ -260,9 +239,9 @@ def write_highd(
     first_frame = 1 + np.r_[0, np.cumsum(dataset.episodes["n_frames"] + gap_frames)[:-1]].astype(np.int64)
     frame = first_frame[v["episode_index"]] + np.asarray(dataset.frames["frame"], np.int64)[v["row"]]
     _check_forward(dataset, v)
-    image = _image(v, dataset.road, driving_direction, decimals, ego_size, neighbour_size)
+    image = image_layout(v, dataset.road, driving_direction, decimals, ego_size, neighbour_size)
     track_id = (v["track"] + 1).astype(np.int64)
-    headways = _headways(frame, track_id, image, int(dataset.road.n_lanes), decimals)
+    headways = neighbours_and_headways(frame, track_id, image, int(dataset.road.n_lanes), decimals)
     tracks = _tracks_table(frame, track_id, image, headways, track_starts, dt, decimals)
     tracks_meta, travelled = _tracks_meta_table(frame, track_id, image, headways, track_starts, counts,
                                                 vehicle_class, driving_direction, decimals)
@@ -270,7 +249,21 @@ def write_highd(
     recording = _recording_meta_table(recording_id, frame_rate, fields, image, n_frames_total, travelled, counts,
                                       vehicle_class, decimals)
     track_table = _track_table(dataset, v, track_id, frame, track_starts, counts)
-    sidecar = {
+    sidecar = _sidecar(dataset, image, first_frame, track_table, recording_id=recording_id, frame_rate=frame_rate,
+                       driving_direction=driving_direction, decimals=decimals, gap_frames=gap_frames,
+                       ego_size=ego_size, neighbour_size=neighbour_size)
+    paths = _write_recording(folder, recording_id, tracks, tracks_meta, recording, sidecar, decimals, overwrite)
+    return HighDExport(
+        paths["tracks.csv"], paths["tracksMeta.csv"], paths["recordingMeta.csv"], paths["hybridIntent.json"],
+        track_table, first_frame, frame_rate, image.px_offset, (image.upper, image.lower),
+    )
+
+
+def _sidecar(dataset: Dataset, image: ImageLayout, first_frame, track_table, *, recording_id, frame_rate,
+             driving_direction, decimals, gap_frames, ego_size, neighbour_size) -> dict:
+    """``XX_hybridIntent.json``: the layout and options of the export, each episode's first frame and each
+    track's episode and slot."""
+    return {
         "schema": SCHEMA,
         "schema_version": SCHEMA_VERSION,
         "recording_id": int(recording_id),
@@ -289,14 +282,9 @@ def write_highd(
             "n_frames": dataset.episodes["n_frames"].tolist(),
         },
         "tracks": {k: track_table[k].tolist() for k in ("id", "episode", "slot")},
-        "source": {"source": dataset.meta.get("source"), "dt": dt, "road": dataset.meta["road"],
+        "source": {"source": dataset.meta.get("source"), "dt": dataset.dt, "road": dataset.meta["road"],
                    "n_neighbours": dataset.n_neighbours},
     }
-    paths = _write_recording(folder, recording_id, tracks, tracks_meta, recording, sidecar, decimals, overwrite)
-    return HighDExport(
-        paths["tracks.csv"], paths["tracksMeta.csv"], paths["recordingMeta.csv"], paths["hybridIntent.json"],
-        track_table, first_frame, frame_rate, image.px_offset, (image.upper, image.lower),
-    )
 
 
 def _check_arguments(dataset, recording_id, driving_direction, decimals, gap_frames, vehicle_class,
@@ -372,111 +360,17 @@ def _check_forward(dataset: Dataset, v: dict) -> None:
         )
 
 
-class _Image(NamedTuple):
-    """The vehicle rows as written, in the image frame (module docstring): lane markings ``upper, lower`` [m],
-    box sizes ``length, width`` and upper-left corners ``x, y`` [m] (rounded), the centre as an importer reads it
-    (``x_read`` in the image, ``px_read`` in the road frame) [m], ``lane`` and ``lane_id``, velocities [m/s],
-    ``sign`` (-1 on the upper carriageway) and ``px_offset`` [m]."""
-
-    upper: np.ndarray
-    lower: np.ndarray
-    length: np.ndarray
-    width: np.ndarray
-    x: np.ndarray
-    y: np.ndarray
-    x_read: np.ndarray
-    px_read: np.ndarray
-    lane: np.ndarray
-    lane_id: np.ndarray
-    x_velocity: np.ndarray
-    y_velocity: np.ndarray
-    vx: np.ndarray
-    vy: np.ndarray
-    sign: float
-    px_offset: float
-
-
-def _image(v: dict, road, driving_direction: int, decimals: int, ego_size, neighbour_size) -> _Image:
-    """The markings, boxes, positions and lanes as written, from the vehicle rows ``v`` (``_vehicle_rows``)."""
-    n_lanes, lane_width = int(road.n_lanes), float(road.lane_width)
-    upper = MARGIN + lane_width * np.arange(n_lanes + 1)
-    lower = upper[-1] + MEDIAN + lane_width * np.arange(n_lanes + 1)
-    # the markings as an importer parses them
-    upper = np.array([float(_fmt(m)) for m in upper])
-    lower = np.array([float(_fmt(m)) for m in lower])
-    length = _rounded(v["length"], decimals)
-    width = _rounded(v["width"], decimals)
-    if np.any(length <= 0) or np.any(width <= 0):
-        raise ValueError(f"vehicle sizes {ego_size}, {neighbour_size} round to 0 at {decimals} decimals")
-    up = driving_direction == 1
-    sign = -1.0 if up else 1.0
-    if up:
-        x_shift = float(math.ceil(np.max(v["px"] + 0.5 * length)))
-        x_centre = x_shift - v["px"]
-        y_centre = upper[0] + v["py"]
-    else:
-        x_shift = float(math.ceil(-np.min(v["px"] - 0.5 * length)))
-        x_centre = v["px"] + x_shift
-        y_centre = lower[-1] - v["py"]
-    x = _rounded(x_centre - 0.5 * length, decimals)
-    y = _rounded(y_centre - 0.5 * width, decimals)
-    x_read = x + 0.5 * length
-    y_read = y + 0.5 * width
-    py_read = (y_read - upper[0]) if up else (lower[-1] - y_read)
-    boundaries = (upper - upper[0]) if up else (lower[-1] - lower[::-1])
-    lane = lane_of(py_read, boundaries)
-    lane_id = lane + 2 if up else len(upper) + len(lower) - lane
-    return _Image(
-        upper, lower, length, width, x, y, x_read, sign * x_read, lane, lane_id,
-        _rounded(sign * v["vx"], decimals), _rounded(-sign * v["vy"], decimals), v["vx"], v["vy"], sign,
-        x_shift if not up else -x_shift,
-    )
-
-
-class _Headways(NamedTuple):
-    """Per vehicle row: neighbour track ``ids`` ``[N, 8]`` (0 = none) and, to the preceding vehicle, ``dhw``
-    [m], ``thw``, ``ttc`` [s] and ``preceding_velocity`` [m/s] (0 where undefined, highD's sentinel)."""
-
-    ids: np.ndarray
-    dhw: np.ndarray
-    thw: np.ndarray
-    ttc: np.ndarray
-    preceding_velocity: np.ndarray
-
-
-def _headways(frame: np.ndarray, track_id: np.ndarray, image: _Image, n_lanes: int, decimals: int) -> _Headways:
-    """Neighbours of every vehicle row among the vehicles of its frame, and the headways to the preceding one."""
-    neighbour_rows = neighbours_from_positions(frame, image.lane, image.px_read, image.length, n_lanes)
-    ids = np.where(neighbour_rows >= 0, track_id[np.maximum(neighbour_rows, 0)], 0)
-    preceding = neighbour_rows[:, 0]
-    has_preceding = preceding >= 0
-    p = np.maximum(preceding, 0)
-    unit = 1.0 / 10.0**decimals
-    length, px_read, x_velocity = image.length, image.px_read, image.x_velocity
-    gap = (px_read[p] - 0.5 * length[p]) - (px_read + 0.5 * length)
-    dhw = np.where(has_preceding, np.maximum(_rounded(gap, decimals), unit), 0.0)
-    speed = np.abs(x_velocity)
-    thw = np.where(has_preceding & (speed > 0), dhw / np.where(speed > 0, speed, 1.0), 0.0)
-    closing = speed - np.abs(x_velocity[p])
-    ttc = np.where(has_preceding & (closing > 0), dhw / np.where(closing > 0, closing, 1.0), 0.0)
-    thw, ttc = _rounded(thw, decimals), _rounded(ttc, decimals)
-    thw = np.where(has_preceding & (speed > 0), np.maximum(thw, unit), 0.0)
-    ttc = np.where(has_preceding & (closing > 0), np.maximum(ttc, unit), 0.0)
-    preceding_velocity = np.where(has_preceding, x_velocity[p], 0.0)
-    return _Headways(ids, dhw, thw, ttc, preceding_velocity)
-
-
-def _tracks_table(frame, track_id, image: _Image, headways: _Headways, track_starts, dt: float, decimals: int):
+def _tracks_table(frame, track_id, image: ImageLayout, headways: Headways, track_starts, dt: float, decimals: int):
     """``XX_tracks.csv``: one row per vehicle and frame, highD's 25 columns."""
     import pandas as pd
 
     up = image.sign < 0
-    x_acceleration = _rounded(image.sign * episode_gradient(image.vx, track_starts, dt), decimals)
-    y_acceleration = _rounded(-image.sign * episode_gradient(image.vy, track_starts, dt), decimals)
+    x_acceleration = as_written(image.sign * episode_gradient(image.vx, track_starts, dt), decimals)
+    y_acceleration = as_written(-image.sign * episode_gradient(image.vy, track_starts, dt), decimals)
     section = float(math.ceil(np.max(image.x + image.length)))
     x_read = image.x_read
-    front_sight = _rounded(section - x_read if not up else x_read, decimals)
-    back_sight = _rounded(x_read if not up else section - x_read, decimals)
+    front_sight = as_written(section - x_read if not up else x_read, decimals)
+    back_sight = as_written(x_read if not up else section - x_read, decimals)
     return pd.DataFrame(
         {
             "frame": frame, "id": track_id, "x": image.x, "y": image.y, "width": image.length,
@@ -491,7 +385,7 @@ def _tracks_table(frame, track_id, image: _Image, headways: _Headways, track_sta
     )
 
 
-def _tracks_meta_table(frame, track_id, image: _Image, headways: _Headways, track_starts, counts, vehicle_class,
+def _tracks_meta_table(frame, track_id, image: ImageLayout, headways: Headways, track_starts, counts, vehicle_class,
                        driving_direction: int, decimals: int):
     """``(XX_tracksMeta.csv`` table, one row per track with highD's 16 columns; ``[K]`` distance each track
     travelled [m])."""
@@ -517,10 +411,10 @@ def _tracks_meta_table(frame, track_id, image: _Image, headways: _Headways, trac
             "numFrames": counts,
             "class": vehicle_class,
             "drivingDirection": driving_direction,
-            "traveledDistance": _rounded(travelled, decimals),
+            "traveledDistance": as_written(travelled, decimals),
             "minXVelocity": per_track(speed, np.min),
             "maxXVelocity": per_track(speed, np.max),
-            "meanXVelocity": _rounded(per_track(speed, np.mean), decimals),
+            "meanXVelocity": as_written(per_track(speed, np.mean), decimals),
             "minDHW": per_track(headways.dhw, min_or_minus_one),
             "minTHW": per_track(headways.thw, min_or_minus_one),
             "minTTC": per_track(headways.ttc, min_or_minus_one),
@@ -531,7 +425,7 @@ def _tracks_meta_table(frame, track_id, image: _Image, headways: _Headways, trac
     return meta, travelled
 
 
-def _recording_meta_table(recording_id, frame_rate: float, fields: dict, image: _Image, n_frames_total: int,
+def _recording_meta_table(recording_id, frame_rate: float, fields: dict, image: ImageLayout, n_frames_total: int,
                           travelled, counts, vehicle_class: str, decimals: int):
     """``XX_recordingMeta.csv``: one row, highD's 15 columns."""
     import pandas as pd
@@ -541,7 +435,7 @@ def _recording_meta_table(recording_id, frame_rate: float, fields: dict, image: 
     return pd.DataFrame(
         {
             "id": [int(recording_id)],
-            "frameRate": [_fmt(frame_rate)],
+            "frameRate": [shortest_decimal(frame_rate)],
             "locationId": [fields["locationId"]],
             "speedLimit": [fields["speedLimit"]],
             "month": [fields["month"]],
@@ -553,8 +447,8 @@ def _recording_meta_table(recording_id, frame_rate: float, fields: dict, image: 
             "numVehicles": [n_tracks],
             "numCars": [n_cars],
             "numTrucks": [n_tracks - n_cars],
-            "upperLaneMarkings": [";".join(_fmt(m) for m in image.upper)],
-            "lowerLaneMarkings": [";".join(_fmt(m) for m in image.lower)],
+            "upperLaneMarkings": [";".join(shortest_decimal(m) for m in image.upper)],
+            "lowerLaneMarkings": [";".join(shortest_decimal(m) for m in image.lower)],
         },
         columns=list(RECORDING_META_HEADER),
     )

@@ -345,19 +345,12 @@ def _read_file(path, session, options):
     shortest = min_frames(options["min_duration"], 1000.0 / period)
     kept_track = counts >= shortest
     keep = np.repeat(kept_track, counts)
-    classes = col["v_Class"][starts] if "v_Class" in col else np.zeros(len(starts), np.int64)
     episodes = {
         "episode": episode_of_row[starts],
         "driver": np.full(len(starts), session, np.int32),
         "session": np.full(len(starts), session, np.int32),
         "n_frames": counts.astype(np.int64),
-        "vehicle_id": vehicle[starts],
-        "run": run[starts].astype(np.int32),
-        "vehicle_class": np.array([VEHICLE_CLASSES.get(int(c), "Unknown") for c in classes], dtype=str),
-        "length": length[starts],
-        "width": width[starts],
-        "start_time": time[starts],
-        "location": np.full(len(starts), "" if location is None else location),
+        **_vehicle_columns(col, starts, run, time, location),
         **episode_lane_change_columns(changes, starts, n),
     }
     summary.update(kept_rows_summary(kept_track, keep, shortest, changes))
@@ -367,6 +360,21 @@ def _read_file(path, session, options):
         "summary": summary,
         "n_lanes": n_lanes,
         "location": location,
+    }
+
+
+def _vehicle_columns(col: dict, starts: np.ndarray, run: np.ndarray, time: np.ndarray, location) -> dict:
+    """Episode columns ``[E]`` of the tracks starting at rows ``starts``: ``vehicle_id, run, vehicle_class,
+    length, width`` [m], ``start_time`` [s], ``location``."""
+    classes = col["v_Class"][starts] if "v_Class" in col else np.zeros(len(starts), np.int64)
+    return {
+        "vehicle_id": col["Vehicle_ID"][starts],
+        "run": run[starts].astype(np.int32),
+        "vehicle_class": np.array([VEHICLE_CLASSES.get(int(c), "Unknown") for c in classes], dtype=str),
+        "length": col["v_Length"][starts] * FEET,
+        "width": col["v_Width"][starts] * FEET,
+        "start_time": time[starts],
+        "location": np.full(len(starts), "" if location is None else location),
     }
 
 
@@ -442,11 +450,17 @@ def read_ngsim(
     episodes = {k: np.concatenate([p["episodes"][k] for p in parts]) for k in parts[0]["episodes"]}
     summary = _total(parts)
     summary["per_file"] = {os.fspath(f): p["summary"] for f, p in zip(files, parts, strict=True)}
-    meta = {
+    return Dataset(frames, episodes, _meta(files, parts, options, smoothing_window, summary))
+
+
+def _meta(files, parts, options: dict, smoothing_window: float, summary: dict) -> dict:
+    """The dataset's ``meta``: rate, road, source and files, the conversion's rules and the import summary."""
+    frame_period_ms = options["frame_period_ms"]
+    return {
         "dt": frame_period_ms / 1000.0,
         "frame_rate": 1000.0 / frame_period_ms,
         "n_neighbours": len(NEIGHBOUR_SLOTS),
-        "road": {"n_lanes": parts[0]["n_lanes"], "lane_width": float(lane_width)},
+        "road": {"n_lanes": parts[0]["n_lanes"], "lane_width": options["lane_width"]},
         "source": "NGSIM",
         "location": sorted({str(p["location"]) for p in parts}),
         "files": [os.fspath(f) for f in files],
@@ -454,14 +468,13 @@ def read_ngsim(
         "neighbour_tracks": "recorded: nb*_tracked/track_* are the recorded positions (the truth columns)",
         "neighbour_rule": "computed from Lane_ID and smoothed positions "
                           "(hybrid.data.recorded.neighbours.neighbours_from_positions)",
-        "smoothing": {"method": smoothing, "window_s": smoothing_window, "window_frames": window_frames,
-                      "polyorder": polyorder},
-        "label_rule": rule._asdict(),
+        "smoothing": {"method": options["smoothing"], "window_s": smoothing_window,
+                      "window_frames": options["window_frames"], "polyorder": options["polyorder"]},
+        "label_rule": options["label_rule"]._asdict(),
         "labels": "mode = label = KEEP/CHANGE derived from the recorded lane changes "
                   "(hybrid.data.recorded.lane_change_labels)",
         "import_summary": summary,
     }
-    return Dataset(frames, episodes, meta)
 
 
 def _check_arguments(smoothing, file_format, frame_period_ms, lane_width, n_lanes, smoothing_window, polyorder,
