@@ -31,8 +31,10 @@ def measure_simulator(n_episodes: int) -> dict:
     import numpy as np
 
     from hybrid.sim import simulator as sim
+    from hybrid.sim.config import SimulatorConfig
     from hybrid.sim.drivers import DEFAULT_POPULATION, stack_drivers
-    from hybrid.sim.simulator import SimulatorConfig, default_per_device_batch, simulate_batch
+    from hybrid.sim.execution import default_per_device_batch
+    from hybrid.sim.simulator import simulate_batch
 
     config = SimulatorConfig()
     population = stack_drivers(DEFAULT_POPULATION)
@@ -58,7 +60,7 @@ def measure_simulator(n_episodes: int) -> dict:
     for repeat in range(3):
         t0 = time.perf_counter()
         blocks = [out for out, _ in sim._population_blocks(jax.random.key(1 + repeat), idx, drivers, population,
-                                                           config, None, None, None)]
+                                                           config, None, None, per_device)]
         jax.block_until_ready(blocks)
         device_runs.append(time.perf_counter() - t0)
         del blocks

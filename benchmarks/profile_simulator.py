@@ -31,24 +31,25 @@ def main() -> None:
     import numpy as np
 
     from dynamics.controllers import controller
-    from dynamics.discretisation import rk4_step
+    from dynamics.discretisation import DT, rk4_step
     from dynamics.params import VehicleParams
     from estimation.tracks import initial_axis_track_carry
     from hybrid.core.environment import environment
     from hybrid.core.features import features
     from hybrid.core.guards import guard_row_log_probs
-    from hybrid.sim import simulator as sim
+    from hybrid.sim import driver_step, execution, frame_draws, simulator, time_loop
+    from hybrid.sim.config import SimulatorConfig, loop_sensing
     from hybrid.sim.drivers import DEFAULT_POPULATION, select_driver, stack_drivers
     from hybrid.sim.scenarios import ScenarioConfig
 
     b, t = args.batch, args.steps
-    config = sim.SimulatorConfig(scenario=ScenarioConfig(duration=t * sim.DT))
+    config = SimulatorConfig(scenario=ScenarioConfig(duration=t * DT))
     vehicle = VehicleParams()
     population = stack_drivers(DEFAULT_POPULATION)
-    sensing = sim._loop_sensing(config)
+    sensing = loop_sensing(config)
     idx = np.arange(b, dtype=np.int32)
     driver_ids = idx % len(DEFAULT_POPULATION)
-    scenarios, record = sim.simulate_batch(jax.random.key(0), idx, driver_ids, population, config,
+    scenarios, record = simulator.simulate_batch(jax.random.key(0), idx, driver_ids, population, config,
                                            per_device_batch=b)
 
     def by_step(a):
@@ -70,7 +71,7 @@ def main() -> None:
         """``step(carry, inputs) -> carry`` for ONE episode, vmapped over B inside a scan over T."""
         batched = jax.vmap(step)
 
-        @partial(jax.jit, compiler_options=sim.COMPILER_OPTIONS)
+        @partial(jax.jit, compiler_options=execution.COMPILER_OPTIONS)
         def run(inputs, c0):
             return jax.lax.scan(lambda c, i: (batched(c, i), None), c0, inputs)[0]
 
@@ -86,25 +87,26 @@ def main() -> None:
         return time.perf_counter() - t0
 
     # The whole simulate_batch block program.
-    run = sim._compiled(sim._population_episodes, config=config)
-    full_args = (jax.random.key(1), jnp.asarray(idx), jnp.asarray(driver_ids), population, vehicle, sensing)
+    run = execution.compiled(simulator._population_episodes, config=config)
+    full_args = {"key": jax.random.key(1), "episode_indices": jnp.asarray(idx), "driver_ids": jnp.asarray(driver_ids),
+                 "population": population, "vehicle": vehicle, "sensing": sensing}
     t0 = time.perf_counter()
-    jax.block_until_ready(run(*full_args))
+    jax.block_until_ready(run(**full_args))
     compile_s = time.perf_counter() - t0
-    full = min(_timed(lambda: run(*full_args)) for _ in range(3))
+    full = min(_timed(lambda: run(**full_args)) for _ in range(3))
     rows.append(("full step: one simulate_batch block program (all below, scenarios, labels, recorded outputs)",
                  full / (b * t) * 1e6, compile_s))
 
     key_words = jax.vmap(lambda i: jax.random.key_data(jax.random.key(i)))(jnp.arange(b))
-    block = sim.BLOCK_STEPS
+    block = time_loop.BLOCK_STEPS
     n_blocks = t // block  # n_blocks iterations of a block's draws: the time per B * T is the cost per step
 
-    @partial(jax.jit, compiler_options=sim.COMPILER_OPTIONS)
+    @partial(jax.jit, compiler_options=execution.COMPILER_OPTIONS)
     def all_draws(words):
         def one_block(c, k):
             frames = k * block + jnp.arange(block, dtype=jnp.int32)
-            e = sim._ego_draws(words, frames, 2, 3, jnp.float32)
-            s = sim._sensor_draws(words, frames + 1, jnp.float32)
+            e = frame_draws.ego_draws(words, frames, 2, 3, jnp.float32)
+            s = frame_draws.sensor_draws(words, frames + 1, jnp.float32)
             # every draw is [S, ..., B]: sum all but the episodes
             return c + e.noise.sum((0, 1)) + e.mode_gumbel.sum((0, 1)) + s.noise.sum((0, 1, 2)) + s.uniform.sum(
                 (0, 1)), None
@@ -117,20 +119,21 @@ def main() -> None:
     rows.append(("random draws (counter-based Threefry: ego noise, Gumbel, sensor noise and misses)",
                  best / (b * t) * 1e6, compile_s))
 
-    tracker = sim._flat_tracker(sensing[2], b)
+    tracker = time_loop.flat_tracker(sensing[2], b)
     tracks0 = jax.tree_util.tree_map(lambda a: jnp.broadcast_to(a, tracker.m0_p.shape),
                                      initial_axis_track_carry(tracker))
     sensor_draws = jax.tree_util.tree_map(lambda a: jnp.moveaxis(a, -1, 1),  # [T, ..., B] -> [T, B, ...]
-                                          sim._sensor_draws(key_words, jnp.arange(t, dtype=jnp.int32), jnp.float32))
-    measure = jax.vmap(sim._measure, in_axes=(0, 0, 0, 0, 0, None, None))
+                                          frame_draws.sensor_draws(key_words, jnp.arange(t, dtype=jnp.int32),
+                                                                   jnp.float32))
+    measure = jax.vmap(time_loop.measure, in_axes=(0, 0, 0, 0, 0, None, None))
 
-    @partial(jax.jit, compiler_options=sim.COMPILER_OPTIONS)
+    @partial(jax.jit, compiler_options=execution.COMPILER_OPTIONS)
     def sense(inputs, c0):
         def step(c, i):  # as the time loop runs it: measured per episode, tracked on the whole batch
             k, ego, sc, pos, speed, d = i
-            meas, detected = sim._materialise(k, measure(ego, sc, pos[..., 0], speed[..., 0], d, sensing,
+            meas, detected = time_loop.materialise(k, measure(ego, sc, pos[..., 0], speed[..., 0], d, sensing,
                                                          config.road))
-            return sim._update_tracks(tracker, c, meas, detected), None
+            return time_loop.update_tracks(tracker, c, meas, detected), None
         return jax.lax.scan(step, c0, inputs)[0]
 
     sense_inputs = (jnp.arange(t), x, per_step(scenarios), positions, speeds, sensor_draws)
@@ -176,23 +179,23 @@ def main() -> None:
 
     def guard_step(c, inputs):
         zk, q, g, drv = inputs
-        return c + jnp.argmax(guard_row_log_probs(drv.guard, zk, sim._ALLOWED, q) + g)
+        return c + jnp.argmax(guard_row_log_probs(drv.guard, zk, driver_step.ALLOWED, q) + g)
 
     timeit("guard log-probabilities + mode draw", guard_step, (z, mode, gumbel, per_step(drivers)),
            jnp.zeros(b, jnp.int32))
 
-    carry0 = jax.vmap(sim._initial_driver_carry, in_axes=(0, 0, None))(scenarios, x[0], config.road)
+    carry0 = jax.vmap(driver_step.initial_driver_carry, in_axes=(0, 0, None))(scenarios, x[0], config.road)
 
     def rule_step(c, inputs):
         ego, zk, q, drv = inputs
-        next_mode, hold = sim._rule_next_mode(drv, c._replace(mode=q), ego, zk, config)
+        next_mode, hold = driver_step.rule_next_mode(drv, c._replace(mode=q), ego, zk, config)
         return c._replace(hold=hold, origin_lane=c.origin_lane + next_mode)
 
     timeit("rule driver's next mode", rule_step, (x, z, mode, per_step(drivers)), carry0)
 
     def neighbour_step(c, inputs):
         sc, pos, speed, ego, k = inputs
-        p, s = sim._move_neighbours(sc, pos[:, 0], speed[:, 0], ego, k * config.dt, config, vehicle)
+        p, s = time_loop.move_neighbours(sc, pos[:, 0], speed[:, 0], ego, k * config.dt, config, vehicle)
         return c + p.sum() + s.sum()
 
     timeit("neighbours: leaders + scripted speed with IDM braking", neighbour_step,
@@ -200,8 +203,8 @@ def main() -> None:
 
     def hazard_step(c, inputs):
         sc, pos, ego = inputs
-        scene = sim._Scene(pos[:, 0], pos[:, 0], None, None, None, None, None)
-        collision, off_road = sim._hazards(ego, scene, sc, config, vehicle)
+        scene = time_loop.Scene(pos[:, 0], pos[:, 0], None, None, None, None, None)
+        collision, off_road = time_loop.hazards(ego, scene, sc, config, vehicle)
         return c + collision + off_road
 
     timeit("collision and off-road checks", hazard_step, (per_step(scenarios), positions, x), jnp.zeros(b, jnp.int32))

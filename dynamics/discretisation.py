@@ -27,11 +27,11 @@ def rk4_step(state, control, params: VehicleParams, dt, tyre: str = LINEAR):
     """One classical Runge-Kutta step of the vehicle model for ONE vehicle.
 
     The heading's cos/sin are evaluated once per step; the stages rotate them by the small heading
-    increment with a series (see ``vehicle_derivative``): one sin/cos pair per step instead of four (on a 2-core
-    AMD CPU this measured within noise of four pairs, see benchmarks/RESULTS.md; it matters where sin/cos are slow).
+    increment with a series (see ``vehicle_derivative``): one sin/cos pair per step instead of four, for the
+    machines where sin/cos are slow (benchmarks/RESULTS.md).
     """
     # The input is held over the step: materialise it once, or XLA may fuse (and so recompute) whatever
-    # produced it, a controller say, into each of the four stages (5x slower in a batched closed loop).
+    # produced it, a controller say, into each of the four stages.
     control = jax.lax.optimization_barrier(control)
     psi0 = state[PSI]
     trig = (psi0, jnp.cos(psi0), jnp.sin(psi0))

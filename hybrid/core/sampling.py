@@ -1,8 +1,10 @@
 """Roll out the hybrid model itself: modes drawn from the guard, motion from the mode dynamics.
 
-Given the neighbours' trajectories, each step computes the features and the traffic context from the current
-ego state, moves the ego car with the current mode's closed loop plus Gaussian noise ``Sigma_q`` on the
-observed components, and draws the next mode from the guard with ``jax.random.categorical``.
+``model_step`` is the model's one step, for ONE ego car: from the current ego state and the neighbours it
+computes the features and the traffic context, moves the ego car with the current mode's closed loop plus
+Gaussian noise ``Sigma_q`` on the observed components, and draws the next mode from the guard with
+``jax.random.categorical``. ``sample_rollout`` runs it along given neighbour trajectories; the simulator
+(``hybrid.sim.simulator.simulate_model_batch``) runs it on the ego's tracks of simulated scenes.
 """
 
 from __future__ import annotations
@@ -28,6 +30,32 @@ class Rollout(NamedTuple):
     features: jnp.ndarray
 
 
+def model_step(key, params: HybridParams, config: HybridConfig, vehicle: VehicleParams, normaliser: Normaliser, x,
+               mode, positions, velocities, present) -> tuple:
+    """One step of the model for ONE ego car, from frame k to k + 1.
+
+    Args:
+        key: PRNG key of this step; split here into the next step's key, the noise's and the mode draw's.
+        x: ``[8]`` ego state at frame k; mode: int, its mode.
+        positions, velocities: ``[M, 2]`` neighbours in the road frame at frame k; present: ``[M]``.
+
+    Returns:
+        ``(key for frame k + 1, x_next [8], next mode (int32), raw features z_k [F])``.
+    """
+    obs = jnp.asarray(config.observed)
+    base = jnp.asarray(config.graph.base_modes, dtype=jnp.int32)
+    key, k_noise, k_mode = jax.random.split(key, 3)
+    raw = features(x, positions, velocities, present, config.road, config.spec)
+    ctx = environment(x, positions, velocities, present, config.road, config.spec)
+    mean = mode_step(base[mode], x, ctx, params.dynamics, vehicle, config.road, config.dt)
+    std = jnp.exp(params.dynamics.log_noise_std[mode])
+    noise = std * jax.random.normal(k_noise, std.shape, dtype=x.dtype)
+    x_next = mean.at[obs].add(noise)
+    log_probs = guard_log_probs(params.guard, normaliser(raw), config.graph.allowed)[mode]
+    next_mode = jax.random.categorical(k_mode, log_probs)
+    return key, x_next, next_mode.astype(jnp.int32), raw
+
+
 def sample_rollout(
     key,
     params: HybridParams,
@@ -40,31 +68,21 @@ def sample_rollout(
     velocities,
     present,
 ) -> Rollout:
-    """One rollout of ``T`` frames for ONE ego car (``vmap`` over keys and episodes).
+    """One rollout of ``T`` frames for ONE ego car (``vmap`` over keys and episodes), ``model_step`` by step.
 
     Args:
         key: PRNG key.
         initial_state: ``[8]``; initial_mode: int.
         positions, velocities: ``[T, M, 2]`` neighbour trajectories in the road frame; present: ``[T, M]``.
     """
-    obs = jnp.asarray(config.observed)
-    base = jnp.asarray(config.graph.base_modes, dtype=jnp.int32)
-    allowed = config.graph.allowed
     positions = jnp.where(present[..., None], positions, 0.0)
     velocities = jnp.where(present[..., None], velocities, 0.0)
 
     def body(carry, inputs):
         x, q, key = carry
         pos, vel, pres = inputs
-        key, k_noise, k_mode = jax.random.split(key, 3)
-        raw = features(x, pos, vel, pres, config.road, config.spec)
-        ctx = environment(x, pos, vel, pres, config.road, config.spec)
-        mean = mode_step(base[q], x, ctx, params.dynamics, vehicle, config.road, config.dt)
-        std = jnp.exp(params.dynamics.log_noise_std[q])
-        noise = std * jax.random.normal(k_noise, std.shape, dtype=x.dtype)
-        x_next = mean.at[obs].add(noise)
-        q_next = jax.random.categorical(k_mode, guard_log_probs(params.guard, normaliser(raw), allowed)[q])
-        return (x_next, q_next.astype(jnp.int32), key), (x, q, raw)
+        key, x_next, q_next, raw = model_step(key, params, config, vehicle, normaliser, x, q, pos, vel, pres)
+        return (x_next, q_next, key), (x, q, raw)
 
     init = (jnp.asarray(initial_state), jnp.asarray(initial_mode, dtype=jnp.int32), key)
     _, (states, modes, raw) = jax.lax.scan(body, init, (positions, velocities, present))

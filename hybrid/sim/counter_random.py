@@ -1,21 +1,19 @@
 """Counter-based random numbers for the simulator's time loop: Threefry-2x32 written out in ``jax.numpy``.
 
 ``jax.random`` hashes with Threefry-2x32 too, but on a CPU it lowers the hash to a rolled loop of small kernels,
-about 25 ns per number, which is more than the rest of a simulator step costs. The same hash written out here is
-plain elementwise integer arithmetic that XLA fuses and vectorises. A draw is a pure function of a key (two uint32
-words, ``jax.random.key_data`` of a ``jax.random`` key) and two counters, so every number an episode uses is
-addressed by (its key, the frame, the stream within the frame): independent of batching, devices and order.
+which costs more than the rest of a simulator step. The same hash written out here is plain elementwise integer
+arithmetic that XLA fuses and vectorises. A draw is a pure function of a key (two uint32 words,
+``jax.random.key_data`` of a ``jax.random`` key) and two counters, so every number an episode uses is addressed by
+(its key, the frame, the stream within the frame): independent of batching, devices and order.
 
 Word ``j`` of a frame is the first output word of the hash of the counter (frame, j). The hash's second word is
 left unused on purpose: an array that interleaves both words is a gather of two outputs of one computation,
-which XLA:CPU evaluates element by element without vectorising (about 10 ns a word on a 2-core AMD CPU, against
-1.6 ns for one hash per word; benchmarks/RESULTS.md).
+which XLA:CPU evaluates element by element without vectorising (benchmarks/RESULTS.md).
 
 Conversions: 23 random mantissa bits give a uniform in [0, 1) (as ``jax.random.uniform``); a normal is
 ``sqrt(2) erfinv(2u - 1)`` (as ``jax.random.normal``), with the inverse error function as Giles' single-precision
-polynomials written in ``jax.numpy`` (``lax.erf_inv`` calls a scalar ``log1p`` on a CPU, 15 ns a number);
-a Gumbel is ``-log(-log u)`` (``u`` floored at the smallest
-normal float).
+polynomials written in ``jax.numpy`` (``lax.erf_inv`` calls a scalar ``log1p`` on a CPU, which does not
+vectorise); a Gumbel is ``-log(-log u)`` (``u`` floored at the smallest normal float).
 """
 
 from __future__ import annotations

@@ -104,9 +104,13 @@ OUT_OF_FAMILY_POPULATION = (
 
 
 class DriverParams(NamedTuple):
-    """A driver as arrays (a pytree; stack drivers along a leading axis and index with a driver id)."""
+    """A driver as arrays (a pytree; stack drivers along a leading axis and index with a driver id).
+
+    ``dt`` is the step [s] its guard (log-odds per step) and controllers (LQR gains) were made for.
+    """
 
     kind: jnp.ndarray
+    dt: jnp.ndarray
     guard: GuardParams
     controls: ControllerParams
     steer_noise_std: jnp.ndarray
@@ -127,8 +131,9 @@ def _log_odds_per_step(rate_per_second, dt):
     return float(np.log(p / (1 - p)))
 
 
-def guard_from_traits(traits: DriverTraits, spec: FeatureSpec = FeatureSpec(), dt: float = DT) -> GuardParams:
-    """The logistic guard ``[3, 3]`` biases and ``[3, 3, F]`` weights on raw ``spec`` features (paper kind)."""
+def guard_from_traits(traits: DriverTraits, spec: FeatureSpec, dt: float) -> GuardParams:
+    """The logistic guard ``[3, 3]`` biases and ``[3, 3, F]`` weights on raw ``spec`` features (paper kind), for
+    steps of ``dt`` [s]."""
     if spec.kind != "paper":
         raise ValueError(f"driver guards are written on the paper features; got FeatureSpec.kind {spec.kind!r}")
     names = spec.names
@@ -171,7 +176,7 @@ def guard_from_traits(traits: DriverTraits, spec: FeatureSpec = FeatureSpec(), d
 def driver_params(
     traits: DriverTraits, vehicle: VehicleParams | None = None, spec: FeatureSpec = FeatureSpec(), dt: float = DT
 ) -> DriverParams:
-    """Arrays of one driver from its traits."""
+    """Arrays of one driver from its traits, for steps of ``dt`` [s] (the study's 60 Hz by default)."""
     if traits.kind not in (LOGISTIC, GAP_ACCEPTANCE):
         raise ValueError(f"DriverTraits.kind must be {LOGISTIC} (logistic) or {GAP_ACCEPTANCE}, got {traits.kind!r}")
     for name in ("desired_speed", "follow_headway", "prepare_headway", "abort_headway", "change_duration",
@@ -200,6 +205,7 @@ def driver_params(
 
     return DriverParams(
         kind=jnp.asarray(traits.kind, jnp.int32),
+        dt=f32(dt),
         guard=guard_from_traits(traits, spec, dt),
         controls=controls,
         steer_noise_std=f32(traits.steer_noise_std),
@@ -224,7 +230,7 @@ def driver_params(
 
 def stack_drivers(traits: tuple, vehicle: VehicleParams | None = None, spec: FeatureSpec = FeatureSpec(),
                   dt: float = DT) -> DriverParams:
-    """``DriverParams`` with a leading ``[D]`` axis, one entry per driver in ``traits``."""
+    """``DriverParams`` with a leading ``[D]`` axis, one entry per driver in ``traits``, for steps of ``dt`` [s]."""
     if not traits:
         raise ValueError("a population needs at least one driver")
     per_driver = [driver_params(t, vehicle, spec, dt) for t in traits]

@@ -23,10 +23,12 @@ from dynamics.params import VehicleParams
 from dynamics.state import PSI, PY
 from hybrid.data.dataset import EGO_CONTROL_COLUMNS, EGO_STATE_COLUMNS, Dataset, concatenate, neighbour_column
 from hybrid.data.dataset_io import DatasetWriter, load_dataset
+from hybrid.sim.config import SimulatorConfig
 from hybrid.sim.drivers import DEFAULT_POPULATION, DriverTraits, stack_drivers
+from hybrid.sim.execution import resolve_per_device_batch
 from hybrid.sim.labelling import MAX_TRANSITIONS
 from hybrid.sim.scenarios import MAX_NEIGHBOURS, scenario_columns
-from hybrid.sim.simulator import SimulatorConfig, resolve_per_device_batch, simulate_batch_blocks
+from hybrid.sim.simulator import simulate_batch_blocks
 
 
 class SessionPlan(NamedTuple):
@@ -167,7 +169,7 @@ def _simulated_chunks(chunks: list, key, population, config, vehicle, devices, p
             episodes = np.concatenate([part.episode for _, part in group])
             driver_ids = np.concatenate([part.driver for _, part in group])
             blocks = simulate_batch_blocks(key, episodes, driver_ids, population, config, vehicle, devices,
-                                           per_device_batch)
+                                           per_device_batch=per_device_batch)
             starts = np.cumsum([0] + [len(r.modes) for _, r in blocks])
             offset = 0
             for index, part in group:

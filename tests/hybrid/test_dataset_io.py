@@ -3,6 +3,8 @@
 from __future__ import annotations
 
 import json
+import os
+import stat
 
 import numpy as np
 import pandas as pd
@@ -125,6 +127,17 @@ def _written(tmp_path):
     return root, root / "frames" / "chunk-00000.parquet"
 
 
+def test_a_written_dataset_is_readable_by_others_under_umask_022(tmp_path):
+    previous = os.umask(0o022)
+    try:
+        root, _ = _written(tmp_path)
+    finally:
+        os.umask(previous)
+    files = sorted(p for p in root.rglob("*") if p.is_file())
+    assert len(files) == 3  # the manifest, the frames chunk and the episodes chunk
+    assert {p.name: stat.S_IMODE(p.stat().st_mode) for p in files} == {p.name: 0o644 for p in files}
+
+
 def test_truncated_chunk_is_reported_not_read(tmp_path):
     root, chunk = _written(tmp_path)
     chunk.write_bytes(chunk.read_bytes()[:-100])
@@ -215,9 +228,10 @@ def test_chunks_that_straddle_device_blocks_hold_the_same_data_as_one_simulate_b
     first. Its frames must be those of the whole batch simulated at once and flattened the usual way."""
     import jax
 
+    from hybrid.sim.config import SimulatorConfig
     from hybrid.sim.drivers import DEFAULT_POPULATION, stack_drivers
     from hybrid.sim.generate import records_to_dataset
-    from hybrid.sim.simulator import SimulatorConfig, simulate_batch
+    from hybrid.sim.simulator import simulate_batch
 
     config = SimulatorConfig()
     plan = session_plan(3, 1, 2 / 60)

@@ -14,8 +14,9 @@ import numpy as np
 import pytest
 
 from dynamics.controllers import CHANGE, KEEP, PREPARE
-from hybrid.data.recorded.common import dataset_features
+from hybrid.data.inputs import dataset_features
 from hybrid.metrics import lane_changes
+from hybrid.sim.config import SimulatorConfig
 from hybrid.sim.drivers import (
     DEFAULT_POPULATION,
     GAP_ACCEPTANCE,
@@ -28,7 +29,7 @@ from hybrid.sim.drivers import (
 from hybrid.sim.generate import session_plan, simulate_dataset, summarise
 from hybrid.sim.labelling import MAX_DELAY, MIN_DELAY, LabellingParams, human_labels
 from hybrid.sim.scenarios import ScenarioConfig
-from hybrid.sim.simulator import SimulatorConfig, simulate_batch
+from hybrid.sim.simulator import simulate_batch
 from hybrid.study.table_one import study_table
 
 ROOT = Path(__file__).resolve().parents[2]
@@ -86,7 +87,8 @@ def test_results_are_bitwise_identical_on_one_and_four_host_devices(tmp_path):
         import sys, jax, numpy as np
         from hybrid.sim.drivers import DEFAULT_POPULATION, stack_drivers
         from hybrid.sim.scenarios import ScenarioConfig
-        from hybrid.sim.simulator import SimulatorConfig, simulate_batch
+        from hybrid.sim.config import SimulatorConfig
+        from hybrid.sim.simulator import simulate_batch
         config = SimulatorConfig(scenario=ScenarioConfig(duration=20.0))
         _, rec = simulate_batch(jax.random.key(3), np.arange(10), np.arange(10) % 5,
                                 stack_drivers(DEFAULT_POPULATION), config)
@@ -235,10 +237,9 @@ def test_json_config_round_trips():
 
 
 def test_model_rollouts_run_in_the_population_scenes():
-    from tests.hybrid.sim.scenarios import true_model
-
     from hybrid.sim.scenarios import ScenarioConfig
     from hybrid.sim.simulator import simulate_model_batch
+    from tests.hybrid.scenarios import true_model
 
     config = SimulatorConfig(scenario=ScenarioConfig(duration=10.0))
     model = true_model()
@@ -266,7 +267,7 @@ class _FakeDevice:
 
 
 def test_default_per_device_batch_by_platform_and_memory():
-    from hybrid.sim.simulator import (
+    from hybrid.sim.execution import (
         ACCELERATOR_MAX_BATCH,
         PER_DEVICE_BATCH,
         RECORD_BYTES_PER_STEP,
@@ -291,7 +292,7 @@ def test_default_per_device_batch_by_platform_and_memory():
 
 
 def test_record_bytes_per_step_bound_the_record():
-    from hybrid.sim.simulator import RECORD_BYTES_PER_STEP
+    from hybrid.sim.execution import RECORD_BYTES_PER_STEP
 
     config = SimulatorConfig(scenario=ScenarioConfig(duration=1.0))
     _, record = simulate_batch(jax.random.key(0), np.arange(3), np.zeros(3, np.int32),
@@ -307,3 +308,14 @@ def test_per_device_batch_is_checked(bad):
     with pytest.raises(ValueError, match="per_device_batch must be a positive integer"):
         simulate_batch(jax.random.key(0), np.arange(2), np.zeros(2, np.int32), stack_drivers(DEFAULT_POPULATION),
                        per_device_batch=bad)
+
+
+def test_a_population_or_model_made_for_another_time_step_is_refused():
+    from hybrid.sim.simulator import simulate_model_batch
+    from tests.hybrid.scenarios import true_model
+
+    population = stack_drivers(DEFAULT_POPULATION[:1], dt=1 / 30)
+    with pytest.raises(ValueError, match=r"population was made for dt=0\.0333333 s, the simulator runs dt=0\.016"):
+        simulate_batch(jax.random.key(0), np.arange(1), np.zeros(1, np.int32), population)
+    with pytest.raises(ValueError, match=r"model was made for dt=0\.0333333 s, the simulator runs dt=0\.0166667 s"):
+        simulate_model_batch(jax.random.key(0), np.arange(1), true_model(dt=1 / 30))
