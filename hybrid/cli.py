@@ -81,7 +81,7 @@ def _simulate(args) -> int:
         drivers = drivers[: args.drivers]
     plan = session_plan(len(drivers), args.sessions, args.hours / args.sessions, args.episode_seconds)
     from hybrid.sim.scenarios import ScenarioConfig
-    from hybrid.sim.simulator import SimulatorConfig
+    from hybrid.sim.config import SimulatorConfig
 
     config = SimulatorConfig(scenario=ScenarioConfig(duration=args.episode_seconds))
     print(population_table(drivers))

@@ -47,10 +47,10 @@ from hybrid.metrics import (
 )
 from hybrid.models.estimators import StaticIntentClassifier
 from hybrid.models.hybrid_model import HybridModel
+from hybrid.sim.config import SimulatorConfig
 from hybrid.sim.drivers import DEFAULT_POPULATION, OUT_OF_FAMILY_POPULATION
 from hybrid.sim.generate import session_plan, simulate_dataset
 from hybrid.sim.scenarios import ScenarioConfig
-from hybrid.sim.simulator import SimulatorConfig
 from hybrid.study.baselines import (
     BASELINES,
     LOGISTIC_REGRESSION,
