@@ -42,8 +42,8 @@ def _sha256(path: Path) -> str:
 def _write_table(columns: dict, path: Path) -> None:
     columns = {k: np.asarray(v) for k, v in columns.items()}
     table = pa.table(columns)
-    # Dictionary encoding only where values repeat (ids, modes, flags): on the float columns it cost most of the
-    # write time (0.77 -> 0.30 s for 316 800 frames) and made the files larger (46 -> 31 MB).
+    # Dictionary encoding only where values repeat (ids, modes, flags): float values rarely repeat, so on them it
+    # costs write time and makes the files larger (measured in benchmarks/RESULTS.md, "Streaming").
     repeating = [k for k, v in columns.items() if v.dtype.kind != "f"]
     atomic_write(path, lambda tmp: pq.write_table(table, tmp, compression="zstd", use_dictionary=repeating))
 
