@@ -52,7 +52,6 @@ def episode_gradient(values: np.ndarray, starts: np.ndarray, dt: float, wrap_ang
     return out
 
 
-
 def min_frames(min_duration: float, frame_rate: float) -> int:
     """Frames a track needs to be kept: ``ceil(min_duration * frame_rate)``, at least 1."""
     if not (isinstance(min_duration, int | float) and math.isfinite(min_duration) and min_duration >= 0):

@@ -51,7 +51,6 @@ def ego_frame_columns(episode_of_row, starts, counts, time, source_frame, px, py
     }
 
 
-
 def select_rows(columns: Mapping[str, np.ndarray], keep: np.ndarray) -> dict:
     """Rows ``keep`` (bool ``[N]``) of every column, keeping the aliasing of tracked and truth columns."""
     if keep.all():

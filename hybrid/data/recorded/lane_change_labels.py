@@ -260,7 +260,6 @@ def lane_change_summary(changes: LaneChanges) -> dict:
     }
 
 
-
 def kept_rows_summary(kept_track: np.ndarray, keep: np.ndarray, shortest: int, changes: LaneChanges) -> dict:
     """What the minimum-duration rule left out and kept: ``kept_track [E]`` per track, ``keep [N]`` per row,
     ``shortest`` the minimum frames, and the lane changes of the rows kept (``lane_change_summary``)."""

@@ -18,7 +18,6 @@ def lane_of(y: np.ndarray, boundaries: np.ndarray) -> np.ndarray:
     return np.clip(np.searchsorted(boundaries, y, side="right") - 1, 0, n_lanes - 1).astype(np.int64)
 
 
-
 def road_from_boundaries(boundary_sets: Sequence[np.ndarray]) -> Road:
     """``Road(n_lanes, mean lane width)`` over one or more carriageways with the same number of lanes."""
     widths = np.concatenate([np.diff(b) for b in boundary_sets])
