@@ -7,6 +7,7 @@ takes an explicit `jax.random` key. Public functions check concrete inputs at th
 """
 
 from estimation.filterpy_bridge import from_filterpy, to_filterpy
+from estimation.gpb2 import gpb2_filter
 from estimation.hmm import (
     HMMFilterResult,
     HMMOnlineState,
@@ -28,6 +29,7 @@ from estimation.kalman import (
     kalman_filter,
     rts_smoother,
 )
+from estimation.kim_smoother import SwitchingSmootherResult, kim_smoother
 from estimation.motion_models import MotionModel, constant_acceleration, constant_velocity
 from estimation.sensors import (
     Measurements,
@@ -66,6 +68,7 @@ __all__ = [
     "Measurements",
     "MotionModel",
     "SensorModel",
+    "SwitchingSmootherResult",
     "TrackerParams",
     "Tracks",
     "ViterbiResult",
@@ -74,6 +77,7 @@ __all__ = [
     "constant_acceleration",
     "constant_velocity",
     "from_filterpy",
+    "gpb2_filter",
     "hmm_backward",
     "hmm_filter",
     "hmm_online_start",
@@ -85,6 +89,7 @@ __all__ = [
     "initial_axis_track_carry",
     "initial_track_carry",
     "kalman_filter",
+    "kim_smoother",
     "measure",
     "position_sensor",
     "position_velocity_sensor",

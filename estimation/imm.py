@@ -99,7 +99,7 @@ def _update_modes(params, means, covs, measurement, observed):
 
 
 @jax.jit
-def _imm_filter(params: IMMParams, log_transition_matrices, measurements, observed) -> IMMResult:
+def _imm_filter(params: IMMParams, log_transition_matrices, measurements, observed, offsets) -> IMMResult:
     predict_modes = jax.vmap(predict)
 
     means_0, covs_0, log_liks_0 = _update_modes(params, params.initial_means, params.initial_covs,
@@ -108,10 +108,11 @@ def _imm_filter(params: IMMParams, log_transition_matrices, measurements, observ
 
     def step(carry, inputs):
         log_mode_probs, means, covs, total = carry
-        log_transition, measurement, is_observed = inputs
+        log_transition, measurement, is_observed, offset = inputs
         log_predicted, mixed_means, mixed_covs = _mix(log_mode_probs, log_transition, means, covs)
         prior_means, prior_covs = predict_modes(mixed_means, mixed_covs, params.transition_matrices,
                                                 params.transition_covs)
+        prior_means = prior_means + offset
         new_means, new_covs, log_liks = _update_modes(params, prior_means, prior_covs, measurement,
                                                       is_observed)
         new_probs, log_norm = _condition(log_predicted, log_liks)
@@ -120,7 +121,7 @@ def _imm_filter(params: IMMParams, log_transition_matrices, measurements, observ
 
     (_, _, _, total), (probs, means, covs) = jax.lax.scan(
         step, (log_probs_0, means_0, covs_0, log_norm_0),
-        (log_transition_matrices, measurements[1:], observed[1:]))
+        (log_transition_matrices, measurements[1:], observed[1:], offsets))
     probs = jnp.exp(jnp.concatenate([log_probs_0[None], probs], axis=0))
     means = jnp.concatenate([means_0[None], means], axis=0)
     covs = jnp.concatenate([covs_0[None], covs], axis=0)
@@ -159,19 +160,19 @@ def validate_imm_params(params: IMMParams, name: str = "params") -> IMMParams:
     return IMMParams(*(a.astype(dtype) for a in (log_p0, m0, p0, f, q, h, r)))
 
 
-def imm_filter(params: IMMParams, log_transition_matrices, measurements, mask=None) -> IMMResult:
-    """IMM filter of one sequence.
+def per_step(name: str, value, steps: int, shape: tuple) -> jax.Array:
+    """``value`` as ``[steps, *shape]``; one ``[*shape]`` array is the same at every step."""
+    array = v.as_float_array(name, value, ndim=(len(shape), len(shape) + 1))
+    if array.ndim == len(shape):
+        v.check_shape(name, array, shape)
+        return jnp.broadcast_to(array, (steps, *shape))
+    v.check_shape(name, array, (steps, *shape))
+    return array
 
-    Args:
-        params: `IMMParams` with ``K`` modes.
-        log_transition_matrices: ``[T-1, K, K]`` (or one ``[K, K]``), entry ``[t, i, j]`` is
-            ``log p(q_{t+1} = j | q_t = i)``; -inf forbids, each row must allow some mode.
-        measurements: ``[T, M]``; NaN marks a missing component.
-        mask: optional boolean ``[T]`` or ``[T, M]``; ``False`` is missing.
 
-    Returns:
-        `IMMResult`.
-    """
+def validate_switching_inputs(params: IMMParams, log_transition_matrices, measurements, mask=None, offsets=None):
+    """Checked ``(params, log_transition_matrices [T-1, K, K], measurements [T, M], observed [T, M],
+    offsets [T-1, K, D])`` of a switching linear-Gaussian filter, in the parameters' dtype."""
     params = validate_imm_params(params)
     k = params.log_initial_mode_probs.shape[0]
     y = v.as_float_array("measurements", measurements, ndim=2)
@@ -182,13 +183,29 @@ def imm_filter(params: IMMParams, log_transition_matrices, measurements, mask=No
     if not v.is_traced(y) and bool(jnp.any(jnp.isinf(y))):
         raise ValueError("measurements: expected finite values or NaN for missing, got infinity")
     observed = v.measurement_mask("mask", mask, y)
-    log_trans = v.as_float_array("log_transition_matrices", log_transition_matrices, ndim=(2, 3))
     steps = y.shape[0]
-    if log_trans.ndim == 2:
-        v.check_shape("log_transition_matrices", log_trans, (k, k))
-        log_trans = jnp.broadcast_to(log_trans, (steps - 1, k, k))
-    else:
-        v.check_shape("log_transition_matrices", log_trans, (steps - 1, k, k))
+    log_trans = per_step("log_transition_matrices", log_transition_matrices, steps - 1, (k, k))
     v.check_log_probabilities("log_transition_matrices", log_trans)
     dtype = params.initial_means.dtype
-    return _imm_filter(params, log_trans.astype(dtype), y.astype(dtype), observed)
+    d = params.initial_means.shape[1]
+    offsets = per_step("offsets", jnp.zeros((k, d), dtype) if offsets is None else offsets, steps - 1, (k, d))
+    v.check_finite("offsets", offsets)
+    return params, log_trans.astype(dtype), y.astype(dtype), observed, offsets.astype(dtype)
+
+
+def imm_filter(params: IMMParams, log_transition_matrices, measurements, mask=None, offsets=None) -> IMMResult:
+    """IMM filter of one sequence.
+
+    Args:
+        params: `IMMParams` with ``K`` modes.
+        log_transition_matrices: ``[T-1, K, K]`` (or one ``[K, K]``), entry ``[t, i, j]`` is
+            ``log p(q_{t+1} = j | q_t = i)``; -inf forbids, each row must allow some mode.
+        measurements: ``[T, M]``; NaN marks a missing component.
+        mask: optional boolean ``[T]`` or ``[T, M]``; ``False`` is missing.
+        offsets: optional ``[T-1, K, D]`` (or one ``[K, D]``) inputs ``b_k``: between measurements ``t`` and
+            ``t + 1`` mode ``k`` moves the state as ``x_{t+1} = F_k x_t + b_k[t] + w``, ``w ~ N(0, Q_k)``.
+
+    Returns:
+        `IMMResult`.
+    """
+    return _imm_filter(*validate_switching_inputs(params, log_transition_matrices, measurements, mask, offsets))

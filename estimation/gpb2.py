@@ -1,0 +1,95 @@
+"""Second-order generalised pseudo-Bayesian (GPB2) filter of a switching linear-Gaussian system.
+
+The model is the IMM's (`estimation.imm.IMMParams`, per-step log transition matrices and optional per-step
+inputs): ``x_{t+1} = F_j x_t + b_j[t] + w``, ``y_t = H_j x_t + v`` in mode ``j``. Where the IMM mixes the ``K``
+mode-conditioned Gaussians into one prior per mode before predicting, GPB2 predicts and updates every pair
+``(q_t = i, q_{t+1} = j)`` (``K^2`` Kalman steps) and then merges over ``i`` by moment matching. It is exact up to
+the second measurement, and exact at every step when the mode-conditioned predictions do not depend on the past
+state (``F_j = 0``: a hidden Markov model with Gaussian emissions). It costs ``K`` times the IMM.
+
+Missing measurements (NaN or a mask) are skipped as in `estimation.kalman.kalman_filter`. Written for one
+sequence; batch with ``jax.vmap``. Log space throughout, so transitions too unlikely for float32 probabilities
+still count.
+"""
+
+from __future__ import annotations
+
+import jax
+import jax.numpy as jnp
+
+from estimation.hmm import _condition, _normalise, logsumexp
+from estimation.imm import IMMParams, IMMResult, _moment_match, _update_modes, validate_switching_inputs
+from estimation.kalman import masked_update, predict
+
+
+def _pair_step(params: IMMParams, means, covs, offset, measurement, observed):
+    """Predict each filtered ``(mean [K, D], cov [K, D, D])`` with every mode's model and update on the
+    measurement: ``[K, K, D]``, ``[K, K, D, D]`` and log likelihoods ``[K, K]``, entry ``[i, j]`` from
+    ``q_t = i`` to ``q_{t+1} = j``."""
+
+    def from_mode(mean, cov):
+        prior_means, prior_covs = jax.vmap(predict, in_axes=(None, None, 0, 0))(
+            mean, cov, params.transition_matrices, params.transition_covs)
+        prior_means = prior_means + offset
+        update = jax.vmap(masked_update, in_axes=(0, 0, 0, 0, None, None))
+        new_means, new_covs, _, _, log_liks = update(prior_means, prior_covs, params.emission_matrices,
+                                                     params.emission_covs, measurement, observed)
+        return new_means, new_covs, log_liks
+
+    return jax.vmap(from_mode)(means, covs)
+
+
+def _merge(log_pair, pair_means, pair_covs):
+    """Log mode probabilities ``[K]`` and the moment-matched ``[K, D]``, ``[K, D, D]`` of each new mode ``j``,
+    from the normalised pair log probabilities ``[K, K]`` and the pair Gaussians."""
+    log_probs = logsumexp(log_pair, axis=0)
+    reachable = jnp.isfinite(log_probs)
+    # Column j holds p(q_t = i | q_{t+1} = j); an unreachable mode j (probability 0) takes uniform weights,
+    # which keeps its state finite and does not matter to the result.
+    weights = jnp.exp(log_pair - jnp.where(reachable, log_probs, 0.0)[None, :])
+    weights = jnp.where(reachable[None, :], weights, 1.0 / log_pair.shape[0])
+    means, covs = jax.vmap(_moment_match, in_axes=(1, 1, 1))(weights, pair_means, pair_covs)
+    return log_probs, means, covs
+
+
+@jax.jit
+def _gpb2_filter(params: IMMParams, log_transition_matrices, measurements, observed, offsets) -> IMMResult:
+    means_0, covs_0, log_liks_0 = _update_modes(params, params.initial_means, params.initial_covs,
+                                                measurements[0], observed[0])
+    log_probs_0, log_norm_0 = _condition(params.log_initial_mode_probs, log_liks_0)
+
+    def step(carry, inputs):
+        log_mode_probs, means, covs, total = carry
+        log_transition, measurement, is_observed, offset = inputs
+        pair_means, pair_covs, pair_log_liks = _pair_step(params, means, covs, offset, measurement, is_observed)
+        log_pair = log_mode_probs[:, None] + log_transition + pair_log_liks
+        log_pair_flat, log_norm = _normalise(log_pair.reshape(-1))
+        new_probs, new_means, new_covs = _merge(log_pair_flat.reshape(log_pair.shape), pair_means, pair_covs)
+        return (new_probs, new_means, new_covs, total + log_norm), (new_probs, new_means, new_covs)
+
+    (_, _, _, total), (log_probs, means, covs) = jax.lax.scan(
+        step, (log_probs_0, means_0, covs_0, log_norm_0),
+        (log_transition_matrices, measurements[1:], observed[1:], offsets))
+    probs = jnp.exp(jnp.concatenate([log_probs_0[None], log_probs], axis=0))
+    means = jnp.concatenate([means_0[None], means], axis=0)
+    covs = jnp.concatenate([covs_0[None], covs], axis=0)
+    combined_means, combined_covs = jax.vmap(_moment_match)(probs, means, covs)
+    return IMMResult(total, probs, combined_means, combined_covs, means, covs)
+
+
+def gpb2_filter(params: IMMParams, log_transition_matrices, measurements, mask=None, offsets=None) -> IMMResult:
+    """GPB2 filter of one sequence; arguments and result as `estimation.imm.imm_filter`.
+
+    Args:
+        params: `IMMParams` with ``K`` modes (state ``D``, measurement ``M``).
+        log_transition_matrices: ``[T-1, K, K]`` (or one ``[K, K]``), entry ``[t, i, j]`` is
+            ``log p(q_{t+1} = j | q_t = i)``; -inf forbids, each row must allow some mode.
+        measurements: ``[T, M]``; NaN marks a missing component.
+        mask: optional boolean ``[T]`` or ``[T, M]``; ``False`` is missing.
+        offsets: optional ``[T-1, K, D]`` (or one ``[K, D]``) inputs ``b_k`` between measurements ``t``, ``t + 1``.
+
+    Returns:
+        `IMMResult`: the log likelihood under the GPB2 approximation, ``p(q_t | y_{0:t})`` ``[T, K]``, the combined
+        and the mode-conditioned (merged) filtered means and covariances.
+    """
+    return _gpb2_filter(*validate_switching_inputs(params, log_transition_matrices, measurements, mask, offsets))
