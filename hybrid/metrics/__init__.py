@@ -3,6 +3,8 @@
 * ``frames``: per-frame accuracy, balanced accuracy, macro-F1, confusion matrices, by scenario and driver.
 * ``lane_changes``: completed lane changes and their lane-exit moment (the box leaves its lane).
 * ``manoeuvres``: detection and anticipation time of lane changes, false alarms per hour, horizon curves.
+* ``alerts``: alerts with a minimum duration, the operating curve as the alert threshold sweeps, and its two
+  headline numbers (anticipation at a false-alarm budget, false alarms at a detection rate).
 * ``calibration``: Brier score, expected calibration error, reliability diagrams.
 * ``behaviour``: lateral offsets in KEEP vs PREPARE and the two-sample KS test.
 * ``timing``: the study's Table I (T_P, dT_P, dT_LC, TTC and THW at the label transitions) from human labels.
@@ -12,6 +14,17 @@ come with an ``episode`` id per frame, episodes contiguous and each sorted by ti
 """
 
 from ._checks import UNKNOWN
+from .alerts import (
+    CURVE_COLUMNS,
+    DEFAULT_MIN_ALERT_DURATION,
+    DEFAULT_THRESHOLDS,
+    anticipation_at_false_alarm_rate,
+    false_alarms_at_detection_rate,
+    operating_curve,
+    operating_point,
+    suppress_short_alerts,
+    threshold_alerts,
+)
 from .behaviour import KSResult, lateral_offset_densities, lateral_offset_ks
 from .calibration import (
     DEFAULT_ECE_BINS,
@@ -46,10 +59,13 @@ from .timing import (
 )
 
 __all__ = [
+    "CURVE_COLUMNS",
     "DEFAULT_ECE_BINS",
     "DEFAULT_HORIZON_BINS",
     "DEFAULT_MAX_HORIZON",
     "DEFAULT_MAX_LEAD",
+    "DEFAULT_MIN_ALERT_DURATION",
+    "DEFAULT_THRESHOLDS",
     "DEFAULT_TOLERANCE",
     "LANE_CHANGE_COLUMNS",
     "METRIC_UNITS",
@@ -59,12 +75,14 @@ __all__ = [
     "FalseAlarms",
     "KSResult",
     "LabelTiming",
+    "anticipation_at_false_alarm_rate",
     "brier_score",
     "confusion_table",
     "detect_lane_changes",
     "driver_means",
     "expected_calibration_error",
     "false_alarms",
+    "false_alarms_at_detection_rate",
     "frame_durations",
     "frame_report",
     "frame_scores",
@@ -76,7 +94,11 @@ __all__ = [
     "lateral_offset_ks",
     "manoeuvre_summary",
     "mode_calibration_curves",
+    "operating_curve",
+    "operating_point",
     "reliability_diagram",
     "scenario_accuracy_table",
+    "suppress_short_alerts",
     "table_one",
+    "threshold_alerts",
 ]
