@@ -55,26 +55,19 @@ def session_plan(n_drivers: int, sessions_per_driver: int = 2, session_hours: fl
     return SessionPlan(episode, driver, session)
 
 
-def records_to_dataset(plan: SessionPlan, scenarios, records, config: SimulatorConfig, drivers: tuple) -> Dataset:
-    """Flatten simulator output (``[E, T, ...]`` arrays) into a ``Dataset``.
+def _joined(pieces: list, get) -> np.ndarray:
+    """``get(record)`` of every piece of consecutive episodes as one array (``[E, ...]``)."""
+    parts = [np.asarray(get(r)) for r in pieces]
+    return parts[0] if len(parts) == 1 else np.concatenate(parts)
 
-    ``scenarios`` and ``records`` may also be lists of pieces of consecutive episodes (the blocks of
-    ``simulate_batch_blocks``), joined here column by column: the data is copied once, not twice.
-    """
-    scenario_pieces = scenarios if isinstance(scenarios, list) else [scenarios]
-    pieces = records if isinstance(records, list) else [records]
-    scenarios = jax.tree_util.tree_map(lambda *a: np.concatenate(a), *scenario_pieces)
 
-    def joined(get):
-        """``get(record)`` of every piece as one array (``[E, ...]``)."""
-        parts = [np.asarray(get(r)) for r in pieces]
-        return parts[0] if len(parts) == 1 else np.concatenate(parts)
+def _frame_columns(plan: SessionPlan, pieces: list, dt: float) -> dict:
+    """The per-frame columns (``E * T`` rows, episode after episode) of records ``pieces``."""
 
     def column(get):
-        return joined(get).reshape(-1)
+        return _joined(pieces, get).reshape(-1)
 
     e, t = sum(r.modes.shape[0] for r in pieces), pieces[0].modes.shape[1]
-    dt = config.dt
     frames = {
         "episode": np.repeat(plan.episode, t),
         "frame": np.tile(np.arange(t, dtype=np.int32), e),
@@ -103,13 +96,19 @@ def records_to_dataset(plan: SessionPlan, scenarios, records, config: SimulatorC
     frames["label"] = column(lambda r: r.labels)
     frames["driver"] = np.repeat(plan.driver, t)
     frames["session"] = np.repeat(plan.session, t)
+    return frames
 
-    lane = np.floor(joined(lambda r: r.states[..., PY]) / config.road.lane_width)
-    collision, off_road = joined(lambda r: r.collision), joined(lambda r: r.off_road)
+
+def _episode_columns(plan: SessionPlan, pieces: list, scenarios, config: SimulatorConfig) -> dict:
+    """The per-episode columns (``E`` rows) of records ``pieces``: plan, hazards, manoeuvres and scenario."""
+    e, t = sum(r.modes.shape[0] for r in pieces), pieces[0].modes.shape[1]
+    dt = config.dt
+    lane = np.floor(_joined(pieces, lambda r: r.states[..., PY]) / config.road.lane_width)
+    collision, off_road = _joined(pieces, lambda r: r.collision), _joined(pieces, lambda r: r.off_road)
     collision_any = collision.any(axis=1)
     off_road_any = off_road.any(axis=1)
-    transitions = joined(lambda r: r.label_events.count)
-    episodes = {
+    transitions = _joined(pieces, lambda r: r.label_events.count)
+    return {
         "episode": plan.episode,
         "driver": plan.driver,
         "session": plan.session,
@@ -121,17 +120,28 @@ def records_to_dataset(plan: SessionPlan, scenarios, records, config: SimulatorC
         "n_lane_changes": (np.diff(lane, axis=1) != 0).sum(axis=1).astype(np.int32),
         "n_mode_transitions": np.asarray(transitions, np.int32),
         "labels_truncated": transitions > MAX_TRANSITIONS,
-        "max_abs_heading": np.abs(joined(lambda r: r.states[..., PSI])).max(axis=1),
+        "max_abs_heading": np.abs(_joined(pieces, lambda r: r.states[..., PSI])).max(axis=1),
         **scenario_columns(scenarios),
     }
+
+
+def records_to_dataset(plan: SessionPlan, scenarios, records, config: SimulatorConfig, drivers: tuple) -> Dataset:
+    """Flatten simulator output (``[E, T, ...]`` arrays) into a ``Dataset``.
+
+    ``scenarios`` and ``records`` may also be lists of pieces of consecutive episodes (the blocks of
+    ``simulate_batch_blocks``), joined here column by column: the data is copied once, not twice.
+    """
+    scenario_pieces = scenarios if isinstance(scenarios, list) else [scenarios]
+    pieces = records if isinstance(records, list) else [records]
+    scenarios = jax.tree_util.tree_map(lambda *a: np.concatenate(a), *scenario_pieces)
     meta = {
-        "dt": dt,
+        "dt": config.dt,
         "n_neighbours": MAX_NEIGHBOURS,
         "road": config.road,
         "source": "simulated",
         "drivers": [d._asdict() for d in drivers],
     }
-    return Dataset(frames, episodes, meta)
+    return Dataset(_frame_columns(plan, pieces, config.dt), _episode_columns(plan, pieces, scenarios, config), meta)
 
 
 def _chunks(plan: SessionPlan, episodes_per_chunk: int):

@@ -158,7 +158,8 @@ def simulate_episode(key, scenario: Scenario, driver: DriverParams, config: Simu
                      vehicle: VehicleParams, sensing=None) -> EpisodeRecord:
     """One episode of a population driver (``simulate_batch`` runs many at once, faster than a ``vmap`` of this).
 
-    ``sensing`` is ``config.loop_sensing(config)``, built outside ``jit`` (default: built here, outside jit only).
+    ``sensing`` is ``hybrid.sim.config.loop_sensing(config)``, built outside ``jit`` (default: built here, outside
+    jit only).
     """
     check_time_step("driver", driver.dt, config)
     sensing = loop_sensing(config) if sensing is None else sensing
