@@ -32,7 +32,7 @@ def _drive(args) -> int:
     from dynamics.road import Road
     from dynamics.state import PSI, PY, ROLL, VX, VY, YAW_RATE
     from hybrid.sim.scheduled_drive import ModeSchedule, scheduled_drive
-    from hybrid.study.plots import plot_drive
+    from hybrid.study.figures import plot_drive
 
     vehicle = VehicleParams()
     road = Road(n_lanes=2, lane_width=args.lane_width)
@@ -80,8 +80,8 @@ def _simulate(args) -> int:
             return 2
         drivers = drivers[: args.drivers]
     plan = session_plan(len(drivers), args.sessions, args.hours / args.sessions, args.episode_seconds)
-    from hybrid.sim.scenarios import ScenarioConfig
     from hybrid.sim.config import SimulatorConfig
+    from hybrid.sim.scenarios import ScenarioConfig
 
     config = SimulatorConfig(scenario=ScenarioConfig(duration=args.episode_seconds))
     print(population_table(drivers))
@@ -125,11 +125,12 @@ def _fit_recorded(args) -> int:
     if args.ngsim is not None and (args.recordings is not None or args.direction is not None):
         return fail("--recordings and --direction select highD recordings; NGSIM takes --location")
     from hybrid.data.recorded.highd import FrameRateError, read_highd
+    from hybrid.data.recorded.highd_format import HIGHD_FRAME_RATE
 
     try:
         if args.highd is not None:
             dataset = read_highd(args.highd, args.recordings, driving_direction=args.direction,
-                                 expected_frame_rate=None if args.any_frame_rate else 25.0)
+                                 expected_frame_rate=None if args.any_frame_rate else HIGHD_FRAME_RATE)
             source = {"format": "highD", "path": str(args.highd), "recordings": args.recordings,
                       "driving_direction": args.direction}
         else:
@@ -174,8 +175,9 @@ def _reproduce(args) -> int:
     import time
 
     from hybrid.data.dataset_io import load_dataset
-    from hybrid.study.protocol import PAPER_SCALE, QUICK_SCALE, run_study
+    from hybrid.study.protocol import PAPER_SCALE, QUICK_SCALE
     from hybrid.study.report import write_study
+    from hybrid.study.run import run_study
 
     scale = QUICK_SCALE if args.quick else PAPER_SCALE
     try:
@@ -202,11 +204,21 @@ def _reproduce(args) -> int:
 
 
 def build_parser() -> argparse.ArgumentParser:
+    """The ``hybrid-intent`` parser: one subcommand per command, each with its ``run`` function."""
     parser = argparse.ArgumentParser(
         prog="hybrid-intent",
         description="Hybrid-system models of driver intent: simulate, fit, estimate.",
     )
     sub = parser.add_subparsers(dest="command", required=True)
+    _add_drive(sub)
+    _add_simulate(sub)
+    _add_fit_recorded(sub)
+    _add_reproduce(sub)
+    return parser
+
+
+def _add_drive(sub) -> None:
+    """``drive``: the closed-loop drive and its figure."""
     drive = sub.add_parser(
         "drive",
         help="closed-loop drive KEEP -> PREPARE -> CHANGE -> KEEP; writes a PNG of the motion",
@@ -222,6 +234,9 @@ def build_parser() -> argparse.ArgumentParser:
     drive.add_argument("--settle", type=_positive(float), default=6.0, help="final KEEP phase [s]")
     drive.set_defaults(run=_drive)
 
+
+def _add_simulate(sub) -> None:
+    """``simulate``: a synthetic driver dataset on disk."""
     simulate = sub.add_parser(
         "simulate",
         help="simulate a synthetic driver dataset (Parquet chunks + manifest) with a progress bar",
@@ -248,6 +263,9 @@ def build_parser() -> argparse.ArgumentParser:
     simulate.add_argument("--no-progress", action="store_true", help="no progress bar")
     simulate.set_defaults(run=_simulate)
 
+
+def _add_fit_recorded(sub) -> None:
+    """``fit-recorded``: a model fitted to a highD or NGSIM recording, and its files."""
     recorded = sub.add_parser(
         "fit-recorded",
         help="import a highD or NGSIM recording, fit a hybrid model, write posteriors, figures and a summary",
@@ -284,6 +302,10 @@ def build_parser() -> argparse.ArgumentParser:
                           help="file format of the per-frame posterior")
     recorded.add_argument("--out", type=Path, default=Path("results/fit-recorded"), help="output folder")
     recorded.set_defaults(run=_fit_recorded)
+
+
+def _add_reproduce(sub) -> None:
+    """``reproduce``: the whole study on synthetic drivers."""
     reproduce = sub.add_parser(
         "reproduce",
         help="the whole study on synthetic drivers: data, baselines, hybrid model, every table and figure",
@@ -303,7 +325,6 @@ def build_parser() -> argparse.ArgumentParser:
     reproduce.add_argument("--devices", type=_positive(int), default=None,
                            help="CPU devices to shard the simulation over (default: one per core)")
     reproduce.set_defaults(run=_reproduce)
-    return parser
 
 
 def enable_compilation_cache() -> None:

@@ -68,15 +68,12 @@ def write_recorded_report(
     """Write the files of the module docstring to ``out``; returns the summary written (with ``files``).
     ``likelihood_temperature``: the one the posterior was computed at (default the model's own), recorded in the
     summary beside the model's fitted one."""
-    from hybrid.study.trace_plots import plot_anticipation, plot_mode_trace
-
     if posterior_format not in ("parquet", "csv"):
         raise ValueError(f"posterior_format must be 'parquet' or 'csv', got {posterior_format!r}")
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
     names = list(model.graph.names)
     files = {"model": str(model.save(out / "model.npz"))}
-
     table = posterior_table(dataset, filtered, smoothed, names)
     posterior_path = out / f"posterior.{posterior_format}"
     if posterior_format == "parquet":
@@ -85,13 +82,30 @@ def write_recorded_report(
         atomic_write(posterior_path, lambda tmp: table.to_csv(tmp, index=False))
     files["posterior"] = str(posterior_path)
     files["lane_changes"] = str(atomic_write(out / "lane_changes.csv", lambda tmp: detections.to_csv(tmp, index=False)))
+    files["traces"] = _write_traces(out / "figures", dataset, detections, filtered, smoothed, names,
+                                    max(0, int(max_figures)), before, after)
+    files["anticipation"] = str(_write_anticipation(out / "anticipation.png", detections, summary, fit_report))
+    full = json_safe(_summary(dataset, model, fit_report, summary, source, likelihood_temperature, files))
+    files["summary"] = str(out / "summary.json")
+    files["summary_markdown"] = str(out / "summary.md")
+    full["files"] = json_safe(files)
+    atomic_write(out / "summary.json", lambda tmp: Path(tmp).write_text(json.dumps(full, indent=2) + "\n"))
+    atomic_write(out / "summary.md", lambda tmp: Path(tmp).write_text(_markdown(full)))
+    return full
+
+
+def _write_traces(folder: Path, dataset, detections, filtered, smoothed, names, max_figures: int, before: float,
+                  after: float) -> list:
+    """The posterior trace around each of the first ``max_figures`` lane changes of ``detections``, from
+    ``before`` seconds before its lane exit to ``after`` seconds after; returns the paths written (as strings)."""
+    from hybrid.study.figures import plot_mode_trace
 
     figures = []
     bounds = dataset.episode_bounds
     episode_ids = dataset.episodes["episode"]
     label = np.asarray(dataset.frames["label"])
     time = np.asarray(dataset.frames["time"], np.float64)
-    for row in detections.head(max(0, int(max_figures))).itertuples():
+    for row in detections.head(max_figures).itertuples():
         e = int(np.flatnonzero(episode_ids == row.episode)[0])
         lo, hi = bounds[e], bounds[e + 1]
         t = time[lo:hi]
@@ -100,40 +114,42 @@ def write_recorded_report(
         verdict = (f"detected {row.anticipation_time:.2f} s before the exit" if row.detected else "missed")
         title = f"episode {row.episode}, lane change {row.index_in_episode} " \
                 f"({'left' if row.direction > 0 else 'right'}): {verdict}"
-        path = out / "figures" / f"trace_{row.episode}_{row.index_in_episode}.png"
+        path = folder / f"trace_{row.episode}_{row.index_in_episode}.png"
         plot_mode_trace(time[rows], filtered[rows], label[rows], names, lane_exit_time=row.lane_exit_time,
                         title=title, path=path, secondary=smoothed[rows])
         figures.append(str(path))
-    files["traces"] = figures
+    return figures
+
+
+def _write_anticipation(path: Path, detections, summary: dict, fit_report) -> Path:
+    """The anticipation figure of every lane change of ``detections``, ticked ``episode/change``."""
+    from hybrid.study.figures import plot_anticipation
+
     tick_labels = [f"{ep}/{i}" for ep, i in zip(detections["episode"], detections["index_in_episode"], strict=True)]
-    files["anticipation"] = str(plot_anticipation(
+    return plot_anticipation(
         detections["anticipation_time"].to_numpy(float), detections["detected"].to_numpy(bool), tick_labels,
         max_horizon=summary.get("max_horizon"),
         title=f"Anticipation of {len(detections)} lane changes ({fit_report.objective} fit)",
-        path=out / "anticipation.png"))
+        path=path)
 
-    full = {
+
+def _summary(dataset, model, fit_report, evaluation: dict, source, likelihood_temperature, files: dict) -> dict:
+    """``summary.json``'s content before ``json_safe`` (without the two summary files in ``files``)."""
+    return {
         "schema": "hybrid-intent/fit-recorded",
         "schema_version": 1,
         "source": source or {},
         "dataset": {"episodes": dataset.n_episodes, "frames": dataset.n_frames, "frame_rate": 1.0 / dataset.dt,
                     "road": dataset.meta["road"], "source": dataset.meta.get("source")},
-        "evaluation": summary,
+        "evaluation": evaluation,
         "fit": fit_report._asdict(),
         "likelihood_temperature": float(model.likelihood_temperature if likelihood_temperature is None
                                         else likelihood_temperature),
         "fitted_likelihood_temperature": float(model.likelihood_temperature),
-        "modes": names,
+        "modes": list(model.graph.names),
         "import_summary": {k: v for k, v in dataset.meta.get("import_summary", {}).items() if k != "per_recording"},
         "files": files,
     }
-    full = json_safe(full)
-    files["summary"] = str(out / "summary.json")
-    files["summary_markdown"] = str(out / "summary.md")
-    full["files"] = json_safe(files)
-    atomic_write(out / "summary.json", lambda tmp: Path(tmp).write_text(json.dumps(full, indent=2) + "\n"))
-    atomic_write(out / "summary.md", lambda tmp: Path(tmp).write_text(_markdown(full)))
-    return full
 
 
 def _number(value, unit: str = "", digits: int = 2) -> str:

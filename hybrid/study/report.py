@@ -23,10 +23,21 @@ from dynamics.controllers import MODE_NAMES
 from hybrid.core.modes import three_mode_graph
 from hybrid.data.files import atomic_text, json_safe
 from hybrid.metrics import KSResult, scenario_accuracy_table
-from hybrid.study import figures as figures
 from hybrid.study.baselines import BASELINES, LOGISTIC_REGRESSION
-from hybrid.study.protocol import HYBRID_FILTERED, HYBRID_SMOOTHED, StudyResult
-from hybrid.study.trace_plots import plot_mode_trace
+from hybrid.study.figures import (
+    plot_confusion_matrices,
+    plot_driver_accuracy,
+    plot_feature_grid,
+    plot_horizon_curves,
+    plot_lateral_offset_pdfs,
+    plot_mode_diagram,
+    plot_mode_trace,
+    plot_reliability,
+    plot_scenario_accuracy,
+    plot_timing_distributions,
+)
+from hybrid.study.protocol import HYBRID_FILTERED, HYBRID_SMOOTHED
+from hybrid.study.run import StudyResult
 
 PAPER_ACCURACY = (0.85, 0.92)
 TARGET_MARGIN = 0.03
@@ -122,21 +133,20 @@ def write_figures(result: StudyResult, out: Path) -> dict:
     t = result.tables
     d = out / "figures"
     paths = {
-        "mode_diagram": figures.plot_mode_diagram(three_mode_graph(), d / "mode_diagram.png"),
-        "feature_grid": figures.plot_feature_grid(path=d / "feature_grid.png"),
+        "mode_diagram": plot_mode_diagram(three_mode_graph(), d / "mode_diagram.png"),
+        "feature_grid": plot_feature_grid(path=d / "feature_grid.png"),
     }
     ks = t["lateral_offset_ks"]
     pooled = ks[ks["driver"] == "all"].iloc[0]
-    paths["lateral_offset_pdfs"] = figures.plot_lateral_offset_pdfs(
+    paths["lateral_offset_pdfs"] = plot_lateral_offset_pdfs(
         t["densities"], KSResult(*(pooled[f] for f in KSResult._fields)), d / "lateral_offset_pdfs.png")
-    paths["timing_distributions"] = figures.plot_timing_distributions(t["timing_rows"],
-                                                                      d / "timing_distributions.png")
+    paths["timing_distributions"] = plot_timing_distributions(t["timing_rows"], d / "timing_distributions.png")
     scores = t["frame_scores"]
     individual = scores[(scores["reference"] == "label") & ~scores["model"].str.endswith("(global)")]
-    paths["driver_accuracy"] = figures.plot_driver_accuracy(individual, d / "driver_accuracy.png")
-    paths["scenario_accuracy"] = figures.plot_scenario_accuracy(t["scenario_accuracy"], d / "scenario_accuracy.png")
+    paths["driver_accuracy"] = plot_driver_accuracy(individual, d / "driver_accuracy.png")
+    paths["scenario_accuracy"] = plot_scenario_accuracy(t["scenario_accuracy"], d / "scenario_accuracy.png")
     shown = [m for m in (*BASELINES, HYBRID_FILTERED) if m in t["confusion_vs_label"]]
-    paths["confusion_matrices"] = figures.plot_confusion_matrices(
+    paths["confusion_matrices"] = plot_confusion_matrices(
         {m: t["confusion_vs_label"][m] for m in shown}, d / "confusion_matrices.png")
     rows, exit_time = _example_change(result)
     f = result.default.frames
@@ -152,13 +162,13 @@ def write_figures(result: StudyResult, out: Path) -> dict:
             path=d / f"{name}.png", secondary=None if secondary is None else probabilities[secondary][rows],
             shade_label="label")
     horizon = {m: c for m, c in t["horizon"].items() if not m.endswith("(global)")}
-    paths["horizon_curves"] = figures.plot_horizon_curves(horizon, d / "horizon_curves.png")
+    paths["horizon_curves"] = plot_horizon_curves(horizon, d / "horizon_curves.png")
     calibration = t["calibration"].set_index("model")["ece_vs_mode"].to_dict()
     diagrams = {m: r for m, r in t["reliability"].items() if not m.endswith("(global)")}
-    paths["reliability"] = figures.plot_reliability(diagrams, d / "reliability.png", ece=calibration)
+    paths["reliability"] = plot_reliability(diagrams, d / "reliability.png", ece=calibration)
     if "out_of_family_frame_scores" in t:
         s = t["out_of_family_frame_scores"]
-        paths["out_of_family_driver_accuracy"] = figures.plot_driver_accuracy(
+        paths["out_of_family_driver_accuracy"] = plot_driver_accuracy(
             s[s["reference"] == "label"], d / "out_of_family_driver_accuracy.png",
             title="out-of-family drivers: per-driver accuracy")
     return {k: Path(v) for k, v in paths.items()}

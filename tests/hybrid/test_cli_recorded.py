@@ -3,6 +3,8 @@ and is valid, the padded whole-episode posterior equals the unpadded one, and ba
 exit code 2."""
 
 import json
+import os
+import stat
 
 import numpy as np
 import pandas as pd
@@ -177,3 +179,26 @@ def test_report_writes_a_csv_posterior_and_caps_the_figures(tmp_path):
     with pytest.raises(ValueError, match="posterior_format must be 'parquet' or 'csv'"):
         write_recorded_report(tmp_path / "out", dataset, model, report, filtered, smoothed, detections, evaluation,
                               posterior_format="feather")
+
+
+def test_report_files_are_readable_by_others_under_umask_022(tmp_path):
+    from hybrid.study.recorded_fit import FitReport, manoeuvre_evaluation, recorded_model
+    from hybrid.study.recorded_report import write_recorded_report
+
+    dataset = read_highd(write_recording(tmp_path / "highd"))
+    model = recorded_model(dataset)
+    rng = np.random.default_rng(0)
+    filtered = rng.dirichlet(np.ones(3), dataset.n_frames).astype(np.float32)
+    detections, _, evaluation = manoeuvre_evaluation(dataset, filtered.argmax(1), 3)
+    report = FitReport("supervised", 50, 10, 2, 0, 0, 1.0, 0.0)
+    previous = os.umask(0o022)
+    try:
+        write_recorded_report(tmp_path / "out", dataset, model, report, filtered, filtered, detections, evaluation,
+                              max_figures=1, posterior_format="csv")
+    finally:
+        os.umask(previous)
+    files = sorted(p for p in (tmp_path / "out").rglob("*") if p.is_file())
+    names = {p.name for p in files}
+    assert {"model.npz", "posterior.csv", "lane_changes.csv", "anticipation.png", "summary.json"} <= names
+    assert any(p.parent.name == "figures" and p.suffix == ".png" for p in files)
+    assert {p.name: oct(stat.S_IMODE(p.stat().st_mode)) for p in files} == {p.name: oct(0o644) for p in files}

@@ -220,7 +220,8 @@ def test_label_graph_adds_the_switches_the_labels_make():
 
 def test_false_alarm_kinds_on_a_hand_made_episode():
     from hybrid.metrics import false_alarms
-    from hybrid.study.protocol import Evaluation, false_alarm_kinds
+    from hybrid.study.evaluation import Evaluation
+    from hybrid.study.tables import false_alarm_kinds
 
     t = np.arange(0, 30, 0.5)
     mode = np.zeros(t.size, int)

@@ -1,4 +1,7 @@
-"""Figures of the study's reproduction: each writes a valid PNG, and draws exactly what the metrics tables hold."""
+"""Every figure of the toolkit: each writes a valid PNG, and the study's draw exactly what the metrics tables hold."""
+
+import os
+import stat
 
 import matplotlib
 
@@ -12,9 +15,11 @@ from matplotlib.image import AxesImage
 from matplotlib.patches import FancyArrowPatch, StepPatch
 
 from dynamics.road import Road
+from dynamics.state import PY, VX
 from hybrid import metrics
 from hybrid.core.features import FeatureSpec
 from hybrid.core.modes import ModeGraph, six_mode_graph, three_mode_graph
+from hybrid.sim.scheduled_drive import DriveResult
 from hybrid.study import figures as sf
 
 PNG_SIGNATURE = b"\x89PNG\r\n\x1a\n"
@@ -129,7 +134,24 @@ def _inputs(name, frames, offsets, timing_rows, horizon_curves, probabilities):
         return ({m: metrics.mode_calibration_curves(p, labels, n_bins=5) for m, p in probs.items()},)
     if name == "plot_scenario_accuracy":
         return (metrics.scenario_accuracy_table(y_true, predictions, scenario),)
+    if name == "plot_mode_trace":
+        time = np.arange(len(labels)) / 25.0
+        return time, probs["LR"], labels, ("KEEP", "PREPARE", "CHANGE")
+    if name == "plot_anticipation":
+        return np.array([1.2, np.nan, 2.5]), np.array([True, False, True])
+    if name == "plot_drive":
+        return (_drive_result(),)
     raise AssertionError(name)
+
+
+def _drive_result() -> DriveResult:
+    """A drive of 4 s at 25 Hz that moves one lane to the left, made by hand (no simulation)."""
+    t = np.arange(101) / 25.0
+    states = np.zeros((t.size, 8))
+    states[:, PY] = 1.85 + 3.7 * np.clip((t - 1.0) / 2.0, 0.0, 1.0)
+    states[:, VX] = 17.0
+    modes = np.where(t[:-1] < 0.5, 0, np.where(t[:-1] < 1.0, 1, np.where(t[:-1] < 3.0, 2, 0)))
+    return DriveResult(t, states, np.zeros((t.size - 1, 2)), modes, 30.0 + 15.0 * t, np.full(t.size, 15.0))
 
 
 def _driver_report(frames):
@@ -143,7 +165,7 @@ def _driver_report(frames):
 # --- every figure writes a PNG ------------------------------------------------------------------------------------
 
 
-@pytest.mark.parametrize("name", sf.__all__)
+@pytest.mark.parametrize("name", [name for name in sf.__all__ if name.startswith("plot_")])
 def test_every_figure_writes_a_readable_png(
     name, tmp_path, frames, offsets, timing_rows, horizon_curves, probabilities
 ):
@@ -511,3 +533,13 @@ def test_bad_input_leaves_no_figure_open(horizon_curves):
     with pytest.raises(ValueError, match=r"curves\['SVM'\]\['recall'\] must hold numbers"):
         sf.plot_horizon_curves({"LR": good, "SVM": good.assign(recall="high")})
     assert plt.get_fignums() == []
+
+
+def test_figures_are_readable_by_others_under_umask_022(tmp_path, horizon_curves):
+    previous = os.umask(0o022)
+    try:
+        written = [sf.plot_horizon_curves(horizon_curves, tmp_path / "horizon.png"),
+                   sf.plot_mode_diagram(three_mode_graph(), tmp_path / "figures" / "modes.png")]
+    finally:
+        os.umask(previous)
+    assert [oct(stat.S_IMODE(p.stat().st_mode)) for p in written] == [oct(0o644)] * 2

@@ -5,7 +5,7 @@ import matplotlib.pyplot as plt
 import numpy as np
 import pytest
 
-from hybrid.study.trace_plots import plot_anticipation, plot_mode_trace
+from hybrid.study.figures import plot_anticipation, plot_mode_trace
 
 PNG = b"\x89PNG\r\n\x1a\n"
 

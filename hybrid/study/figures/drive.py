@@ -1,29 +1,16 @@
-"""Figures of the toolkit (matplotlib, Agg backend). Files are written atomically."""
+"""The closed-loop drive (``hybrid-intent drive``): lateral position, heading, roll, steering and speed over time,
+the background shaded by mode."""
 
 from __future__ import annotations
 
-from pathlib import Path
-
 import matplotlib
-
-matplotlib.use("Agg")
 import matplotlib.pyplot as plt
 import numpy as np
 
 from dynamics.controllers import MODE_NAMES
 from dynamics.road import Road
 from dynamics.state import PSI, PY, ROLL, STEER, VX
-from hybrid.data.files import atomic_write
-
-MODE_COLOURS = ("#dfe8f5", "#fbe3c4", "#f6c9c9")
-
-
-def save_figure(fig, path) -> Path:
-    """Save ``fig`` to ``path`` atomically (temporary file in the same folder, then rename) and close it."""
-    try:
-        return atomic_write(path, lambda tmp: fig.savefig(tmp, dpi=130, bbox_inches="tight"))
-    finally:
-        plt.close(fig)
+from hybrid.study.figures.style import MODE_COLOURS, save_figure
 
 
 def shade_modes(ax, time, modes) -> None:

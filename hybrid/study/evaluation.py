@@ -1,0 +1,188 @@
+"""One population through the study's protocol: every model fitted per driver on its first session (and the pooled
+models on every driver's), every frame of the second session predicted.
+
+``evaluate_population`` returns an ``Evaluation``: the test frames, each model's mode probabilities on them, the
+lane changes they hold and the fit rows; ``hybrid.study.tables`` scores it.
+"""
+
+from __future__ import annotations
+
+import time
+import warnings
+from dataclasses import dataclass, field
+from typing import NamedTuple
+
+import numpy as np
+import pandas as pd
+
+from dynamics.params import VehicleParams
+from hybrid.core.features import FeatureSpec
+from hybrid.data.dataset import Dataset
+from hybrid.data.inputs import dataset_features
+from hybrid.metrics import lane_changes
+from hybrid.models.estimators import StaticIntentClassifier
+from hybrid.study.baselines import BASELINES, fit_baseline
+from hybrid.study.protocol import (
+    FITTED,
+    GLOBAL_BASELINES,
+    GUARD,
+    HYBRID_FILTERED,
+    HYBRID_SMOOTHED,
+    MODELS,
+    TEMPERATURES,
+    StudyScale,
+    fit_hybrid,
+    hybrid_probabilities,
+    lateral_offsets,
+    scenario_of_frames,
+)
+
+
+@dataclass
+class Evaluation:
+    """Per-frame outputs of every model on one population's test sessions (flat over test frames).
+
+    Attributes:
+        frames: ``DataFrame`` of the test frames: ``episode, time, driver, mode, label, scenario, lateral_offset``.
+        probabilities: ``{model: [N, 3]}`` mode probabilities; ``predictions``: ``{model: [N]}`` modes.
+        exits: lane changes of the test frames (``hybrid.metrics.lane_changes``, with ``episode``).
+        features: ``[N, F]`` features of the test frames; ``all_features`` those of every frame of the dataset.
+        fits: one row per fitted model and driver: ``model, driver, n_train_frames, fit_seconds, ...``.
+        tempered: ``{(model, temperature): [N, 3]}`` the hybrid posteriors (filtered and smoothed) at each of
+            ``TEMPERATURES``, and at each driver's fitted temperature under ``(model, FITTED)``.
+    """
+
+    frames: pd.DataFrame
+    probabilities: dict = field(default_factory=dict)
+    predictions: dict = field(default_factory=dict)
+    exits: pd.DataFrame | None = None
+    fits: list = field(default_factory=list)
+    features: np.ndarray | None = None
+    all_features: np.ndarray | None = None
+    tempered: dict = field(default_factory=dict)
+
+
+class _Sessions(NamedTuple):
+    """The training and test sessions of a population, with their per-frame features ``[N, F]``."""
+
+    train: Dataset
+    test: Dataset
+    train_features: np.ndarray
+    test_features: np.ndarray
+
+
+def evaluate_population(dataset: Dataset, scale: StudyScale, seed: int = 0, vehicle: VehicleParams | None = None,
+                        on_stage=None) -> Evaluation:
+    """Fit every model per driver on session 0 and predict every frame of session 1."""
+    vehicle = VehicleParams() if vehicle is None else vehicle
+    on_stage = on_stage or (lambda name: None)
+    features = dataset_features(dataset, FeatureSpec(), source="tracks")
+    is_test = dataset.frames["session"] != np.min(dataset.frames["session"])
+    train_set, test_set = dataset.split_by_session(np.unique(dataset.frames["session"][is_test]))
+    sessions = _Sessions(train_set, test_set, features[~is_test], features[is_test])
+    ev = Evaluation(_test_frames(test_set))
+    for name in (*MODELS, *(f"{m} (global)" for m in (*GLOBAL_BASELINES, GUARD))):
+        ev.probabilities[name] = np.zeros((len(ev.frames), 3))
+    for d in np.unique(test_set.frames["driver"]):
+        on_stage(f"driver {d}: baselines")
+        _fit_driver_classifiers(ev, sessions, int(d), scale, seed)
+        on_stage(f"driver {d}: hybrid model")
+        _fit_driver_hybrid(ev, sessions, int(d), scale, seed)
+    if scale.global_models:
+        on_stage("pooled models")
+        _fit_pooled_classifiers(ev, sessions, scale, seed)
+    else:
+        for name in [k for k in ev.probabilities if k.endswith("(global)")]:
+            del ev.probabilities[name]
+    _warn_of_folds_missing_modes(ev.fits)
+    ev.predictions = {name: p.argmax(axis=1) for name, p in ev.probabilities.items()}
+    f = test_set.frames
+    ev.exits = lane_changes(f["time"], f["ego_py"], f["ego_psi"], test_set.road, vehicle.length, vehicle.width,
+                            episode=f["episode"])
+    ev.features, ev.all_features = sessions.test_features, features
+    return ev
+
+
+def _test_frames(test: Dataset) -> pd.DataFrame:
+    f = test.frames
+    return pd.DataFrame({
+        "episode": f["episode"], "time": f["time"], "driver": f["driver"], "mode": f["mode"], "label": f["label"],
+        "scenario": scenario_of_frames(test), "lateral_offset": lateral_offsets(test),
+    })
+
+
+def _add_probabilities(ev: Evaluation, name: str, rows, estimator, features: np.ndarray) -> None:
+    """Write ``estimator``'s probabilities of ``features`` into ``ev.probabilities[name][rows]`` (a mode the
+    estimator never saw in training keeps probability 0)."""
+    p = np.zeros((len(features), 3))
+    p[:, np.asarray(estimator.classes_, int)] = estimator.predict_proba(features)
+    ev.probabilities[name][rows] = p
+
+
+def _baseline_fit_row(name: str, driver: int, fitted) -> dict:
+    return {"model": name, "driver": driver, "n_train_frames": fitted.n_train_frames, "stride": fitted.stride,
+            "fit_seconds": fitted.fit_seconds, "cv_score": fitted.cv_score, "best_params": str(fitted.best_params),
+            "cv_folds_missing_modes": fitted.folds_missing_classes}
+
+
+def _fit_driver_classifiers(ev: Evaluation, sessions: _Sessions, driver: int, scale: StudyScale, seed: int) -> None:
+    """The baselines and the static guard classifier of one driver."""
+    train, test = sessions.train.frames, sessions.test.frames
+    tr, te = train["driver"] == driver, test["driver"] == driver
+    z_train, z_test, labels = sessions.train_features[tr], sessions.test_features[te], train["label"][tr]
+    for name in BASELINES:
+        fitted = _fit_baseline(name, z_train, labels, train["episode"][tr], scale.baselines, seed)
+        _add_probabilities(ev, name, te, fitted.estimator, z_test)
+        ev.fits.append(_baseline_fit_row(name, driver, fitted))
+    stride = scale.baselines.stride
+    start = time.perf_counter()
+    guard = StaticIntentClassifier(C=1.0).fit(z_train[::stride], labels[::stride])
+    ev.fits.append({"model": GUARD, "driver": driver, "n_train_frames": int(tr.sum() // stride), "stride": stride,
+                    "fit_seconds": time.perf_counter() - start})
+    _add_probabilities(ev, GUARD, te, guard, z_test)
+
+
+def _fit_driver_hybrid(ev: Evaluation, sessions: _Sessions, driver: int, scale: StudyScale, seed: int) -> None:
+    """The hybrid model of one driver, its posteriors at its fitted temperature and at each of ``TEMPERATURES``."""
+    tr, te = sessions.train.frames["driver"] == driver, sessions.test.frames["driver"] == driver
+    model, seconds = fit_hybrid(sessions.train.for_driver(driver), scale, seed)
+    posteriors = hybrid_probabilities(model, sessions.test.for_driver(driver), (*TEMPERATURES, None))
+    for tau, (filtered, smoothed) in zip((*TEMPERATURES, FITTED), posteriors, strict=True):
+        for name, p in ((HYBRID_FILTERED, filtered), (HYBRID_SMOOTHED, smoothed)):
+            ev.tempered.setdefault((name, tau), np.zeros((len(ev.frames), 3)))[te] = p
+            if tau == FITTED:
+                ev.probabilities[name][te] = p
+    ev.fits.append({"model": "Hybrid", "driver": driver, "n_train_frames": int(tr.sum()), "stride": 1,
+                    "fit_seconds": seconds, "likelihood_temperature": model.likelihood_temperature})
+
+
+def _fit_pooled_classifiers(ev: Evaluation, sessions: _Sessions, scale: StudyScale, seed: int) -> None:
+    """The pooled ("global") baselines and guard, trained on every driver's first session at once."""
+    train = sessions.train.frames
+    z_train, z_test, labels = sessions.train_features, sessions.test_features, train["label"]
+    for name in GLOBAL_BASELINES:
+        fitted = _fit_baseline(name, z_train, labels, train["episode"], scale.baselines, seed)
+        _add_probabilities(ev, f"{name} (global)", slice(None), fitted.estimator, z_test)
+        ev.fits.append(_baseline_fit_row(f"{name} (global)", -1, fitted))
+    stride = scale.baselines.stride
+    guard = StaticIntentClassifier(C=1.0).fit(z_train[::stride], labels[::stride])
+    _add_probabilities(ev, f"{GUARD} (global)", slice(None), guard, z_test)
+
+
+def _fit_baseline(name, *args):
+    """``fit_baseline`` without its warning about folds that lack a mode: ``evaluate_population`` says it once
+    for all fits."""
+    with warnings.catch_warnings():
+        warnings.filterwarnings("ignore", message=r".*cross-validation folds lack frames", category=UserWarning)
+        return fit_baseline(name, *args)
+
+
+def _warn_of_folds_missing_modes(fits: list) -> None:
+    short = [f"driver {r['driver']} {r['model']}" for r in fits if r.get("cv_folds_missing_modes")]
+    if short:
+        warnings.warn(
+            f"the cross-validation folds of {len(short)} baseline fits ({', '.join(short)}) lack frames of some mode: "
+            "their training sessions hold too few episodes with lane changes, so their hyper-parameters are "
+            "chosen on fewer modes (column cv_folds_missing_modes of tables/fits); longer sessions fix it",
+            UserWarning, stacklevel=3,
+        )

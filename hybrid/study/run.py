@@ -1,0 +1,127 @@
+"""The whole study on synthetic drivers (``hybrid-intent reproduce``): simulate (or take) the data of the default
+and out-of-family drivers, put each population through the protocol, compute every table.
+
+``run_study`` returns a ``StudyResult``; ``hybrid.study.report.write_study`` writes it to disk.
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass, replace
+
+from hybrid.data.dataset import Dataset
+from hybrid.sim.config import SimulatorConfig
+from hybrid.sim.drivers import DEFAULT_POPULATION, OUT_OF_FAMILY_POPULATION
+from hybrid.sim.generate import session_plan, simulate_dataset
+from hybrid.sim.scenarios import ScenarioConfig
+from hybrid.study.evaluation import Evaluation, evaluate_population
+from hybrid.study.protocol import PAPER_SCALE, StudyScale, check_sessions
+from hybrid.study.tables import (
+    behaviour_tables,
+    headline_table,
+    individual_vs_global_table,
+    population_tables,
+    svm_cost_table,
+)
+
+
+@dataclass
+class StudyResult:
+    """Everything a run of the study computes (tables as ``DataFrame``s)."""
+
+    scale: StudyScale
+    seed: int
+    default: Evaluation
+    out_of_family: Evaluation | None
+    tables: dict
+    seconds: dict
+    datasets: dict
+
+
+def run_study(scale: StudyScale = PAPER_SCALE, seed: int = 0, data: Dataset | None = None,
+              out_of_family_data: Dataset | None = None, progress: bool = False) -> StudyResult:
+    """Run the study: simulate (or take) the data, fit every model, compute every table.
+
+    Args:
+        scale: sizes and fit budgets (``PAPER_SCALE``, ``QUICK_SCALE``).
+        seed: seed of the simulation (the out-of-family drivers use ``seed + 1``) and of the fits.
+        data, out_of_family_data: datasets to use instead of simulating (two sessions per driver).
+        progress: show a progress bar over the stages.
+    """
+    scale = scale.check()
+    names = ["simulate", "behaviour", "default drivers", "scores", "SVM subsampling"]
+    if scale.out_of_family_drivers:
+        names.insert(3, "out-of-family drivers")
+    stages = _Stages(len(names), progress)
+    stages.show("simulating")
+    data, oof = _simulate_populations(scale, seed, data, out_of_family_data)
+    check_sessions(data, "data")
+    stages.done("simulate")
+    stages.show("Table I and lateral offsets")
+    tables = behaviour_tables(data)
+    stages.done("behaviour")
+    default = evaluate_population(data, scale, seed, on_stage=stages.show)
+    stages.done("default drivers")
+    out_ev = None
+    if oof is not None:
+        check_sessions(oof, "out_of_family_data")
+        out_ev = evaluate_population(oof, replace(scale, global_models=False), seed, on_stage=stages.show)
+        stages.done("out-of-family drivers")
+    stages.show("scores")
+    tables.update(population_tables(default))
+    tables["headline"] = headline_table(tables)
+    if out_ev is not None:
+        tables.update(population_tables(out_ev, "out_of_family_"))
+        tables["out_of_family_headline"] = headline_table(tables, "out_of_family_")
+    tables["individual_vs_global"] = individual_vs_global_table(tables["frame_scores"])
+    stages.done("scores")
+    stages.show("SVM subsampling")
+    tables["svm_subsampling"] = svm_cost_table(data, default, scale)
+    stages.done("SVM subsampling")
+    stages.close()
+    return StudyResult(scale, seed, default, out_ev, tables, stages.seconds, {"default": data, "out_of_family": oof})
+
+
+def _simulate_populations(scale: StudyScale, seed: int, data: Dataset | None,
+                          out_of_family_data: Dataset | None) -> tuple[Dataset, Dataset | None]:
+    """The default drivers' dataset and the out-of-family drivers' (None without them): the ones given, else
+    simulated, two sessions per driver (the out-of-family drivers with ``seed + 1``)."""
+    config = SimulatorConfig(scenario=ScenarioConfig(duration=scale.episode_seconds))
+    if data is None:
+        data = simulate_dataset(seed, session_plan(scale.n_drivers, 2, scale.session_hours, scale.episode_seconds),
+                                DEFAULT_POPULATION[: scale.n_drivers], config)
+    oof = out_of_family_data
+    if oof is None and scale.out_of_family_drivers:
+        plan = session_plan(scale.out_of_family_drivers, 2, scale.session_hours, scale.episode_seconds)
+        oof = simulate_dataset(seed + 1, plan, OUT_OF_FAMILY_POPULATION[: scale.out_of_family_drivers], config)
+    return data, oof
+
+
+class _Stages:
+    """The seconds each stage of a run took, and its progress bar (tqdm, when ``progress``)."""
+
+    def __init__(self, total: int, progress: bool):
+        self.seconds = {}
+        self._clock = time.perf_counter()
+        self._bar = None
+        if progress:
+            from tqdm.auto import tqdm
+
+            self._bar = tqdm(total=total, desc="reproduce", unit="stage")
+
+    def show(self, text: str) -> None:
+        """Say what the run is doing now beside the bar."""
+        if self._bar is not None:
+            self._bar.set_postfix_str(text)
+
+    def done(self, stage: str) -> None:
+        """Record the seconds since the last stage ended under ``stage`` and advance the bar."""
+        now = time.perf_counter()
+        self.seconds[stage] = now - self._clock
+        self._clock = now
+        if self._bar is not None:
+            self._bar.update(1)
+
+    def close(self) -> None:
+        if self._bar is not None:
+            self._bar.close()
