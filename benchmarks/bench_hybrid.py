@@ -60,7 +60,7 @@ def bench_static(features, labels, c=1.0):
     first = time.perf_counter() - t0
     run_s = time_call(lambda: block(fit_static(z, labels, 3, c=c)), repeats=3)
     params, _, iters = fit_static(z, labels, 3, c=c)
-    from hybrid.core.guards import static_log_probs
+    from hybrid.core.static_classifier import static_log_probs
 
     ours_loss = log_loss(labels, static_log_probs(params, z))
     return {

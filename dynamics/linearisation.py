@@ -14,7 +14,7 @@ import jax.numpy as jnp
 import numpy as np
 import scipy.linalg
 
-from ._validation import as_checked_array, check_positive_scalar
+from ._validation import check_positive_scalar
 from .discretisation import DT, RK4, _step_function, check_step_inputs
 from .params import VehicleParams
 from .state import PSI, PY, ROLL, ROLL_RATE, STATE_NAMES, VY, YAW_RATE, make_state
@@ -110,10 +110,3 @@ def zero_order_hold(a, b, dt):
     phi = scipy.linalg.expm(block * dt)
     return phi[:n, :n], phi[:n, n:]
 
-
-def lateral_error_state(state, reference_y, reference_psi=0.0):
-    """``[..., 6]`` lateral error state from ``[..., 8]`` ego states and the reference line."""
-    as_checked_array(state, "state", (8,))
-    state = jnp.asarray(state)
-    z = state[..., jnp.array(LATERAL_ERROR_STATES)]
-    return z.at[..., 0].add(-jnp.asarray(reference_y)).at[..., 1].add(-jnp.asarray(reference_psi))

@@ -99,12 +99,6 @@ class HMMOnlineState(NamedTuple):
         return jnp.exp(self.log_filtered_probs)
 
 
-def safe_log(probs: jax.Array) -> jax.Array:
-    """``log(probs)``, -inf where ``probs`` is 0, with a zero (not NaN) gradient there."""
-    positive = probs > 0
-    return jnp.where(positive, jnp.log(jnp.where(positive, probs, 1.0)), -jnp.inf)
-
-
 def logsumexp(values: jax.Array, axis: int = -1) -> jax.Array:
     """``log sum exp`` over ``axis``; -inf (with zero gradient) where every entry is -inf."""
     top = jnp.max(values, axis=axis, keepdims=True)

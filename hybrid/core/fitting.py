@@ -97,24 +97,6 @@ def objective_loss(
     return -jnp.sum(logliks) / jnp.sum(steps) + penalty
 
 
-def make_loss(
-    config: HybridConfig,
-    vehicle,
-    normaliser: Normaliser,
-    objective: str,
-    label_noise: bool = False,
-    l2: float = 0.0,
-    l1: float = 0.0,
-):
-    """``loss(params, batch, n_total_steps)``: ``objective_loss`` with everything else fixed."""
-    _check_objective(objective)
-
-    def loss(params, batch, n_total_steps):
-        return objective_loss(params, batch, n_total_steps, vehicle, normaliser, config, objective, label_noise, l2, l1)
-
-    return loss
-
-
 def _check_objective(objective):
     if objective not in OBJECTIVES:
         raise ValueError(f"objective must be one of {OBJECTIVES}, got {objective!r}")
@@ -171,6 +153,69 @@ def default_optimizer(n_steps: int) -> optax.GradientTransformation:
     return optax.chain(optax.clip_by_global_norm(10.0), optax.adam(schedule))
 
 
+class _Phase(NamedTuple):
+    """Where a phase of the fit left off: the parameters kept, their iteration, the last iteration run."""
+
+    params: HybridParams
+    best_step: int
+    last_step: int
+    stopped_early: bool
+
+
+def _record(history: dict, step: int, train_loss: float, val_loss: float) -> None:
+    history["step"].append(step)
+    history["train_loss"].append(train_loss)
+    history["val_loss"].append(val_loss)
+
+
+def _minibatch_phase(
+    params, optimizer_state, update, evaluate, train: Episode, validation, key, objective, n_steps, batch_size,
+    eval_every, patience, history,
+) -> _Phase:
+    """Up to ``n_steps`` optimizer steps on minibatches of ``batch_size`` episodes drawn without replacement.
+
+    Every ``eval_every`` steps (and at the last) the minibatch loss and the validation loss go to ``history``.
+    With ``validation`` the parameters of the best validation loss are kept, and the phase stops after
+    ``patience`` evaluations without an improvement of 1e-6; without, the last parameters are kept.
+    """
+    n_episodes = int(train.states.shape[0])
+    best, best_val, best_step, bad = params, np.inf, 0, 0
+    step = 0
+    for step in range(1, n_steps + 1):
+        key, batch_key = jax.random.split(key)
+        idx = jax.random.choice(batch_key, n_episodes, (batch_size,), replace=False)
+        batch = jax.tree_util.tree_map(lambda a, i=idx: a[i], train)
+        params, optimizer_state, value = update(params, optimizer_state, batch)
+        if step % eval_every == 0 or step == n_steps:
+            val = evaluate(params, validation) if validation is not None else float("nan")
+            _record(history, step, float(value), val)
+            if not np.isfinite(float(value)):
+                raise FloatingPointError(f"the {objective} loss became {float(value)} at step {step}")
+            if validation is not None:
+                if val < best_val - 1e-6:
+                    best, best_val, best_step, bad = params, val, step, 0
+                else:
+                    bad += 1
+                    if bad >= patience:
+                        return _Phase(best, best_step, step, True)
+    if validation is None:
+        return _Phase(params, step, step, False)
+    return _Phase(best, best_step, step, False)
+
+
+def _polish_phase(phase: _Phase, polish, evaluate, train: Episode, validation, polish_steps, history) -> _Phase:
+    """Full-batch L-BFGS from the minibatch phase's parameters, kept when its last loss is finite and (with
+    ``validation``) the validation loss is no worse by more than 1e-7; then recorded at ``last_step +
+    polish_steps``."""
+    polished, values = polish(phase.params)
+    better = validation is None or evaluate(polished, validation) <= evaluate(phase.params, validation) + 1e-7
+    if not (bool(jnp.isfinite(values[-1])) and better):
+        return phase
+    val = evaluate(polished, validation) if validation is not None else float("nan")
+    _record(history, phase.last_step + polish_steps, evaluate(polished, train), val)
+    return phase._replace(params=polished)
+
+
 def fit(
     params: HybridParams,
     config: HybridConfig,
@@ -189,7 +234,7 @@ def fit(
     l1: float = 0.0,
     mask: HybridParams | None = None,
     polish_steps: int = 50,
-    key=None,
+    seed: int = 0,
 ):
     """Fit ``params`` to batched ``train`` episodes (leading axis ``B``); returns ``(params, FitHistory)``.
 
@@ -198,6 +243,10 @@ def fit(
     of the best validation loss are kept and the phase stops after ``patience`` evaluations without improvement.
     Polish phase: up to ``polish_steps`` full-batch L-BFGS iterations from there, which take the estimate to the
     optimum that minibatch noise leaves a little way off; kept unless the validation loss gets worse.
+
+    Args:
+        seed: seed of the key (``jax.random.key(seed)``) that draws the minibatches; the same seed gives the
+            same fit. Default 0.
     """
     _check_objective(objective)
     n_episodes = int(train.states.shape[0])
@@ -210,53 +259,28 @@ def fit(
     mask = mask if mask is not None else trainable_mask(params, learn_label_noise=label_noise)
     static = dict(config=config, objective=objective, label_noise=label_noise, l2=float(l2), l1=float(l1))
     n_total = jnp.float32(np.asarray(train.weights).sum())
-    opt_state = optimizer.init(params)
-    key = jax.random.PRNGKey(0) if key is None else key
 
-    def evaluate(p, batch):
-        return float(_evaluate(p, batch, n_total, vehicle, normaliser, **static))
+    def update(p, optimizer_state, batch):
+        return _update(p, optimizer_state, batch, n_total, vehicle, normaliser, mask, optimizer=optimizer, **static)
+
+    def evaluate(p, episodes):
+        return float(_evaluate(p, episodes, n_total, vehicle, normaliser, **static))
+
+    def polish(p):
+        return _polish(p, train, n_total, vehicle, normaliser, mask, n_iter=int(polish_steps), **static)
 
     history = {"step": [], "train_loss": [], "val_loss": []}
-    best, best_val, best_step, bad, stopped = params, np.inf, 0, 0, False
+    optimizer_state = optimizer.init(params)
     start = time.perf_counter()
-    step = 0
-    for step in range(1, n_steps + 1):
-        key, sub = jax.random.split(key)
-        idx = jax.random.choice(sub, n_episodes, (batch_size,), replace=False)
-        batch = jax.tree_util.tree_map(lambda a, i=idx: a[i], train)
-        params, opt_state, value = _update(
-            params, opt_state, batch, n_total, vehicle, normaliser, mask, optimizer=optimizer, **static
-        )
-        if step % eval_every == 0 or step == n_steps:
-            val = evaluate(params, validation) if validation is not None else float("nan")
-            history["step"].append(step)
-            history["train_loss"].append(float(value))
-            history["val_loss"].append(val)
-            if not np.isfinite(float(value)):
-                raise FloatingPointError(f"the {objective} loss became {float(value)} at step {step}")
-            if validation is not None:
-                if val < best_val - 1e-6:
-                    best, best_val, best_step, bad = params, val, step, 0
-                else:
-                    bad += 1
-                    if bad >= patience:
-                        stopped = True
-                        break
-    if validation is None:
-        best, best_step = params, step
+    phase = _minibatch_phase(params, optimizer_state, update, evaluate, train, validation, jax.random.key(seed),
+                             objective, n_steps, batch_size, eval_every, patience, history)
     if polish_steps > 0:
-        polished, values = _polish(best, train, n_total, vehicle, normaliser, mask, n_iter=int(polish_steps), **static)
-        better = validation is None or evaluate(polished, validation) <= evaluate(best, validation) + 1e-7
-        if bool(jnp.isfinite(values[-1])) and better:
-            best = polished
-            history["step"].append(step + polish_steps)
-            history["train_loss"].append(evaluate(best, train))
-            history["val_loss"].append(evaluate(best, validation) if validation is not None else float("nan"))
-    return best, FitHistory(
+        phase = _polish_phase(phase, polish, evaluate, train, validation, polish_steps, history)
+    return phase.params, FitHistory(
         history["step"],
         history["train_loss"],
         history["val_loss"],
-        best_step,
-        stopped,
+        phase.best_step,
+        phase.stopped_early,
         time.perf_counter() - start,
     )

@@ -1,10 +1,9 @@
-"""Guards: multinomial-logistic mode transitions driven by features, and the study's static classifier.
-
-Transition guard (weights per (from, to) pair, forbidden edges masked):
+"""Guards: multinomial-logistic mode transitions driven by features (weights per (from, to) pair, forbidden
+edges masked):
 
     log P(q_{k+1} = j | q_k = i, z_k) = b_ij + w_ij . z_k - logsumexp_{j' allowed from i} (b_ij' + w_ij' . z_k)
 
-Static classifier (the study's logistic regression): ``log P(q_k = j | z_k) = log softmax_j (b_j + w_j . z_k)``.
+The study's static classifier ``P(q_k | z_k)`` is in ``hybrid.core.static_classifier``.
 """
 
 from __future__ import annotations
@@ -28,23 +27,12 @@ class GuardParams(NamedTuple):
     weights: jnp.ndarray
 
 
-class StaticParams(NamedTuple):
-    """Static classifier parameters: ``bias [K]``, ``weights [K, F]``."""
-
-    bias: jnp.ndarray
-    weights: jnp.ndarray
-
-
 def init_guard(allowed, n_features: int, stay_log_odds: float = 4.0, dtype=jnp.float32) -> GuardParams:
     """Zero weights; biases that favour staying (``stay_log_odds`` over each allowed move)."""
     allowed = np.asarray(allowed, dtype=bool)
     k = allowed.shape[0]
     bias = np.where(np.eye(k, dtype=bool), stay_log_odds, 0.0)
     return GuardParams(jnp.asarray(bias, dtype), jnp.zeros((k, k, n_features), dtype))
-
-
-def init_static(n_modes: int, n_features: int, dtype=jnp.float32) -> StaticParams:
-    return StaticParams(jnp.zeros(n_modes, dtype), jnp.zeros((n_modes, n_features), dtype))
 
 
 def guard_log_probs(params: GuardParams, z, allowed):
@@ -71,11 +59,6 @@ def guard_row_log_probs(params: GuardParams, z, allowed, mode):
 def transition_log_matrices(params: GuardParams, features, allowed):
     """``[T, K, K]`` log transition matrices from ``[T, F]`` features (row k governs step k -> k+1)."""
     return jax.vmap(guard_log_probs, in_axes=(None, 0, None))(params, features, allowed)
-
-
-def static_log_probs(params: StaticParams, z):
-    """``[..., K]`` log P(q | z) for features ``[..., F]``."""
-    return jax.nn.log_softmax(params.bias + z @ params.weights.T, axis=-1)
 
 
 def weight_penalty(weights, allowed=None, l2: float = 0.0, l1: float = 0.0):

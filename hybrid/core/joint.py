@@ -16,15 +16,15 @@ from typing import NamedTuple
 
 import jax
 import jax.numpy as jnp
+import numpy as np
 
-from dynamics.controllers import DrivingContext
-from dynamics.discretisation import DT
+from dynamics.controllers import ControllerParams, DrivingContext
 from dynamics.params import VehicleParams
 from dynamics.road import Road
 from estimation import hmm_filter
 from hybrid.core.features import FeatureSpec, Normaliser
-from hybrid.core.guards import GuardParams, transition_log_matrices
-from hybrid.core.mode_dynamics import OBSERVED, ModeDynamicsParams, transition_log_likelihoods
+from hybrid.core.guards import GuardParams, init_guard, transition_log_matrices
+from hybrid.core.mode_dynamics import ModeDynamicsParams, default_mode_dynamics, transition_log_likelihoods
 from hybrid.core.modes import ModeGraph
 
 
@@ -45,13 +45,21 @@ class HybridParams(NamedTuple):
 
 
 class HybridConfig(NamedTuple):
-    """What a fit does not learn: structure and fixed physics (hashable, static under jit)."""
+    """What a fit does not learn: structure and fixed physics (hashable, static under jit).
+
+    Attributes:
+        graph: modes and allowed transitions.
+        spec: feature configuration.
+        road: the road.
+        dt: sample time of the episodes [s].
+        observed: ego state components the dynamics likelihood uses.
+    """
 
     graph: ModeGraph
-    spec: FeatureSpec = FeatureSpec()
-    road: Road = Road()
-    dt: float = DT
-    observed: tuple = OBSERVED
+    spec: FeatureSpec
+    road: Road
+    dt: float
+    observed: tuple
 
     def __hash__(self):
         return hash(
@@ -68,6 +76,20 @@ class HybridConfig(NamedTuple):
 
     def __eq__(self, other):
         return isinstance(other, HybridConfig) and hash(self) == hash(other)
+
+
+def init_hybrid_params(config: HybridConfig, controls: ControllerParams) -> HybridParams:
+    """Starting parameters: a guard that favours staying (``init_guard``), the typical mode dynamics around
+    ``controls`` (``default_mode_dynamics``), uniform initial modes, labels that are right with odds ``e^3`` to 1.
+    Every leaf is an array of the default float type, so that model files round-trip exactly."""
+    k, f = config.graph.n_modes, config.spec.size
+    params = HybridParams(
+        guard=init_guard(config.graph.allowed, f),
+        dynamics=default_mode_dynamics(controls, k, config.observed),
+        initial_logits=jnp.zeros(k),
+        label_logits=jnp.asarray(np.where(np.eye(k, dtype=bool), 3.0, 0.0), dtype=jnp.float32),
+    )
+    return jax.tree_util.tree_map(lambda a: jnp.asarray(a, dtype=jnp.result_type(float)), params)
 
 
 class Episode(NamedTuple):

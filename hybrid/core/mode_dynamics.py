@@ -31,7 +31,7 @@ from dynamics.controllers import (
     DrivingContext,
     track_lateral_reference,
 )
-from dynamics.discretisation import DT, rk4_step
+from dynamics.discretisation import rk4_step
 from dynamics.params import VehicleParams
 from dynamics.road import Road
 from dynamics.state import PSI, PY, VX, VY, YAW_RATE, world_observation
@@ -111,8 +111,8 @@ def mode_control(
     return jnp.stack([steer, accel])
 
 
-def mode_step(base_mode, ego_state, context, params: ModeDynamicsParams, vehicle, road: Road, dt=DT):
-    """``F_q(x)``: the next ego state ``[8]`` under base mode ``base_mode``."""
+def mode_step(base_mode, ego_state, context, params: ModeDynamicsParams, vehicle, road: Road, dt: float):
+    """``F_q(x)``: the next ego state ``[8]`` under base mode ``base_mode``, ``dt`` [s] later."""
     return rk4_step(ego_state, mode_control(base_mode, ego_state, context, params, vehicle, road), vehicle, dt)
 
 
@@ -122,11 +122,17 @@ def transition_log_likelihoods(
     params: ModeDynamicsParams,
     vehicle,
     road: Road,
-    base_modes=(KEEP, PREPARE, CHANGE),
-    observed=OBSERVED,
-    dt=DT,
+    base_modes: tuple,
+    observed: tuple,
+    dt: float,
 ):
-    """``[T - 1, K]`` log p(x_{k+1} | x_k, q) for an episode of ``[T, 8]`` states and ``[T]`` contexts."""
+    """``[T - 1, K]`` log p(x_{k+1} | x_k, q) for an episode of ``[T, 8]`` states and ``[T]`` contexts.
+
+    Args:
+        base_modes: ``K`` base modes (KEEP / PREPARE / CHANGE) of the graph's modes.
+        observed: ``O`` ego state components scored.
+        dt: sample time of the episode [s].
+    """
     current = ego_states[:-1]
     ctx = jax.tree_util.tree_map(lambda a: a[:-1], contexts)
     unique = tuple(sorted(set(int(b) for b in base_modes)))

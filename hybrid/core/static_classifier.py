@@ -1,16 +1,34 @@
 """The study's static classifier ``P(q_k | z_k)`` (multinomial logistic regression), fitted by L-BFGS in JAX.
 
-The objective is scikit-learn's for ``LogisticRegression(C=C)`` with the lbfgs solver:
+``log P(q_k = j | z_k) = log softmax_j (b_j + w_j . z_k)``. The objective is scikit-learn's for
+``LogisticRegression(C=C)`` with the lbfgs solver:
 ``sum_k -log P(q_k | z_k) + ||W||^2 / (2 C)`` (biases unpenalised), so both find the same optimum.
 """
 
 from __future__ import annotations
 
+from typing import NamedTuple
+
 import jax
 import jax.numpy as jnp
 import optax
 
-from hybrid.core.guards import StaticParams, init_static, static_log_probs
+
+class StaticParams(NamedTuple):
+    """Static classifier parameters: ``bias [K]``, ``weights [K, F]``."""
+
+    bias: jnp.ndarray
+    weights: jnp.ndarray
+
+
+def init_static(n_modes: int, n_features: int, dtype=jnp.float32) -> StaticParams:
+    """Zero biases and weights: every mode equally likely."""
+    return StaticParams(jnp.zeros(n_modes, dtype), jnp.zeros((n_modes, n_features), dtype))
+
+
+def static_log_probs(params: StaticParams, z):
+    """``[..., K]`` log P(q | z) for features ``[..., F]``."""
+    return jax.nn.log_softmax(params.bias + z @ params.weights.T, axis=-1)
 
 
 def static_loss(params: StaticParams, z, labels, inverse_c):

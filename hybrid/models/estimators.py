@@ -14,8 +14,7 @@ from sklearn.base import BaseEstimator, ClassifierMixin
 from sklearn.utils.validation import check_is_fitted
 
 from hybrid.core.features import fit_normaliser
-from hybrid.core.guards import static_log_probs
-from hybrid.core.static_classifier import fit_static
+from hybrid.core.static_classifier import fit_static, static_log_probs
 
 
 class StaticIntentClassifier(ClassifierMixin, BaseEstimator):

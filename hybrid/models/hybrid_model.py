@@ -20,13 +20,13 @@ from hybrid.core.features import (
     fit_normaliser,
 )
 from hybrid.core.fitting import SUPERVISED, fit
-from hybrid.core.guards import init_guard
-from hybrid.core.joint import Episode, HybridConfig, HybridParams
-from hybrid.core.mode_dynamics import OBSERVED, default_mode_dynamics
+from hybrid.core.joint import Episode, HybridConfig, init_hybrid_params
+from hybrid.core.mode_dynamics import OBSERVED
 from hybrid.core.modes import ModeGraph, three_mode_graph
 from hybrid.core.posterior import StreamingPosterior, check_likelihood_temperature, episode_posterior
 from hybrid.core.sampling import sample_rollout
 from hybrid.core.tempering import residual_temperature
+from hybrid.models.model_file import ModelFile, read_model_file, write_model_file
 
 
 @jax.jit(static_argnames=("road", "spec"))
@@ -66,7 +66,8 @@ class HybridModel:
         road: the road.
         vehicle: ego vehicle parameters (fixed).
         controls: controller parameters theta (default: LQR designed for ``vehicle``).
-        dt: sample time [s] (1/60 for the study; any rate works).
+        dt: sample time [s] of the episodes the model reads and writes; default ``dynamics.discretisation.DT``
+            (1/60 s, the study's 60 Hz; any rate works).
         observed: ego state components the dynamics likelihood uses.
 
     Attributes:
@@ -87,15 +88,8 @@ class HybridModel:
         self.config = HybridConfig(graph or three_mode_graph(), spec.check(), road, float(dt), tuple(observed))
         self.vehicle = vehicle if vehicle is not None else VehicleParams()
         controls = controls if controls is not None else default_controller_params(self.vehicle, dt=dt)
-        k, f = self.config.graph.n_modes, spec.size
-        self.params = HybridParams(
-            guard=init_guard(self.config.graph.allowed, f),
-            dynamics=default_mode_dynamics(controls, k, self.config.observed),
-            initial_logits=jnp.zeros(k),
-            label_logits=jnp.asarray(np.where(np.eye(k, dtype=bool), 3.0, 0.0), dtype=jnp.float32),
-        )
-        # every leaf an array of the default float type, so that files round-trip exactly
-        self.params = jax.tree_util.tree_map(lambda a: jnp.asarray(a, dtype=jnp.result_type(float)), self.params)
+        self.params = init_hybrid_params(self.config, controls)
+        f = spec.size
         self.normaliser = Normaliser(jnp.zeros(f), jnp.ones(f))
         self.likelihood_temperature = 1.0
         self.history = None
@@ -180,9 +174,11 @@ class HybridModel:
         objective: str = SUPERVISED,
         refit_normaliser: bool = True,
         fit_temperature: bool = True,
+        seed: int = 0,
         **options,
     ):
-        """Fit on batched episodes (leading axis); options as ``hybrid.core.fitting.fit``. Returns ``self``.
+        """Fit on batched episodes (leading axis); ``seed`` (default 0) draws the minibatches, options as
+        ``hybrid.core.fitting.fit``. Returns ``self``.
 
         With ``fit_temperature``, ``likelihood_temperature`` is then estimated from the training residuals
         (``hybrid.core.tempering.residual_temperature``: under the labels for the supervised objective, under the fitted
@@ -200,6 +196,7 @@ class HybridModel:
             train,
             validation,
             objective=objective,
+            seed=seed,
             **options,
         )
         self.likelihood_temperature = 1.0
@@ -244,14 +241,19 @@ class HybridModel:
         )
 
     def save(self, path):
-        """Write the fitted model to ``path`` (``.npz``) atomically; see ``hybrid.models.model_file``."""
-        from hybrid.models.model_file import save_model
-
-        return save_model(self, path)
+        """Write the fitted model to ``path`` (``.npz``) atomically; see ``hybrid.models.model_file``. Returns
+        ``path``."""
+        stored = ModelFile(self.config, self.vehicle, self.params, self.normaliser, self.likelihood_temperature)
+        return write_model_file(path, stored)
 
     @classmethod
-    def load(cls, path) -> HybridModel:
-        """Read a model written by ``save``; a corrupt or mismatched file gets a clear error."""
-        from hybrid.models.model_file import load_model
-
-        return load_model(path)
+    def load(cls, path, expected_spec: FeatureSpec | None = None) -> HybridModel:
+        """Read a model written by ``save``; ``expected_spec`` (optional) must equal the file's feature spec. A
+        corrupt or mismatched file gets a clear error."""
+        stored = read_model_file(path, expected_spec)
+        cfg = stored.config
+        model = cls(cfg.graph, cfg.spec, cfg.road, stored.vehicle, stored.params.dynamics.controls, cfg.dt,
+                    cfg.observed)
+        model.params, model.normaliser = stored.params, stored.normaliser
+        model.likelihood_temperature = stored.likelihood_temperature
+        return model

@@ -2,8 +2,9 @@
 
 The header holds a schema version, the mode graph, the feature spec (names included), the road, dt, the
 observed components, the vehicle parameters, the likelihood temperature, a SHA-256 of every array and the list of
-parameter leaves. Loading checks all of it and rebuilds the model; a file for other features, a truncated or
-edited file, or a newer schema gets a ``ValueError`` that says which. Files of schema version 1, written before
+parameter leaves. Reading checks all of it and returns the pieces (``ModelFile``) that ``HybridModel.load`` builds
+the model from; a file for other features, a truncated or edited file, or a newer schema gets a ``ValueError``
+that says which. Files of schema version 1, written before
 models carried a temperature, load with temperature 1.
 """
 
@@ -11,28 +12,31 @@ from __future__ import annotations
 
 import hashlib
 import json
-import os
-import tempfile
 import zipfile
 from pathlib import Path
+from typing import NamedTuple
 
 import jax
 import jax.numpy as jnp
 import numpy as np
 
+from dynamics.controller_design import GainSchedule
+from dynamics.controllers import ControllerParams
 from dynamics.params import VehicleParams
 from dynamics.road import Road
 from hybrid.core.features import FeatureSpec, Normaliser
+from hybrid.core.joint import HybridConfig, HybridParams, init_hybrid_params
 from hybrid.core.modes import ModeGraph
 from hybrid.core.posterior import check_likelihood_temperature
+from hybrid.data.files import atomic_write
 
 SCHEMA = "hybrid-intent/model"
 SCHEMA_VERSION = 2
 READABLE_VERSIONS = (1, 2)
 
 
-def _leaves(model):
-    tree = {"params": model.params, "normaliser": model.normaliser}
+def _leaves(params: HybridParams, normaliser: Normaliser) -> dict:
+    tree = {"params": params, "normaliser": normaliser}
     flat, _ = jax.tree_util.tree_flatten_with_path(tree)
     return {jax.tree_util.keystr(path): np.asarray(leaf) for path, leaf in flat}
 
@@ -43,12 +47,32 @@ def _digest(arr: np.ndarray) -> str:
     ).hexdigest()
 
 
-def save_model(model, path) -> Path:
-    """Write ``model`` to ``path`` atomically (temporary file in the same folder, then rename)."""
+
+
+class ModelFile(NamedTuple):
+    """What a model file holds: everything ``HybridModel`` needs to rebuild a fitted model.
+
+    Attributes:
+        config: structure and fixed physics (graph, feature spec, road, dt [s], observed components).
+        vehicle: ego vehicle parameters.
+        params: the fitted parameters.
+        normaliser: the feature normaliser.
+        likelihood_temperature: the posterior's default temperature (> 0).
+    """
+
+    config: HybridConfig
+    vehicle: VehicleParams
+    params: HybridParams
+    normaliser: Normaliser
+    likelihood_temperature: float
+
+
+def write_model_file(path, model: ModelFile) -> Path:
+    """Write ``model`` to ``path`` (``.npz``) atomically (``hybrid.data.files.atomic_write``); returns ``path``."""
     path = Path(path)
     if path.suffix != ".npz":
         raise ValueError(f"path must end in .npz, got {str(path)!r}")
-    arrays = _leaves(model)
+    arrays = _leaves(model.params, model.normaliser)
     cfg = model.config
     header = {
         "schema": SCHEMA,
@@ -66,27 +90,44 @@ def save_model(model, path) -> Path:
             name: {"sha256": _digest(a), "shape": list(a.shape), "dtype": str(a.dtype)} for name, a in arrays.items()
         },
     }
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=".tmp-", suffix=".npz")
-    os.close(fd)
-    try:
-        named = {f"a{i}": a for i, a in enumerate(arrays.values())}
-        header["array_keys"] = dict(zip(arrays, named, strict=True))
-        np.savez(tmp, __header__=np.array(json.dumps(header)), **named)
-        os.replace(tmp, path)
-    finally:
-        if os.path.exists(tmp):
-            os.remove(tmp)
-    return path
+    named = {f"a{i}": a for i, a in enumerate(arrays.values())}
+    header["array_keys"] = dict(zip(arrays, named, strict=True))
+    return atomic_write(path, lambda tmp: np.savez(tmp, __header__=np.array(json.dumps(header)), **named))
 
 
-def load_model(path, expected_spec: FeatureSpec | None = None):
-    """Read a model; ``expected_spec`` (optional) must equal the file's feature spec."""
-    from dynamics.controller_design import GainSchedule
-    from dynamics.controllers import ControllerParams
-    from hybrid.models.hybrid_model import HybridModel
-
+def read_model_file(path, expected_spec: FeatureSpec | None = None) -> ModelFile:
+    """Read and check a file written by ``write_model_file``; ``expected_spec`` (optional) must equal the file's
+    feature spec. A missing file gets ``FileNotFoundError``; anything else wrong a ``ValueError`` saying what."""
     path = Path(path)
+    header, stored = _read_archive(path)
+    _check_header(path, header, stored)
+    spec = FeatureSpec(**header["feature_spec"])
+    if list(spec.names) != header["feature_names"]:
+        raise ValueError(f"{str(path)!r} lists features that its feature spec does not produce")
+    if expected_spec is not None and expected_spec != spec:
+        raise ValueError(f"{str(path)!r} was fitted with features {spec}, not the expected {expected_spec}")
+    graph = ModeGraph.from_json(header["graph"])
+    vehicle = VehicleParams(**header["vehicle"])
+    n_speeds = header["gain_speeds"]
+    controls = ControllerParams(gains=GainSchedule(jnp.zeros(n_speeds), jnp.zeros((n_speeds, 6))))
+    road = Road(**header["road"])
+    config = HybridConfig(graph, spec.check(), road, float(header["dt"]), tuple(header["observed"]))
+    template = {"params": init_hybrid_params(config, controls), "normaliser": _unit_normaliser(spec.size)}
+    tree = _stored_like(path, template, stored)
+    tau = header.get("likelihood_temperature", 1.0 if header["schema_version"] == 1 else None)
+    try:
+        tau = check_likelihood_temperature(tau)
+    except ValueError as err:
+        raise ValueError(f"{str(path)!r}: the header's {err}") from None
+    return ModelFile(config, vehicle, tree["params"], Normaliser(*tree["normaliser"]), tau)
+
+
+def _unit_normaliser(n_features: int) -> Normaliser:
+    return Normaliser(jnp.zeros(n_features), jnp.ones(n_features))
+
+
+def _read_archive(path: Path) -> tuple[dict, dict]:
+    """``(header, arrays by parameter name)`` of an ``.npz`` model file, unchecked."""
     if not path.exists():
         raise FileNotFoundError(f"model file {str(path)!r} does not exist")
     if not zipfile.is_zipfile(path):
@@ -97,6 +138,11 @@ def load_model(path, expected_spec: FeatureSpec | None = None):
             stored = {name: np.array(data[key]) for name, key in header["array_keys"].items()}
     except (zipfile.BadZipFile, KeyError, ValueError, OSError, json.JSONDecodeError) as err:
         raise ValueError(f"{str(path)!r} is not a readable hybrid-intent model file ({err})") from err
+    return header, stored
+
+
+def _check_header(path: Path, header: dict, stored: dict) -> None:
+    """The schema, its version and every array's checksum."""
     if header.get("schema") != SCHEMA:
         raise ValueError(f"{str(path)!r} is not a hybrid-intent model (schema {header.get('schema')!r})")
     if header.get("schema_version") not in READABLE_VERSIONS:
@@ -107,20 +153,10 @@ def load_model(path, expected_spec: FeatureSpec | None = None):
     for name, meta in header["arrays"].items():
         if name not in stored or _digest(stored[name]) != meta["sha256"]:
             raise ValueError(f"{str(path)!r} is corrupt: array {name} does not match its checksum")
-    spec = FeatureSpec(**header["feature_spec"])
-    if list(spec.names) != header["feature_names"]:
-        raise ValueError(f"{str(path)!r} lists features that its feature spec does not produce")
-    if expected_spec is not None and expected_spec != spec:
-        raise ValueError(f"{str(path)!r} was fitted with features {spec}, not the expected {expected_spec}")
-    graph = ModeGraph.from_json(header["graph"])
-    vehicle = VehicleParams(**header["vehicle"])
-    n_speeds = header["gain_speeds"]
-    controls = ControllerParams(gains=GainSchedule(jnp.zeros(n_speeds), jnp.zeros((n_speeds, 6))))
-    model = HybridModel.__new__(HybridModel)
-    HybridModel.__init__(
-        model, graph, spec, Road(**header["road"]), vehicle, controls, header["dt"], tuple(header["observed"])
-    )
-    template = {"params": model.params, "normaliser": model.normaliser}
+
+
+def _stored_like(path: Path, template, stored: dict):
+    """``template`` (a pytree) with every leaf replaced by the stored array of its name and shape."""
     flat, treedef = jax.tree_util.tree_flatten_with_path(template)
     leaves = []
     for key_path, leaf in flat:
@@ -133,11 +169,4 @@ def load_model(path, expected_spec: FeatureSpec | None = None):
                 f"{str(path)!r}: parameter {name} has shape {list(arr.shape)}, the model expects {list(np.shape(leaf))}"
             )
         leaves.append(jnp.asarray(arr))
-    tree = jax.tree_util.tree_unflatten(treedef, leaves)
-    model.params, model.normaliser = tree["params"], Normaliser(*tree["normaliser"])
-    tau = header.get("likelihood_temperature", 1.0 if header["schema_version"] == 1 else None)
-    try:
-        model.likelihood_temperature = check_likelihood_temperature(tau)
-    except ValueError as err:
-        raise ValueError(f"{str(path)!r}: the header's {err}") from None
-    return model
+    return jax.tree_util.tree_unflatten(treedef, leaves)

@@ -144,14 +144,12 @@ def label_graph(labels) -> ModeGraph:
 def fit_hybrid(train: Dataset, scale: StudyScale, seed: int = 0) -> tuple[HybridModel, float]:
     """The hybrid model fitted on ``train``'s button labels (its ``likelihood_temperature`` estimated from the
     training residuals by ``HybridModel.fit``); returns ``(model, fit seconds)``."""
-    import jax
-
     states, positions, velocities, present, labels = episode_arrays(train)
     model = HybridModel(graph=label_graph(labels), dt=train.dt)
     start = time.perf_counter()
     episodes = model.episodes(states, positions, velocities, present, labels=labels)
     model.fit(episodes, objective="supervised", n_steps=scale.fit_steps, polish_steps=scale.polish_steps,
-              batch_size=scale.batch_size, key=jax.random.PRNGKey(seed))
+              batch_size=scale.batch_size, seed=seed)
     return model, time.perf_counter() - start
 
 

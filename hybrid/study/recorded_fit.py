@@ -131,8 +131,6 @@ def fit_recorded(
     Raises:
         ValueError: bad options, or no episode as long as a window.
     """
-    import jax
-
     if not (isinstance(window, int | float) and math.isfinite(window) and window > 0):
         raise ValueError(f"window must be a positive number of seconds, got {window!r}")
     model = recorded_model(dataset, objective)
@@ -152,7 +150,7 @@ def fit_recorded(
     train = model.episodes(ego, positions, velocities, present, labels)
     model.fit(train, objective=objective, n_steps=int(n_steps), batch_size=int(batch_size),
               polish_steps=int(polish_steps), eval_every=max(1, min(10, int(n_steps))),
-              key=jax.random.PRNGKey(seed))
+              seed=seed)
     history = model.history
     report = FitReport(objective, int(window_frames), len(starts), int(n_around), too_short, int(n_steps),
                        float(history.train_loss[-1]) if history.train_loss else float("nan"), float(history.seconds))

@@ -4,11 +4,11 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
-from tests.hybrid.sim.scenarios import simulate_episodes, true_model
 
 from hybrid.core.guards import guard_in_raw_units, transition_log_matrices
 from hybrid.core.joint import episode_terms
 from hybrid.models.hybrid_model import HybridModel
+from tests.hybrid.scenarios import simulate_episodes, true_model
 
 N_EPISODES, N_FRAMES = 130, 900  # 116 870 labelled steps, 107 880 of them for training
 N_TRAIN = 120

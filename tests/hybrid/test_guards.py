@@ -15,11 +15,11 @@ from hybrid.core.guards import (
     guard_log_probs,
     guard_row_log_probs,
     init_guard,
-    static_log_probs,
     transition_log_matrices,
     weight_penalty,
 )
 from hybrid.core.modes import CHANGE, KEEP, PREPARE, six_mode_graph, three_mode_graph
+from hybrid.core.static_classifier import static_log_probs
 from hybrid.models.estimators import StaticIntentClassifier
 
 GRAPH = three_mode_graph()
@@ -65,7 +65,7 @@ def test_mode_graphs():
 
 
 def test_rows_normalise_over_allowed_targets_and_forbidden_are_minus_inf():
-    p = random_guard(jax.random.PRNGKey(0))
+    p = random_guard(jax.random.key(0))
     z = jnp.array([0.3, -1.0, 2.0, 0.0, 5.0])
     lp = np.asarray(guard_log_probs(p, z, GRAPH.allowed))
     np.testing.assert_allclose(np.exp(lp).sum(axis=1), 1.0, rtol=1e-6)
@@ -77,7 +77,7 @@ def test_rows_normalise_over_allowed_targets_and_forbidden_are_minus_inf():
 
 
 def test_extreme_features_stay_finite_with_finite_gradients():
-    p = random_guard(jax.random.PRNGKey(1))
+    p = random_guard(jax.random.key(1))
     for scale in (1e4, 1e8, -1e12):
         z = jnp.full(5, scale)
         lp = guard_log_probs(p, z, GRAPH.allowed)
@@ -87,8 +87,8 @@ def test_extreme_features_stay_finite_with_finite_gradients():
 
 
 def test_gradient_matches_finite_differences(x64):
-    p = jax.tree_util.tree_map(lambda a: a.astype(jnp.float64), random_guard(jax.random.PRNGKey(2)))
-    z = jax.random.normal(jax.random.PRNGKey(3), (7, 5), dtype=jnp.float64)
+    p = jax.tree_util.tree_map(lambda a: a.astype(jnp.float64), random_guard(jax.random.key(2)))
+    z = jax.random.normal(jax.random.key(3), (7, 5), dtype=jnp.float64)
     labels = jnp.array([0, 1, 2, 0, 0, 1, 1])
 
     def objective(q):
@@ -105,8 +105,8 @@ def test_gradient_matches_finite_differences(x64):
 
 
 def test_jit_and_vmap_equal_loops_and_raw_units():
-    p = random_guard(jax.random.PRNGKey(4))
-    z = jax.random.normal(jax.random.PRNGKey(5), (6, 5))
+    p = random_guard(jax.random.key(4))
+    z = jax.random.normal(jax.random.key(5), (6, 5))
     batched = jax.jit(transition_log_matrices, static_argnums=())(p, z, GRAPH.allowed)
     for k in range(6):
         np.testing.assert_allclose(batched[k], guard_log_probs(p, z[k], GRAPH.allowed), rtol=1e-6)
@@ -142,7 +142,7 @@ def test_static_classifier_matches_scikit_learns_logistic_regression(c):
     ll_ours, ll_theirs = log_loss(y, ours.predict_proba(x)), log_loss(y, theirs.predict_proba(x))
     assert ll_ours == pytest.approx(ll_theirs, rel=1e-3)
     assert ours.score(x, y) == pytest.approx(theirs.score(x, y), abs=2e-3)
-    # the static probabilities come from the guard module's static_log_probs
+    # the static probabilities come from the core's static_log_probs
     z = np.asarray(ours.normaliser_(x))
     np.testing.assert_allclose(np.exp(static_log_probs(ours.params_, z)), ours.predict_proba(x), rtol=1e-5)
 

@@ -9,11 +9,11 @@ import numpy as np
 import pytest
 from scipy.special import logsumexp
 from scipy.stats import norm
-from tests.hybrid.sim.scenarios import simulate_episodes, true_model
 
 from hybrid.core.guards import guard_log_probs
 from hybrid.core.joint import episode_terms, marginal_log_likelihood, supervised_log_likelihood
 from hybrid.core.mode_dynamics import mode_step
+from tests.hybrid.scenarios import simulate_episodes, true_model
 
 
 @pytest.fixture(scope="module")

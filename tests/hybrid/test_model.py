@@ -1,6 +1,8 @@
 """The object layer: files, bad input, the scikit-learn temporal classifier, the label-noise fit."""
 
 import json
+import os
+import stat
 import zipfile
 
 import jax
@@ -8,12 +10,12 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 from sklearn.model_selection import GroupKFold, cross_validate
-from tests.hybrid.sim.scenarios import simulate_episodes, true_model
 
 from hybrid.core.features import STANDARD, FeatureSpec
 from hybrid.models.estimators import TemporalIntentClassifier, frame_table
 from hybrid.models.hybrid_model import HybridModel
-from hybrid.models.model_file import load_model
+from hybrid.models.model_file import read_model_file
+from tests.hybrid.scenarios import simulate_episodes, true_model
 
 
 @pytest.fixture(scope="module")
@@ -53,12 +55,23 @@ def test_save_and_load_round_trip(tmp_path, data):
     assert float(model.posterior(ep).marginal_log_likelihood) > 2 * tempered  # so the temperature mattered
 
 
+def test_saved_model_is_readable_by_others_under_umask_022(tmp_path, data):
+    previous = os.umask(0o022)
+    try:
+        path = data[0].save(tmp_path / "shared.npz")
+    finally:
+        os.umask(previous)
+    assert stat.S_IMODE(path.stat().st_mode) == 0o644
+
+
 def test_corrupt_and_mismatched_files_get_clear_errors(tmp_path, data):
     model = data[0]
     path = model.save(tmp_path / "m.npz")
-    assert load_model(path, expected_spec=FeatureSpec()).config.spec == FeatureSpec()
+    assert HybridModel.load(path, expected_spec=FeatureSpec()).config.spec == FeatureSpec()
     with pytest.raises(ValueError, match="was fitted with features"):
-        load_model(path, expected_spec=FeatureSpec(kind=STANDARD))
+        HybridModel.load(path, expected_spec=FeatureSpec(kind=STANDARD))
+    with pytest.raises(ValueError, match="was fitted with features"):
+        read_model_file(path, expected_spec=FeatureSpec(kind=STANDARD))
     truncated = tmp_path / "truncated.npz"
     truncated.write_bytes(path.read_bytes()[:2000])
     with pytest.raises(ValueError, match="not a readable hybrid-intent model file"):
@@ -146,7 +159,7 @@ def test_posterior_from_kalman_tracks_of_noisy_misdetected_neighbours(data):
     model, states, modes, pos, vel, present = data
     sensor = position_velocity_sensor(0.3, 0.2, miss_probability=0.1)
     truth = np.concatenate([pos[0], vel[0]], axis=-1)  # [T, M, 4]
-    keys = jax.random.split(jax.random.PRNGKey(3), truth.shape[0])
+    keys = jax.random.split(jax.random.key(3), truth.shape[0])
     measured = jax.vmap(lambda k, s, o: measure(k, sensor, s, origin=o))(keys, truth, states[0, :, :2])
     motion = constant_velocity(1 / 60, 1.0)
     ssm = LinearGaussianSSM(

@@ -3,9 +3,9 @@
 import jax
 import numpy as np
 import pytest
-from tests.hybrid.sim.scenarios import simulate_episodes, true_model
 
 from hybrid.core.tempering import ar1_temperature, residual_temperature
+from tests.hybrid.scenarios import simulate_episodes, true_model
 
 
 def _ar1(rho, shape, seed):
