@@ -56,7 +56,7 @@ def test_float32_agrees_with_float64():
 
 def test_jit_matches_eager_and_vmap_matches_loop():
     p = VehicleParams()
-    keys = jax.random.split(jax.random.PRNGKey(0), 6)
+    keys = jax.random.split(jax.random.key(0), 6)
     states = jnp.stack([make_state(vx=5.0 + 5 * i, vy=0.1, yaw_rate=0.05 * i) for i in range(6)])
     controls = jnp.stack([jax.random.uniform(k, (2,), minval=-0.1, maxval=0.1) for k in keys])
     with jax.disable_jit():

@@ -49,6 +49,6 @@ def simulate_episodes(model, n_episodes, n_frames, seed=0):
     velocities = np.stack([s[1] for s in scenes]).astype(np.float32)
     present = np.stack([s[2] for s in scenes])
     x0 = np.stack([np.asarray(make_state(py=1.85, vx=float(velocities[e, 0, 0, 0]))) for e in range(n_episodes)])
-    keys = jax.random.split(jax.random.PRNGKey(seed), n_episodes)
+    keys = jax.random.split(jax.random.key(seed), n_episodes)
     roll = model.sample(keys, x0, np.zeros(n_episodes, np.int32), positions, velocities, present)
     return np.asarray(roll.states), np.asarray(roll.modes), positions, velocities, present
