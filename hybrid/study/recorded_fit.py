@@ -31,7 +31,7 @@ import numpy as np
 
 from hybrid.core.fitting import LATENT, SUPERVISED
 from hybrid.core.modes import three_mode_graph
-from hybrid.data.recorded.common import feature_inputs, lane_changes
+from hybrid.data.inputs import dataset_lane_changes, feature_inputs
 from hybrid.models.hybrid_model import HybridModel
 
 OBJECTIVES = (SUPERVISED, LATENT)
@@ -214,7 +214,7 @@ def manoeuvre_evaluation(dataset, prediction, n_modes: int, tolerance: float | N
 
     tolerance = DEFAULT_TOLERANCE if tolerance is None else tolerance
     max_horizon = DEFAULT_MAX_HORIZON if max_horizon is None else max_horizon
-    changes = lane_changes(dataset)
+    changes = dataset_lane_changes(dataset)
     observed = np.isfinite(changes["lane_exit_time"])
     changes = {key: np.asarray(v)[observed] for key, v in changes.items()}
     frames = dataset.frames
