@@ -17,8 +17,8 @@ from __future__ import annotations
 import jax
 import jax.numpy as jnp
 
-from estimation.hmm import _condition, _normalise, logsumexp
-from estimation.imm import IMMParams, IMMResult, _moment_match, _update_modes, validate_switching_inputs
+from estimation.hmm import _normalise, logsumexp
+from estimation.imm import IMMParams, IMMResult, _moment_match, switching_filter_scan, validate_switching_inputs
 from estimation.kalman import masked_update, predict
 
 
@@ -54,27 +54,14 @@ def _merge(log_pair, pair_means, pair_covs):
 
 @jax.jit
 def _gpb2_filter(params: IMMParams, log_transition_matrices, measurements, observed, offsets) -> IMMResult:
-    means_0, covs_0, log_liks_0 = _update_modes(params, params.initial_means, params.initial_covs,
-                                                measurements[0], observed[0])
-    log_probs_0, log_norm_0 = _condition(params.log_initial_mode_probs, log_liks_0)
-
-    def step(carry, inputs):
-        log_mode_probs, means, covs, total = carry
-        log_transition, measurement, is_observed, offset = inputs
+    def step(log_mode_probs, means, covs, log_transition, measurement, is_observed, offset):
         pair_means, pair_covs, pair_log_liks = _pair_step(params, means, covs, offset, measurement, is_observed)
         log_pair = log_mode_probs[:, None] + log_transition + pair_log_liks
         log_pair_flat, log_norm = _normalise(log_pair.reshape(-1))
         new_probs, new_means, new_covs = _merge(log_pair_flat.reshape(log_pair.shape), pair_means, pair_covs)
-        return (new_probs, new_means, new_covs, total + log_norm), (new_probs, new_means, new_covs)
+        return new_probs, new_means, new_covs, log_norm
 
-    (_, _, _, total), (log_probs, means, covs) = jax.lax.scan(
-        step, (log_probs_0, means_0, covs_0, log_norm_0),
-        (log_transition_matrices, measurements[1:], observed[1:], offsets))
-    probs = jnp.exp(jnp.concatenate([log_probs_0[None], log_probs], axis=0))
-    means = jnp.concatenate([means_0[None], means], axis=0)
-    covs = jnp.concatenate([covs_0[None], covs], axis=0)
-    combined_means, combined_covs = jax.vmap(_moment_match)(probs, means, covs)
-    return IMMResult(total, probs, combined_means, combined_covs, means, covs)
+    return switching_filter_scan(params, step, log_transition_matrices, measurements, observed, offsets)
 
 
 def gpb2_filter(params: IMMParams, log_transition_matrices, measurements, mask=None, offsets=None) -> IMMResult:

@@ -98,17 +98,38 @@ def _update_modes(params, means, covs, measurement, observed):
     return means, covs, log_liks
 
 
-@jax.jit
-def _imm_filter(params: IMMParams, log_transition_matrices, measurements, observed, offsets) -> IMMResult:
-    predict_modes = jax.vmap(predict)
+def switching_filter_scan(params: IMMParams, step, log_transition_matrices, measurements, observed,
+                          offsets) -> IMMResult:
+    """Condition the prior on the first measurement, then run ``step`` over the others.
 
+    ``step(log_mode_probs [K], means [K, D], covs [K, D, D], log_transition [K, K], measurement [M],
+    observed [M], offset [K, D])`` returns the next ``(log_mode_probs, means, covs, log_normaliser)``; the
+    per-step results are stacked into an `IMMResult`.
+    """
     means_0, covs_0, log_liks_0 = _update_modes(params, params.initial_means, params.initial_covs,
                                                 measurements[0], observed[0])
     log_probs_0, log_norm_0 = _condition(params.log_initial_mode_probs, log_liks_0)
 
-    def step(carry, inputs):
+    def body(carry, inputs):
         log_mode_probs, means, covs, total = carry
-        log_transition, measurement, is_observed, offset = inputs
+        new_probs, new_means, new_covs, log_norm = step(log_mode_probs, means, covs, *inputs)
+        return (new_probs, new_means, new_covs, total + log_norm), (new_probs, new_means, new_covs)
+
+    (_, _, _, total), (probs, means, covs) = jax.lax.scan(
+        body, (log_probs_0, means_0, covs_0, log_norm_0),
+        (log_transition_matrices, measurements[1:], observed[1:], offsets))
+    probs = jnp.exp(jnp.concatenate([log_probs_0[None], probs], axis=0))
+    means = jnp.concatenate([means_0[None], means], axis=0)
+    covs = jnp.concatenate([covs_0[None], covs], axis=0)
+    combined_means, combined_covs = jax.vmap(_moment_match)(probs, means, covs)
+    return IMMResult(total, probs, combined_means, combined_covs, means, covs)
+
+
+@jax.jit
+def _imm_filter(params: IMMParams, log_transition_matrices, measurements, observed, offsets) -> IMMResult:
+    predict_modes = jax.vmap(predict)
+
+    def step(log_mode_probs, means, covs, log_transition, measurement, is_observed, offset):
         log_predicted, mixed_means, mixed_covs = _mix(log_mode_probs, log_transition, means, covs)
         prior_means, prior_covs = predict_modes(mixed_means, mixed_covs, params.transition_matrices,
                                                 params.transition_covs)
@@ -116,17 +137,9 @@ def _imm_filter(params: IMMParams, log_transition_matrices, measurements, observ
         new_means, new_covs, log_liks = _update_modes(params, prior_means, prior_covs, measurement,
                                                       is_observed)
         new_probs, log_norm = _condition(log_predicted, log_liks)
-        carry = (new_probs, new_means, new_covs, total + log_norm)
-        return carry, (new_probs, new_means, new_covs)
+        return new_probs, new_means, new_covs, log_norm
 
-    (_, _, _, total), (probs, means, covs) = jax.lax.scan(
-        step, (log_probs_0, means_0, covs_0, log_norm_0),
-        (log_transition_matrices, measurements[1:], observed[1:], offsets))
-    probs = jnp.exp(jnp.concatenate([log_probs_0[None], probs], axis=0))
-    means = jnp.concatenate([means_0[None], means], axis=0)
-    covs = jnp.concatenate([covs_0[None], covs], axis=0)
-    combined_means, combined_covs = jax.vmap(_moment_match)(probs, means, covs)
-    return IMMResult(total, probs, combined_means, combined_covs, means, covs)
+    return switching_filter_scan(params, step, log_transition_matrices, measurements, observed, offsets)
 
 
 def validate_imm_params(params: IMMParams, name: str = "params") -> IMMParams:
