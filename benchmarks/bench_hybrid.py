@@ -29,10 +29,10 @@ sys.path.insert(0, HERE)
 sys.path.insert(0, os.path.dirname(HERE))
 
 from common import append_results, machine_description, markdown_table, time_call, write_json  # noqa: E402
-from tests.hybrid.scenarios import simulate_episodes, true_model  # noqa: E402
 
 from hybrid.core.static_classifier import fit_static  # noqa: E402
 from hybrid.models.hybrid_model import HybridModel  # noqa: E402
+from tests.hybrid.scenarios import simulate_episodes, true_model  # noqa: E402
 
 
 def block(tree):
