@@ -32,12 +32,14 @@ from hybrid.study.figures import (
     plot_lateral_offset_pdfs,
     plot_mode_diagram,
     plot_mode_trace,
+    plot_operating_curves,
     plot_reliability,
     plot_scenario_accuracy,
     plot_timing_distributions,
 )
 from hybrid.study.protocol import HYBRID_FILTERED, HYBRID_SMOOTHED
 from hybrid.study.run import StudyResult
+from hybrid.study.tables import DETECTION_GOAL, FALSE_ALARM_BUDGET
 
 PAPER_ACCURACY = (0.85, 0.92)
 TARGET_MARGIN = 0.03
@@ -45,16 +47,20 @@ TARGET_DETECTION = 0.95
 TARGET_ANTICIPATION = 1.5
 TARGET_FALSE_ALARMS = 1.0
 TARGET_ECE = 0.05
+TARGET_ANTICIPATION_GAIN = 0.5
+"""Seconds of anticipation at ``FALSE_ALARM_BUDGET`` false alarms per 10 min the hybrid model should add to the
+best baseline's."""
 
 FIGURES = (
     "mode_diagram", "feature_grid", "lateral_offset_pdfs", "timing_distributions", "driver_accuracy",
     "scenario_accuracy", "confusion_matrices", "logistic_trace", "hybrid_trace", "horizon_curves", "reliability",
-    "out_of_family_driver_accuracy",
+    "out_of_family_driver_accuracy", "operating_curves",
 )
 TABLES = (
     "headline", "targets", "table_one", "per_driver_means", "scenario_accuracy", "scenario_accuracy_driver_0",
     "frame_scores", "manoeuvres", "per_manoeuvre", "calibration", "horizon", "reliability", "confusion_vs_label",
     "confusion_vs_mode", "lateral_offset_ks", "individual_vs_global", "svm_subsampling", "fits", "tempering",
+    "operating_curves", "operating_points",
     "out_of_family_headline", "out_of_family_targets", "out_of_family_frame_scores", "out_of_family_manoeuvres",
     "out_of_family_tempering",
 )
@@ -76,8 +82,12 @@ def _markdown(table: pd.DataFrame, digits: int = 3) -> str:
     return t.astype(object).to_markdown(index=False, floatfmt=f".{digits}f")
 
 
-def targets_table(headline: pd.DataFrame) -> pd.DataFrame:
-    """The issue's targets against the run's figures: ``target, model, value, goal, met, by``."""
+def targets_table(headline: pd.DataFrame, operating_points: pd.DataFrame | None = None) -> pd.DataFrame:
+    """The issue's targets against the run's figures: ``target, model, value, goal, met, by``.
+
+    The per-manoeuvre rows of ``headline`` are its default operating point (the most probable mode, alerts of at
+    least the run's minimum duration); with ``operating_points`` (``operating_points_table``) also the
+    anticipation at ``FALSE_ALARM_BUDGET`` false alarms per 10 min against the best baseline's."""
     h = headline.set_index("model")
     baselines = [m for m in BASELINES if m in h.index]
     rows = []
@@ -107,7 +117,28 @@ def targets_table(headline: pd.DataFrame) -> pd.DataFrame:
         met = value >= goal if sense == ">=" else value <= goal
         rows.append({"target": text, "model": m, "value": value, "goal": f"{sense} {goal:g}", "met": bool(met),
                      "by": value - goal})
+    if operating_points is not None:
+        rows += _anticipation_targets(operating_points.set_index("model"), baselines)
     return pd.DataFrame(rows)
+
+
+def _anticipation_targets(points: pd.DataFrame, baselines: list) -> list:
+    """The rows of the target on the anticipation at ``FALSE_ALARM_BUDGET`` false alarms per 10 min: each hybrid
+    posterior's margin over the best baseline's [s] (a baseline that never stays within the budget counts 0 s)."""
+    column = "anticipation_at_1_false_alarm_per_10_min_s"
+    baseline_values = {b: float(points.loc[b, column]) for b in baselines if b in points.index}
+    best = max(baseline_values, key=lambda b: np.nan_to_num(baseline_values[b], nan=0.0))
+    rows = []
+    for model in (HYBRID_FILTERED, HYBRID_SMOOTHED):
+        if model not in points.index:
+            continue
+        margin = float(np.nan_to_num(points.loc[model, column], nan=0.0)
+                       - np.nan_to_num(baseline_values[best], nan=0.0))
+        rows.append({"target": f"anticipation at {FALSE_ALARM_BUDGET:g} false alarm per 10 min over the best "
+                               f"baseline ({best}) [s]", "model": model, "value": margin,
+                     "goal": f">= +{TARGET_ANTICIPATION_GAIN:g}", "met": margin >= TARGET_ANTICIPATION_GAIN,
+                     "by": margin - TARGET_ANTICIPATION_GAIN})
+    return rows
 
 
 def _example_change(result: StudyResult, window: tuple = (-8.0, 4.0)):
@@ -166,6 +197,12 @@ def write_figures(result: StudyResult, out: Path) -> dict:
     calibration = t["calibration"].set_index("model")["ece_vs_mode"].to_dict()
     diagrams = {m: r for m, r in t["reliability"].items() if not m.endswith("(global)")}
     paths["reliability"] = plot_reliability(diagrams, d / "reliability.png", ece=calibration)
+    if "operating_curves" in t:
+        curves = t["operating_curves"]
+        paths["operating_curves"] = plot_operating_curves(
+            {m: c for m, c in curves.groupby("model", sort=False)}, t["operating_points"],
+            d / "operating_curves.png", false_alarm_budget=FALSE_ALARM_BUDGET,
+            title=f"Operating curves: alert while P(not KEEP) >= threshold for >= {result.min_alert_duration:g} s")
     if "out_of_family_frame_scores" in t:
         s = t["out_of_family_frame_scores"]
         paths["out_of_family_driver_accuracy"] = plot_driver_accuracy(
@@ -192,6 +229,8 @@ def _table_files(result: StudyResult) -> dict:
         "individual_vs_global": t["individual_vs_global"], "svm_subsampling": t["svm_subsampling"],
         "fits": t["fits"], "tempering": t["tempering"],
     }
+    if "operating_curves" in t:
+        files.update({"operating_curves": t["operating_curves"], "operating_points": t["operating_points"]})
     if "out_of_family_headline" in t:
         files.update({
             "out_of_family_headline": t["out_of_family_headline"], "out_of_family_targets": t["out_of_family_targets"],
@@ -209,7 +248,7 @@ def write_study(result: StudyResult, out) -> dict:
         ``{name: path}`` of every file written.
     """
     out = Path(out)
-    result.tables["targets"] = targets_table(result.tables["headline"])
+    result.tables["targets"] = targets_table(result.tables["headline"], result.tables.get("operating_points"))
     if "out_of_family_headline" in result.tables:
         result.tables["out_of_family_targets"] = targets_table(result.tables["out_of_family_headline"])
     written = {}
@@ -224,10 +263,13 @@ def write_study(result: StudyResult, out) -> dict:
         "scale": asdict(result.scale), "seed": result.seed, "stage_seconds": result.seconds,
         "headline": result.tables["headline"].to_dict(orient="records"),
         "targets": result.tables["targets"].to_dict(orient="records"),
+        "min_alert_duration_s": result.min_alert_duration,
         "table_one": result.tables["table_one"].reset_index().to_dict(orient="records"),
         "datasets": {k: {"episodes": int(v.n_episodes), "frames": int(v.n_frames)}
                      for k, v in result.datasets.items() if v is not None},
     }
+    if "operating_points" in result.tables:
+        summary["operating_points"] = result.tables["operating_points"].to_dict(orient="records")
     if "out_of_family_headline" in result.tables:
         summary["out_of_family_headline"] = result.tables["out_of_family_headline"].to_dict(orient="records")
         summary["out_of_family_targets"] = result.tables["out_of_family_targets"].to_dict(orient="records")
@@ -246,18 +288,33 @@ def report_markdown(result: StudyResult, tables: dict, figure_paths: dict, out: 
         f"sessions of {s.session_hours:g} h each (train on the first, test on the second), seed {result.seed}. "
         f"Stage times [s]: " + ", ".join(f"{k} {v:.0f}" for k, v in result.seconds.items()) + ".",
         "",
+        f"Per manoeuvre, an alert is a run of frames predicted other than KEEP lasting at least "
+        f"{result.min_alert_duration:g} s (shorter runs read as KEEP); the per-frame scores (accuracy, balanced "
+        "accuracy, F1, calibration, recall against the time to the lane exit) judge the raw per-frame predictions.",
+        "",
     ]
+    thresholds = np.unique(result.tables["operating_curves"]["threshold"]) if "operating_curves" in result.tables \
+        else np.zeros(1)
+    sweep = f"{thresholds.min():g} to {thresholds.max():g} ({thresholds.size} thresholds)"
     sections = (
         ("Headline: every model on the held-out sessions", "headline",
          "Accuracy against the drivers' button labels (what the study had) and the true modes; lane changes "
-         "detected before the box leaves the lane, mean anticipation [s], false alarms per 10 min of lane keeping, "
-         "ECE of the mode probabilities."),
+         "detected before the box leaves the lane, mean anticipation [s] over the detected ones, false alarms per "
+         "10 min of lane keeping (alerts from the most probable mode), ECE of the mode probabilities."),
         ("Targets", "targets", "Each target of the study's reproduction, the run's figure and the margin (`by`)."),
         ("Table I: timing and TTC/THW at the label transitions", "table_one",
          "Mean and SD of the per-driver means, beside the paper's."),
         ("Accuracy by scenario (vehicles within 50 m), all drivers [%]", "scenario_accuracy", ""),
         ("Accuracy by scenario, driver 0 [%] (the study's Table II)", "scenario_accuracy_driver_0", ""),
         ("Lane changes: detection, anticipation, false alarms", "manoeuvres", ""),
+        ("Operating points: anticipation and false alarms as the alert threshold sweeps", "operating_points",
+         f"Each model alerts while P(not KEEP) = 1 - P(KEEP) >= a threshold; the thresholds sweep from "
+         f"{sweep} (table `operating_curves`, figure `operating_curves`), over all test drivers' frames "
+         f"at once. Anticipation [s] counts a missed lane change as 0 s; `anticipation_at_1_false_alarm_per_10_min_s`"
+         f" is the largest over the thresholds with at most {FALSE_ALARM_BUDGET:g} false alarm per 10 min of lane "
+         f"keeping, `false_alarms_per_10_min_at_95pct_detection` the fewest over those that detect at least "
+         f"{DETECTION_GOAL:.0%} of the lane changes before the lane exit (empty: no threshold qualifies). The "
+         "`default_` columns: the most probable mode, as in the headline."),
         ("Calibration", "calibration", "Brier score and ECE against true modes and labels."),
         ("The hybrid posterior at other likelihood temperatures", "tempering",
          "Each step's dynamics log likelihood divided by the temperature. Successive motion residuals at 60 Hz are "

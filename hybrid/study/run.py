@@ -10,6 +10,7 @@ import time
 from dataclasses import dataclass, replace
 
 from hybrid.data.dataset import Dataset
+from hybrid.metrics import DEFAULT_MIN_ALERT_DURATION
 from hybrid.sim.config import SimulatorConfig
 from hybrid.sim.drivers import DEFAULT_POPULATION, OUT_OF_FAMILY_POPULATION
 from hybrid.sim.generate import session_plan, simulate_dataset
@@ -17,9 +18,12 @@ from hybrid.sim.scenarios import ScenarioConfig
 from hybrid.study.evaluation import Evaluation, evaluate_population
 from hybrid.study.protocol import PAPER_SCALE, StudyScale, check_sessions
 from hybrid.study.tables import (
+    OPERATING_THRESHOLDS,
     behaviour_tables,
     headline_table,
     individual_vs_global_table,
+    operating_curves_table,
+    operating_points_table,
     population_tables,
     svm_cost_table,
 )
@@ -27,7 +31,8 @@ from hybrid.study.tables import (
 
 @dataclass
 class StudyResult:
-    """Everything a run of the study computes (tables as ``DataFrame``s)."""
+    """Everything a run of the study computes (tables as ``DataFrame``s); ``min_alert_duration`` [s]: the shortest
+    run of non-KEEP prediction its per-manoeuvre scores count as an alert."""
 
     scale: StudyScale
     seed: int
@@ -36,10 +41,13 @@ class StudyResult:
     tables: dict
     seconds: dict
     datasets: dict
+    min_alert_duration: float = DEFAULT_MIN_ALERT_DURATION
 
 
 def run_study(scale: StudyScale = PAPER_SCALE, seed: int = 0, data: Dataset | None = None,
-              out_of_family_data: Dataset | None = None, progress: bool = False) -> StudyResult:
+              out_of_family_data: Dataset | None = None, progress: bool = False,
+              min_alert_duration: float = DEFAULT_MIN_ALERT_DURATION,
+              operating_thresholds=OPERATING_THRESHOLDS) -> StudyResult:
     """Run the study: simulate (or take) the data, fit every model, compute every table.
 
     Args:
@@ -47,9 +55,14 @@ def run_study(scale: StudyScale = PAPER_SCALE, seed: int = 0, data: Dataset | No
         seed: seed of the simulation (the out-of-family drivers use ``seed + 1``) and of the fits.
         data, out_of_family_data: datasets to use instead of simulating (two sessions per driver).
         progress: show a progress bar over the stages.
+        min_alert_duration: the shortest run of non-KEEP prediction [s] the per-manoeuvre scores count as an
+            alert (shorter runs read as KEEP); 0 counts every run.
+        operating_thresholds: the thresholds on ``P(not KEEP)`` of the operating curves (``[S]``, in (0, 1]).
     """
     scale = scale.check()
-    names = ["simulate", "behaviour", "default drivers", "scores", "SVM subsampling"]
+    if not min_alert_duration >= 0.0:
+        raise ValueError(f"min_alert_duration must be >= 0 s, got {min_alert_duration!r}")
+    names = ["simulate", "behaviour", "default drivers", "scores", "operating curves", "SVM subsampling"]
     if scale.out_of_family_drivers:
         names.insert(3, "out-of-family drivers")
     stages = _Stages(len(names), progress)
@@ -68,18 +81,23 @@ def run_study(scale: StudyScale = PAPER_SCALE, seed: int = 0, data: Dataset | No
         out_ev = evaluate_population(oof, replace(scale, global_models=False), seed, on_stage=stages.show)
         stages.done("out-of-family drivers")
     stages.show("scores")
-    tables.update(population_tables(default))
+    tables.update(population_tables(default, min_alert_duration=min_alert_duration))
     tables["headline"] = headline_table(tables)
     if out_ev is not None:
-        tables.update(population_tables(out_ev, "out_of_family_"))
+        tables.update(population_tables(out_ev, "out_of_family_", min_alert_duration))
         tables["out_of_family_headline"] = headline_table(tables, "out_of_family_")
     tables["individual_vs_global"] = individual_vs_global_table(tables["frame_scores"])
     stages.done("scores")
+    stages.show("operating curves")
+    tables["operating_curves"] = operating_curves_table(default, min_alert_duration, operating_thresholds)
+    tables["operating_points"] = operating_points_table(default, tables["operating_curves"], min_alert_duration)
+    stages.done("operating curves")
     stages.show("SVM subsampling")
     tables["svm_subsampling"] = svm_cost_table(data, default, scale)
     stages.done("SVM subsampling")
     stages.close()
-    return StudyResult(scale, seed, default, out_ev, tables, stages.seconds, {"default": data, "out_of_family": oof})
+    return StudyResult(scale, seed, default, out_ev, tables, stages.seconds, {"default": data, "out_of_family": oof},
+                       min_alert_duration)
 
 
 def _simulate_populations(scale: StudyScale, seed: int, data: Dataset | None,

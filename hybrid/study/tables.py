@@ -2,10 +2,13 @@
 
 Per frame (``frame_scores_table``: accuracy, balanced accuracy and macro F1 against the labels and the true modes,
 overall, by scenario and by driver), per manoeuvre (``manoeuvre_table``: detection, anticipation, false alarms and
-where they start), calibration (``calibration_table``), recall against the time to the lane exit
-(``horizon_table``), confusion matrices, the hybrid posterior at other likelihood temperatures
-(``tempering_table``), the drivers' behaviour (``behaviour_tables``: Table I, lateral offsets), one headline row per
-model, the pooled models beside the individual ones and what subsampling costs the SVM.
+where they start; an alert is a run of non-KEEP prediction lasting at least ``min_alert_duration``, shorter runs
+read as KEEP, ``alert_predictions``), the operating curves of every model as the threshold on ``P(not KEEP)``
+sweeps and their summary numbers (``operating_curves_table``, ``operating_points_table``), calibration
+(``calibration_table``), recall against the time to the lane exit (``horizon_table``), confusion matrices, the
+hybrid posterior at other likelihood temperatures (``tempering_table``), the drivers' behaviour
+(``behaviour_tables``: Table I, lateral offsets), one headline row per model, the pooled models beside the
+individual ones and what subsampling costs the SVM.
 """
 
 from __future__ import annotations
@@ -15,22 +18,28 @@ import pandas as pd
 
 from hybrid.data.dataset import Dataset
 from hybrid.metrics import (
+    DEFAULT_MIN_ALERT_DURATION,
+    anticipation_at_false_alarm_rate,
     brier_score,
     confusion_table,
     detect_lane_changes,
     expected_calibration_error,
     false_alarms,
+    false_alarms_at_detection_rate,
     frame_report,
     horizon_recall,
     lateral_offset_densities,
     lateral_offset_ks,
     manoeuvre_summary,
+    operating_curve,
+    operating_point,
     reliability_diagram,
     scenario_accuracy_table,
+    suppress_short_alerts,
 )
 from hybrid.study.baselines import BASELINES, svm_subsample_cost
 from hybrid.study.evaluation import Evaluation
-from hybrid.study.protocol import FITTED, GUARD, StudyScale, lateral_offsets
+from hybrid.study.protocol import FITTED, GUARD, MODELS, StudyScale, lateral_offsets
 from hybrid.study.table_one import study_table
 
 
@@ -80,11 +89,12 @@ def false_alarm_kinds(ev: Evaluation, prediction, alarms, after_exit: float = 3.
     return kinds
 
 
-def tempering_table(ev: Evaluation) -> pd.DataFrame:
+def tempering_table(ev: Evaluation, min_alert_duration: float = DEFAULT_MIN_ALERT_DURATION) -> pd.DataFrame:
     """The hybrid posteriors at each likelihood temperature (``hybrid.core.posterior``): balanced accuracy against
     labels and true modes, ECE against true modes, lane changes detected, mean anticipation, and false alarms per
-    10 min of lane keeping (all, and those starting within 3 s after a lane exit). The ``fitted`` rows use each
-    driver's temperature from its training residuals; their ``temperature`` is the mean over the drivers."""
+    10 min of lane keeping (all, and those starting within 3 s after a lane exit; alerts as in
+    ``manoeuvre_table``). The ``fitted`` rows use each driver's temperature from its training residuals; their
+    ``temperature`` is the mean over the drivers."""
     if not ev.tempered:
         return pd.DataFrame()
     fitted = [r["likelihood_temperature"] for r in ev.fits if "likelihood_temperature" in r]
@@ -93,7 +103,7 @@ def tempering_table(ev: Evaluation) -> pd.DataFrame:
     sub = Evaluation(ev.frames, probabilities, {n: p.argmax(axis=1) for n, p in probabilities.items()}, ev.exits)
     scores = frame_scores_table(sub)
     overall = scores[scores["grouping"] == "overall"].set_index(["model", "reference"])["balanced_accuracy"]
-    manoeuvres = manoeuvre_table(sub)[0].set_index("model")
+    manoeuvres = manoeuvre_table(sub, min_alert_duration)[0].set_index("model")
     calibration = calibration_table(sub)[0].set_index("model")
     rows = []
     for (model, tau), name in names.items():
@@ -112,11 +122,23 @@ def tempering_table(ev: Evaluation) -> pd.DataFrame:
     return pd.DataFrame(rows).sort_values(["model", "fitted", "temperature"], ignore_index=True)
 
 
-def manoeuvre_table(ev: Evaluation) -> tuple[pd.DataFrame, dict]:
-    """Lane-change detection, anticipation and false alarms per model; and each model's per-manoeuvre rows."""
+def alert_predictions(ev: Evaluation, min_alert_duration: float = DEFAULT_MIN_ALERT_DURATION) -> dict:
+    """``{model: [N]}`` each model's most probable mode with every non-KEEP run shorter than
+    ``min_alert_duration`` [s] read as KEEP: the alerts the per-manoeuvre scores judge."""
+    f = ev.frames
+    return {name: suppress_short_alerts(f["time"], pred, min_duration=min_alert_duration, episode=f["episode"])
+            for name, pred in ev.predictions.items()}
+
+
+def manoeuvre_table(ev: Evaluation, min_alert_duration: float = DEFAULT_MIN_ALERT_DURATION
+                    ) -> tuple[pd.DataFrame, dict]:
+    """Lane-change detection, anticipation and false alarms per model; and each model's per-manoeuvre rows.
+
+    An alert is a run of non-KEEP prediction (most probable mode) lasting at least ``min_alert_duration`` [s]
+    (``alert_predictions``); 0 judges every run, however short."""
     f = ev.frames
     rows, per_change = [], {}
-    for name, pred in ev.predictions.items():
+    for name, pred in alert_predictions(ev, min_alert_duration).items():
         det = detect_lane_changes(f["time"], pred, ev.exits["exit_time"], episode=f["episode"],
                                   exit_episode=ev.exits["episode"])
         alarms = false_alarms(f["time"], pred, f["mode"], ev.exits["exit_time"], episode=f["episode"],
@@ -126,6 +148,64 @@ def manoeuvre_table(ev: Evaluation) -> tuple[pd.DataFrame, dict]:
     table = pd.DataFrame(rows)
     table["false_alarms_per_10_min"] = table["false_alarms_per_hour"] / 6.0
     return table, per_change
+
+
+OPERATING_THRESHOLDS = np.unique(np.round(np.concatenate([np.linspace(0.05, 0.95, 19), 1.0 - np.logspace(-2, -6, 5)]),
+                                          12))
+"""Thresholds on ``P(not KEEP)`` of the study's operating curves: 0.05 to 0.95 by 0.05, and 0.99 to 1 - 1e-6."""
+FALSE_ALARM_BUDGET = 1.0
+"""False alarms per 10 min of lane keeping at which the operating points table reads the anticipation."""
+DETECTION_GOAL = 0.95
+"""Share of lane changes detected at which the operating points table reads the false-alarm rate."""
+
+
+def not_keep_probability(probabilities) -> np.ndarray:
+    """``[N]`` ``1 - P(KEEP)`` of ``[N, K]`` mode probabilities, clipped to [0, 1] against rounding."""
+    return np.clip(1.0 - np.asarray(probabilities, np.float64)[:, 0], 0.0, 1.0)
+
+
+def operating_curves_table(ev: Evaluation, min_alert_duration: float = DEFAULT_MIN_ALERT_DURATION,
+                           thresholds=OPERATING_THRESHOLDS, models=MODELS) -> pd.DataFrame:
+    """Each model's operating curve over all test frames (every driver at once): the per-manoeuvre scores of the
+    alerts ``P(not KEEP) >= threshold`` lasting at least ``min_alert_duration`` [s], at every threshold.
+
+    Returns:
+        one row per model (those of ``models`` that ``ev`` holds) and threshold: ``model`` and the
+        ``hybrid.metrics.CURVE_COLUMNS``.
+    """
+    f = ev.frames
+    parts = []
+    for name in [m for m in models if m in ev.probabilities]:
+        curve = operating_curve(f["time"], not_keep_probability(ev.probabilities[name]), f["mode"],
+                                ev.exits["exit_time"], episode=f["episode"], exit_episode=ev.exits["episode"],
+                                thresholds=thresholds, min_duration=min_alert_duration)
+        parts.append(curve.assign(model=name))
+    table = pd.concat(parts, ignore_index=True)
+    return table[["model", *[c for c in table.columns if c != "model"]]]
+
+
+def operating_points_table(ev: Evaluation, curves: pd.DataFrame,
+                           min_alert_duration: float = DEFAULT_MIN_ALERT_DURATION) -> pd.DataFrame:
+    """Per model of ``curves`` (an ``operating_curves_table`` of ``ev``): the anticipation [s] (misses as 0 s) at
+    ``FALSE_ALARM_BUDGET`` false alarms per 10 min, the false alarms per 10 min at ``DETECTION_GOAL`` of the lane
+    changes detected (NaN where no threshold of the sweep qualifies), and the default operating point (most
+    probable mode, alerts as in ``manoeuvre_table``): its detection rate, expected anticipation [s] and false
+    alarms per 10 min."""
+    f = ev.frames
+    alerts = alert_predictions(ev, min_alert_duration)
+    rows = []
+    for name, curve in curves.groupby("model", sort=False):
+        point = operating_point(f["time"], alerts[name], f["mode"], ev.exits["exit_time"], episode=f["episode"],
+                                exit_episode=ev.exits["episode"])
+        rows.append({
+            "model": name,
+            "anticipation_at_1_false_alarm_per_10_min_s": anticipation_at_false_alarm_rate(curve, FALSE_ALARM_BUDGET),
+            "false_alarms_per_10_min_at_95pct_detection": false_alarms_at_detection_rate(curve, DETECTION_GOAL),
+            "default_detection_rate": point["detection_rate"],
+            "default_expected_anticipation_s": point["expected_anticipation_time"],
+            "default_false_alarms_per_10_min": point["false_alarms_per_10min"],
+        })
+    return pd.DataFrame(rows)
 
 
 def calibration_table(ev: Evaluation) -> tuple[pd.DataFrame, dict]:
@@ -174,9 +254,11 @@ def behaviour_tables(dataset: Dataset) -> dict:
     }
 
 
-def population_tables(ev: Evaluation, prefix: str = "") -> dict:
-    """All score tables of one evaluated population, keyed ``prefix + name``."""
-    manoeuvres, per_change = manoeuvre_table(ev)
+def population_tables(ev: Evaluation, prefix: str = "", min_alert_duration: float = DEFAULT_MIN_ALERT_DURATION
+                      ) -> dict:
+    """All score tables of one evaluated population, keyed ``prefix + name`` (alerts of the per-manoeuvre scores
+    lasting at least ``min_alert_duration`` [s])."""
+    manoeuvres, per_change = manoeuvre_table(ev, min_alert_duration)
     calibration, diagrams = calibration_table(ev)
     return {
         f"{prefix}frame_scores": frame_scores_table(ev),
@@ -190,7 +272,7 @@ def population_tables(ev: Evaluation, prefix: str = "") -> dict:
         f"{prefix}confusion_vs_label": confusion_tables(ev, "label"),
         f"{prefix}confusion_vs_mode": confusion_tables(ev, "mode"),
         f"{prefix}fits": fits_table(ev.fits),
-        f"{prefix}tempering": tempering_table(ev),
+        f"{prefix}tempering": tempering_table(ev, min_alert_duration),
     }
 
 

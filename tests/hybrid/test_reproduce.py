@@ -205,6 +205,29 @@ def test_reproduce_quick_writes_every_file(tmp_path):
             assert fitted.loc[model, column] == pytest.approx(headline.loc[model, column], rel=1e-9), column
     assert (tempering["false_alarms_after_change_per_10_min"] <= tempering["false_alarms_per_10_min"] + 1e-12).all()
     assert "likelihood temperatures" in report
+    # The operating curves of every model over all test frames, and their summary numbers read off them.
+    from hybrid.metrics import anticipation_at_false_alarm_rate, false_alarms_at_detection_rate
+
+    curves = pd.read_csv(out / "tables" / "operating_curves.csv")
+    points = pd.read_csv(out / "tables" / "operating_points.csv").set_index("model")
+    assert points.index.tolist() == ["SVM", "RF", "LR", "Guard", HYBRID_FILTERED, HYBRID_SMOOTHED]
+    assert curves["model"].unique().tolist() == points.index.tolist()
+    for model, curve in curves.groupby("model"):
+        assert curve["threshold"].is_monotonic_increasing and len(curve) > 10
+        np.testing.assert_allclose(
+            points.loc[model, ["anticipation_at_1_false_alarm_per_10_min_s",
+                               "false_alarms_per_10_min_at_95pct_detection"]].to_numpy(float),
+            [anticipation_at_false_alarm_rate(curve, 1.0), false_alarms_at_detection_rate(curve, 0.95)],
+            rtol=1e-12, equal_nan=True)
+        assert points.loc[model, "default_detection_rate"] == pytest.approx(headline.loc[model, "detection_rate"])
+        assert points.loc[model, "default_false_alarms_per_10_min"] == pytest.approx(
+            headline.loc[model, "false_alarms_per_10_min"])
+    assert {row["model"] for row in summary["operating_points"]} == set(points.index)
+    assert summary["min_alert_duration_s"] == 0.2
+    targets = pd.read_csv(out / "tables" / "targets.csv")
+    anticipation = targets[targets["target"].str.startswith("anticipation at 1 false alarm per 10 min")]
+    assert anticipation["model"].tolist() == [HYBRID_FILTERED, HYBRID_SMOOTHED]
+    assert "P(not KEEP)" in report and "at least 0.2 s" in report
 
 
 def test_label_graph_adds_the_switches_the_labels_make():
@@ -290,3 +313,102 @@ def test_a_fold_without_the_rare_mode_is_counted_and_said_once():
     assert len(caught) == 1
     fitted = fit_baseline(LOGISTIC_REGRESSION, *_blobs(), BaselineConfig(stride=1, n_jobs=1))
     assert fitted.folds_missing_classes == 0
+
+
+def _hand_made_evaluation():
+    """Two 30 s episodes at 10 Hz: a lane change with its exit at 20 s in the first, lane keeping in the second.
+    The SVM alerts 2 s before the exit and for 0.1 s (one frame) at 5 s and 25 s, 0.3 s at 10 s; the filtered
+    hybrid posterior's P(not KEEP) ramps up from 14 s to the exit and blips to 0.6 for 0.1 s at 10 s."""
+    from hybrid.study.evaluation import Evaluation
+
+    t = np.round(np.arange(0.0, 30.0, 0.1), 1)
+    time, episode = np.concatenate([t, t]), np.repeat([0, 1], t.size)
+    mode = np.zeros(time.size, np.int64)
+    first = episode == 0
+    mode[first & (time >= 17.0) & (time < 19.0)] = 1
+    mode[first & (time >= 19.0) & (time < 22.0)] = 2
+    svm = np.zeros(time.size)
+    svm[first & (time >= 18.0) & (time < 22.0)] = 0.9
+    for e, start, length in ((0, 5.0, 0.1), (1, 10.0, 0.3), (1, 25.0, 0.1)):
+        svm[(episode == e) & (time >= start - 1e-9) & (time < start + length - 1e-9)] = 0.7
+    hybrid = np.where(first, np.clip((time - 14.0) / 6.0, 0.0, 1.0) * (time < 22.0), 0.0)
+    hybrid[(episode == 1) & (time == 10.0)] = 0.6
+    probabilities = {}
+    for name, p in (("SVM", svm), (HYBRID_FILTERED, hybrid)):
+        probabilities[name] = np.stack([1.0 - p, p, np.zeros_like(p)], axis=1)
+    frames = pd.DataFrame({"episode": episode, "time": time, "driver": 0, "mode": mode, "label": mode,
+                           "scenario": 1, "lateral_offset": 0.0})
+    exits = pd.DataFrame({"episode": [0], "exit_time": [20.0]})
+    return Evaluation(frames, probabilities, {m: p.argmax(axis=1) for m, p in probabilities.items()}, exits)
+
+
+def test_headline_without_a_minimum_alert_duration_is_the_raw_per_manoeuvre_score():
+    from hybrid.metrics import detect_lane_changes, false_alarms
+    from hybrid.study.tables import headline_table, population_tables
+
+    ev = _hand_made_evaluation()
+    f = ev.frames
+    raw = headline_table(population_tables(ev, min_alert_duration=0.0)).set_index("model")
+    for name, pred in ev.predictions.items():
+        det = detect_lane_changes(f["time"], pred, ev.exits["exit_time"], episode=f["episode"],
+                                  exit_episode=ev.exits["episode"])
+        alarms = false_alarms(f["time"], pred, f["mode"], ev.exits["exit_time"], episode=f["episode"],
+                              exit_episode=ev.exits["episode"])
+        assert raw.loc[name, "detection_rate"] == det["detected"].mean()
+        assert raw.loc[name, "mean_anticipation_s"] == pytest.approx(np.nanmean(det["anticipation_time"]), rel=1e-12)
+        assert raw.loc[name, "false_alarms_per_10_min"] == pytest.approx(alarms.per_hour / 6.0, rel=1e-12)
+    keep_minutes = (f["mode"] == 0).sum() * 0.1 / 60.0
+    assert raw.loc["SVM", "false_alarms_per_10_min"] == pytest.approx(3 / keep_minutes * 10.0, rel=0.05)
+    judged = headline_table(population_tables(ev)).set_index("model")  # alerts of at least 0.2 s
+    assert judged.loc["SVM", "false_alarms_per_10_min"] == pytest.approx(1 / keep_minutes * 10.0, rel=0.05)
+    assert judged.loc[HYBRID_FILTERED, "false_alarms_per_10_min"] == 0.0 < raw.loc[HYBRID_FILTERED,
+                                                                                   "false_alarms_per_10_min"]
+    np.testing.assert_allclose(judged["detection_rate"], [1.0, 1.0])
+    assert judged.loc["SVM", "mean_anticipation_s"] == pytest.approx(2.0)
+    for column in ("balanced_accuracy_vs_label", "ece_vs_mode"):  # per-frame scores judge the raw predictions
+        np.testing.assert_array_equal(judged[column], raw[column])
+
+
+def test_operating_points_read_the_curves():
+    from hybrid.metrics import anticipation_at_false_alarm_rate, false_alarms_at_detection_rate, operating_curve
+    from hybrid.study.tables import operating_curves_table, operating_points_table
+
+    ev = _hand_made_evaluation()
+    f = ev.frames
+    thresholds = (0.1, 0.5, 0.65, 0.95)
+    curves = operating_curves_table(ev, thresholds=thresholds)
+    assert list(curves["model"].unique()) == ["SVM", HYBRID_FILTERED]
+    hybrid = curves[curves["model"] == HYBRID_FILTERED].reset_index(drop=True)
+    reference = operating_curve(f["time"], ev.probabilities[HYBRID_FILTERED][:, 1], f["mode"], [20.0],
+                                episode=f["episode"], exit_episode=[0], thresholds=thresholds)
+    pd.testing.assert_frame_equal(hybrid.drop(columns="model"), reference)
+    # The ramp crosses threshold s at 14 + 6 s: anticipation 6 (1 - s) s, capped at the detection horizon.
+    np.testing.assert_allclose(hybrid["false_alarms"], [0, 0, 0, 0])
+    points = operating_points_table(ev, curves).set_index("model")
+    for name, curve in curves.groupby("model"):
+        assert points.loc[name, "anticipation_at_1_false_alarm_per_10_min_s"] == \
+            anticipation_at_false_alarm_rate(curve, 1.0)
+        assert points.loc[name, "false_alarms_per_10_min_at_95pct_detection"] == \
+            false_alarms_at_detection_rate(curve, 0.95)
+    assert points.loc[HYBRID_FILTERED, "anticipation_at_1_false_alarm_per_10_min_s"] == pytest.approx(
+        hybrid["expected_anticipation_time"].max())
+    assert points.loc["SVM", "default_expected_anticipation_s"] == pytest.approx(2.0)
+
+
+def test_targets_table_measures_the_anticipation_at_the_false_alarm_budget():
+    headline = pd.DataFrame({
+        "model": ["SVM", "RF", "LR", HYBRID_FILTERED, HYBRID_SMOOTHED],
+        "accuracy_vs_label": [0.9] * 5, "balanced_accuracy_vs_label": [0.8] * 5,
+        "balanced_accuracy_vs_mode": [0.8] * 5, "detection_rate": [1.0] * 5, "mean_anticipation_s": [2.0] * 5,
+        "false_alarms_per_10_min": [0.5] * 5, "ece_vs_mode": [0.01] * 5,
+    })
+    points = pd.DataFrame({"model": headline["model"],
+                           "anticipation_at_1_false_alarm_per_10_min_s": [np.nan, 1.2, 0.9, 1.9, 1.5]})
+    assert len(targets_table(headline)) == len(targets_table(headline, points)) - 2
+    rows = targets_table(headline, points)
+    rows = rows[rows["target"].str.startswith("anticipation at 1 false alarm")].set_index("model")
+    assert rows.index.tolist() == [HYBRID_FILTERED, HYBRID_SMOOTHED]
+    assert rows["target"].str.contains(r"\(RF\)").all()
+    np.testing.assert_allclose(rows["value"], [0.7, 0.3])
+    np.testing.assert_allclose(rows["by"], [0.2, -0.2])
+    assert rows["met"].tolist() == [True, False]

@@ -101,6 +101,22 @@ def horizon_curves():
 
 
 @pytest.fixture(scope="module")
+def operating_curves():
+    """Two models' operating curves on one 20 s episode at 10 Hz with its lane exit at 12 s: the SVM's P(not KEEP)
+    ramps up from 8 s, the LR's from 5 s, and the LR's also 0.5 for 1 s at 15 s (a false alarm below 0.5)."""
+    t = np.round(np.arange(0.0, 20.0, 0.1), 1)
+    mode = np.where((t >= 10.0) & (t < 13.0), 2, 0)
+    svm = np.clip((t - 8.0) / 4.0, 0.0, 1.0) * (t < 13.0)
+    lr = np.clip((t - 5.0) / 7.0, 0.0, 1.0) * (t < 13.0) + 0.5 * ((t >= 15.0) & (t < 16.0))
+    thresholds = np.linspace(0.1, 0.9, 9)
+    curves = {m: metrics.operating_curve(t, p, mode, [12.0], thresholds=thresholds) for m, p in (("SVM", svm),
+                                                                                                  ("LR", lr))}
+    points = pd.DataFrame({"model": ["SVM", "LR"], "default_false_alarms_per_10_min": [0.0, 0.5],
+                           "default_expected_anticipation_s": [2.0, 3.5]})
+    return curves, points
+
+
+@pytest.fixture(scope="module")
 def probabilities():
     rng = np.random.default_rng(1)
     p = rng.dirichlet([1.0, 1.0, 1.0], 200)
@@ -109,7 +125,7 @@ def probabilities():
     return {"LR": p, "SVM": sharp}, labels
 
 
-def _inputs(name, frames, offsets, timing_rows, horizon_curves, probabilities):
+def _inputs(name, frames, offsets, timing_rows, horizon_curves, probabilities, operating_curves=None):
     """Positional inputs of each figure function."""
     y_true, predictions, driver, scenario = frames
     offset, label = offsets
@@ -141,6 +157,8 @@ def _inputs(name, frames, offsets, timing_rows, horizon_curves, probabilities):
         return np.array([1.2, np.nan, 2.5]), np.array([True, False, True])
     if name == "plot_drive":
         return (_drive_result(),)
+    if name == "plot_operating_curves":
+        return operating_curves
     raise AssertionError(name)
 
 
@@ -167,9 +185,9 @@ def _driver_report(frames):
 
 @pytest.mark.parametrize("name", [name for name in sf.__all__ if name.startswith("plot_")])
 def test_every_figure_writes_a_readable_png(
-    name, tmp_path, frames, offsets, timing_rows, horizon_curves, probabilities
+    name, tmp_path, frames, offsets, timing_rows, horizon_curves, probabilities, operating_curves
 ):
-    args = _inputs(name, frames, offsets, timing_rows, horizon_curves, probabilities)
+    args = _inputs(name, frames, offsets, timing_rows, horizon_curves, probabilities, operating_curves)
     function = getattr(sf, name)
     assert isinstance(function(*args), matplotlib.figure.Figure)
     target = tmp_path / "figures" / f"{name}.png"
@@ -450,6 +468,44 @@ def test_horizon_curves_reject_missing_columns(horizon_curves):
         sf.plot_horizon_curves({"LR": horizon_curves["LR"].drop(columns="recall")})
     with pytest.raises(ValueError, match=r"curves\['LR'\] is empty"):
         sf.plot_horizon_curves({"LR": horizon_curves["LR"].iloc[:0]})
+
+
+# --- operating curves ------------------------------------------------------------------------------------------
+
+
+def test_operating_lines_equal_the_curves_and_mark_the_default_points(operating_curves):
+    curves, points = operating_curves
+    fig = sf.plot_operating_curves(curves, points)
+    ax = fig.axes[0]
+    lines = {line.get_label(): line for line in ax.lines if not line.get_label().startswith("_")}
+    assert list(lines) == ["SVM", "LR"]
+    for model, curve in curves.items():
+        np.testing.assert_array_equal(lines[model].get_xdata(), curve["false_alarms_per_10min"])
+        np.testing.assert_array_equal(lines[model].get_ydata(), curve["expected_anticipation_time"])
+    # the SVM ramp crosses threshold s at 8 + 4 s seconds: anticipation 4 (1 - s) s, never a false alarm
+    np.testing.assert_allclose(curves["SVM"]["expected_anticipation_time"], 4.0 * (1.0 - np.linspace(0.1, 0.9, 9)),
+                               atol=0.1 + 1e-9)
+    assert (curves["SVM"]["false_alarms_per_10min"] == 0).all()
+    assert (curves["LR"]["false_alarms_per_10min"].iloc[:5] > 0).all()
+    stars = {line.get_gid(): line for line in ax.lines if (line.get_gid() or "").startswith("default:")}
+    assert sorted(stars) == ["default:LR", "default:SVM"]
+    assert stars["default:LR"].get_xdata()[0] == 0.5 and stars["default:LR"].get_ydata()[0] == 3.5
+    assert stars["default:SVM"].get_color() == lines["SVM"].get_color()
+    assert ax.get_xscale() == "symlog" and ax.get_xlim()[0] == 0.0  # no false alarms has a place on the axis
+    legend = [text.get_text() for text in ax.get_legend().get_texts()]
+    assert legend[:2] == ["SVM", "LR"] and "1 false alarm / 10 min" in legend
+    assert any(text.startswith("default operating point") for text in legend)
+    assert "[s]" in ax.get_ylabel() and "per 10 min" in ax.get_xlabel()
+
+
+def test_operating_curves_reject_bad_tables(operating_curves):
+    curves, points = operating_curves
+    with pytest.raises(ValueError, match=r"curves\['LR'\] lacks the column 'expected_anticipation_time'"):
+        sf.plot_operating_curves({"LR": curves["LR"].drop(columns="expected_anticipation_time")})
+    with pytest.raises(ValueError, match="default_points lacks the column 'default_expected_anticipation_s'"):
+        sf.plot_operating_curves(curves, points.drop(columns="default_expected_anticipation_s"))
+    with pytest.raises(ValueError, match="non-negative"):
+        sf.plot_operating_curves({"LR": curves["LR"].assign(false_alarms_per_10min=-1.0)})
 
 
 # --- 8. reliability -----------------------------------------------------------------------------------------------

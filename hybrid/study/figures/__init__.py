@@ -14,6 +14,8 @@ and the column, a wrong type a ``TypeError``.
   ``plot_confusion_matrices`` (row-normalised, white = 1, black = 0).
 * ``anticipation``: ``plot_horizon_curves`` (recall against the time to the lane exit) and ``plot_anticipation``
   (each lane change's anticipation time, missed ones marked).
+* ``operating``: ``plot_operating_curves``, expected anticipation against false alarms per 10 min as the alert
+  threshold sweeps, each model's default operating point marked.
 * ``calibration``: ``plot_reliability`` (with bin counts and the ECE) and ``plot_mode_calibration`` (one vs rest).
 * ``traces``: ``plot_mode_trace``, mode probabilities over time shaded by the true or recorded mode.
 * ``drive``: ``plot_drive``, the closed-loop drive's motion over time; ``shade_modes``.
@@ -27,6 +29,7 @@ from hybrid.study.figures.calibration import plot_mode_calibration, plot_reliabi
 from hybrid.study.figures.drive import plot_drive, shade_modes
 from hybrid.study.figures.feature_grid import plot_feature_grid
 from hybrid.study.figures.mode_diagram import plot_mode_diagram
+from hybrid.study.figures.operating import plot_operating_curves
 from hybrid.study.figures.style import LINE_COLOURS, MODE_COLOURS, save_figure
 from hybrid.study.figures.traces import plot_mode_trace
 
@@ -43,6 +46,7 @@ __all__ = [
     "plot_mode_calibration",
     "plot_mode_diagram",
     "plot_mode_trace",
+    "plot_operating_curves",
     "plot_reliability",
     "plot_scenario_accuracy",
     "plot_timing_distributions",
