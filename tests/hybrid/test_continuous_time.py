@@ -1,0 +1,324 @@
+"""Exact discretisation of linear SDEs and the continuous-time lateral motion model built on it.
+
+References are independent of the code under test: scipy's zero-order hold, closed-form variances of the
+Ornstein-Uhlenbeck and Wiener-velocity models, finite differences, and the estimation package's filters.
+"""
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+from scipy.signal import cont2discrete
+
+from estimation import LinearGaussianSSM, gpb2_filter, kalman_filter
+from hybrid.core.discretisation import discretise_linear_sde
+from hybrid.core.lateral_motion import (
+    LateralMotionParams,
+    default_lateral_motion_params,
+    lateral_motion_model,
+)
+
+LANE_WIDTH = 3.75
+KEEP, PREPARE, CHANGE = 0, 1, 2
+
+
+def _oscillator():
+    drift = np.array([[0.0, 1.0, 0.0], [-0.8, -0.6, 1.0], [0.0, 0.0, -1.5]])
+    noise = np.array([[0.0], [0.3], [1.0]])
+    return drift, noise, np.array([[0.4]]), np.array([0.2, -0.5, 0.1])
+
+
+@pytest.mark.parametrize("dt", [0.01, 0.04, 0.5])
+def test_transition_and_input_match_scipy_zero_order_hold(x64, dt):
+    drift, noise, density, offset = _oscillator()
+    step = discretise_linear_sde(drift, noise, density, dt, offset)
+    f, g, *_ = cont2discrete((drift, np.eye(3), np.eye(3), np.zeros((3, 3))), dt, method="zoh")
+    np.testing.assert_allclose(step.transition_matrix, f, rtol=1e-12, atol=1e-14)
+    np.testing.assert_allclose(step.input_matrix, g, rtol=1e-12, atol=1e-14)
+    np.testing.assert_allclose(step.offset, g @ offset, rtol=1e-12, atol=1e-14)
+
+
+@pytest.mark.parametrize("dt", [0.01, 0.3, 2.0])
+def test_ornstein_uhlenbeck_variance_is_exact(x64, dt):
+    theta, sigma = 1.7, 0.6
+    step = discretise_linear_sde([[-theta]], [[1.0]], [[sigma**2]], dt)
+    np.testing.assert_allclose(step.transition_matrix, [[np.exp(-theta * dt)]], rtol=1e-13)
+    expected = sigma**2 / (2 * theta) * (1 - np.exp(-2 * theta * dt))
+    np.testing.assert_allclose(step.transition_cov, [[expected]], rtol=1e-12)
+
+
+@pytest.mark.parametrize("dt", [1 / 60, 0.04, 1.0])
+def test_wiener_velocity_covariance_is_the_closed_form(x64, dt):
+    q = 0.35
+    step = discretise_linear_sde([[0.0, 1.0], [0.0, 0.0]], [[0.0], [1.0]], [[q]], dt)
+    expected = q * np.array([[dt**3 / 3, dt**2 / 2], [dt**2 / 2, dt]])
+    np.testing.assert_allclose(step.transition_cov, expected, rtol=1e-12, atol=1e-18)
+    np.testing.assert_allclose(step.transition_matrix, [[1.0, dt], [0.0, 1.0]], rtol=1e-14)
+
+
+def test_two_steps_compose_to_one_of_twice_the_length(x64):
+    drift, noise, density, offset = _oscillator()
+    one = discretise_linear_sde(drift, noise, density, 0.05, offset)
+    two = discretise_linear_sde(drift, noise, density, 0.1, offset)
+    f, q, c = one.transition_matrix, one.transition_cov, one.offset
+    np.testing.assert_allclose(two.transition_matrix, f @ f, rtol=1e-12, atol=1e-14)
+    np.testing.assert_allclose(two.transition_cov, f @ q @ f.T + q, rtol=1e-11, atol=1e-16)
+    np.testing.assert_allclose(two.offset, f @ c + c, rtol=1e-12, atol=1e-14)
+
+
+def test_gradients_match_central_differences(x64):
+    _, noise, density, offset = _oscillator()
+
+    def summary(theta):
+        stiffness, damping, rate = theta[0], theta[1], theta[2]
+        drift = jnp.array([[0.0, 1.0, 0.0], [-stiffness, -damping, 1.0], [0.0, 0.0, -rate]])
+        step = discretise_linear_sde(drift, noise, density * theta[3], 0.2, offset)
+        weights = jnp.arange(1.0, 10.0).reshape(3, 3)
+        return (jnp.sum(weights * step.transition_matrix) + jnp.sum(weights.T * step.transition_cov)
+                + jnp.sum(step.offset * jnp.array([1.0, -2.0, 3.0])))
+
+    theta = jnp.array([0.8, 0.6, 1.5, 1.0])
+    grad = np.asarray(jax.grad(summary)(theta))
+    assert np.all(np.isfinite(grad))
+    h = 1e-6
+    numeric = [(summary(theta.at[i].add(h)) - summary(theta.at[i].add(-h))) / (2 * h) for i in range(4)]
+    np.testing.assert_allclose(grad, numeric, rtol=1e-6, atol=1e-8)
+
+
+def test_float32_jit_and_vmap():
+    drift, noise, density, offset = (np.asarray(a, np.float32) for a in _oscillator())
+    step = discretise_linear_sde(drift, noise, density, np.float32(0.04), offset)
+    assert step.transition_cov.dtype == jnp.float32
+    batched = jax.jit(jax.vmap(lambda dt: discretise_linear_sde(drift, noise, density, dt, offset)))(
+        jnp.array([0.02, 0.04], jnp.float32))
+    np.testing.assert_allclose(batched.transition_cov[1], step.transition_cov, rtol=1e-5, atol=1e-9)
+    assert np.all(np.linalg.eigvalsh(np.asarray(step.transition_cov, np.float64)) > -1e-9)
+
+
+@pytest.mark.parametrize(("kwargs", "name"), [
+    ({"dt": 0.0}, "dt"),
+    ({"dt": -0.1}, "dt"),
+    ({"dt": float("nan")}, "dt"),
+    ({"drift_matrix": np.ones((3, 2))}, "drift_matrix"),
+    ({"drift_matrix": np.full((3, 3), np.inf)}, "drift_matrix"),
+    ({"noise_matrix": np.ones((2, 1))}, "noise_matrix"),
+    ({"noise_density": np.ones((2, 2))}, "noise_density"),
+    ({"noise_density": np.array([[-1.0]])}, "noise_density"),
+    ({"drift_offset": np.ones(2)}, "drift_offset"),
+])
+def test_bad_sde_inputs_name_the_argument(kwargs, name):
+    drift, noise, density, offset = _oscillator()
+    args = {"drift_matrix": drift, "noise_matrix": noise, "noise_density": density, "dt": 0.1,
+            "drift_offset": offset} | kwargs
+    with pytest.raises(ValueError, match=name):
+        discretise_linear_sde(**args)
+
+
+def test_bad_lateral_inputs_name_the_argument():
+    params = default_lateral_motion_params()
+    targets = np.zeros((5, 3))
+    with pytest.raises(ValueError, match="natural_frequency"):
+        lateral_motion_model(params._replace(natural_frequency=jnp.array([0.5, -1.0, 1.0])), targets, 0.04)
+    with pytest.raises(ValueError, match="damping_ratio"):
+        lateral_motion_model(params._replace(damping_ratio=jnp.ones(2)), targets, 0.04)
+    with pytest.raises(ValueError, match="targets"):
+        lateral_motion_model(params, np.zeros((5, 2)), 0.04)
+    with pytest.raises(ValueError, match="targets"):
+        lateral_motion_model(params, np.full((5, 3), np.nan), 0.04)
+    with pytest.raises(ValueError, match="dt"):
+        lateral_motion_model(params, targets, 0.0)
+    with pytest.raises(TypeError, match="params"):
+        lateral_motion_model(tuple(params), targets, 0.04)
+
+
+def _params64() -> LateralMotionParams:
+    return jax.tree_util.tree_map(lambda a: jnp.asarray(a, jnp.float64), default_lateral_motion_params())
+
+
+def _unit_offsets(params, dt):
+    """``[K, 3]`` one step's offset per metre of target, and the model's matrices, at ``dt``."""
+    model = lateral_motion_model(params, np.ones((2, 3)), dt)
+    return model.offsets[0], model.params
+
+
+def test_the_lateral_model_at_60_hz_composes_to_the_30_hz_one(x64):
+    params = _params64()
+    # Targets constant over each pair of 60 Hz frames, so the held 30 Hz target is the same input.
+    targets_30 = np.random.default_rng(0).uniform(0.0, 7.5, (11, 3))
+    fast = lateral_motion_model(params, np.repeat(targets_30, 2, axis=0), 1 / 60)
+    slow = lateral_motion_model(params, targets_30, 1 / 30)
+    f, q = fast.params.transition_matrices, fast.params.transition_covs
+    np.testing.assert_allclose(slow.params.transition_matrices, f @ f, rtol=1e-12, atol=1e-14)
+    composed_cov = f @ q @ np.swapaxes(f, -1, -2) + q
+    np.testing.assert_allclose(slow.params.transition_covs, composed_cov, rtol=1e-10, atol=1e-16)
+    composed_offsets = np.einsum("kij,tkj->tki", f, fast.offsets[0:-1:2]) + fast.offsets[1::2]
+    np.testing.assert_allclose(slow.offsets, composed_offsets, rtol=1e-11, atol=1e-13)
+
+
+def _sample(model_params, unit_offsets, x0, frames, mode_of, target_of, rng):
+    """Exact samples of the switching model: states ``[T, 3]``, modes ``[T]`` and the targets ``[T, K]`` each
+    frame's state gives the modes. ``mode_of(t, state, mode)`` is the mode of frame ``t`` (that of the step from
+    ``t - 1``) from the previous frame's state and mode; the target of frame ``t - 1`` is held over the step."""
+    f = np.asarray(model_params.transition_matrices)
+    chol = np.linalg.cholesky(np.asarray(model_params.transition_covs))
+    states, modes, targets = [np.asarray(x0, float)], [KEEP], [target_of(x0)]
+    for t in range(1, frames):
+        q = mode_of(t, states[-1], modes[-1])
+        states.append(f[q] @ states[-1] + unit_offsets[q] * targets[-1][q] + chol[q] @ rng.standard_normal(3))
+        modes.append(q)
+        targets.append(target_of(states[-1]))
+    return np.array(states), np.array(modes), np.array(targets)
+
+
+def _constant(mode):
+    return lambda t, state, previous: mode
+
+
+def _fixed_targets(state):
+    return np.array([LANE_WIDTH / 2, LANE_WIDTH / 2 + 0.5, 1.5 * LANE_WIDTH])
+
+
+def _measure(states, params, rng):
+    noise = np.array([float(params.position_noise_std), float(params.velocity_noise_std)])
+    return states[:, :2] + noise * rng.standard_normal((len(states), 2))
+
+
+def _padded(array, frames):
+    """``array`` with NaN frames appended up to ``frames`` (missing measurements, skipped by the filters), so
+    that every filter in this file compiles for one length."""
+    return np.concatenate([array, np.full((frames - len(array), *array.shape[1:]), np.nan)])
+
+
+def _mode_filter(model, mode, target, measurements):
+    """Kalman filter of a single mode whose target is constant, in the offset ``e_y = y - target``."""
+    p = model.params
+    shift = np.array([target, 0.0, 0.0])
+    ssm = LinearGaussianSSM(p.initial_means[mode] - shift, p.initial_covs[mode], p.transition_matrices[mode],
+                            p.transition_covs[mode], p.emission_matrices[mode], p.emission_covs[mode])
+    return kalman_filter(ssm, _padded(measurements - shift[:2], KALMAN_FRAMES))
+
+
+KALMAN_FRAMES = 3600
+
+
+def test_likelihood_ratios_agree_between_25_and_60_hz(x64):
+    """A 20 s lane change sampled exactly at 300 Hz, then seen at 60 Hz and at 25 Hz with 1 mm and 1 mm/s
+    measurement noise: the log-likelihood ratio of the true mode (CHANGE) against KEEP and against PREPARE.
+
+    The modes share the driver's noise density, so in continuous time they are mutually absolutely continuous
+    and the ratio has a limit as the rate grows; with small noise both rates sit near it. Measured: the two
+    rates differ by at most 9 nats (0.15 %) on ratios of 5400 to 7400 nats over two paths; the difference comes from
+    the independent measurement noise at each rate and the path between 25 Hz samples. The test allows 2 % +
+    2 nats. (With unequal noise densities the same comparison differed by up to 45 %: the ratio then grows
+    with the rate, and a model whose modes differ in diffusion is not portable across rates.)
+    """
+    params = _params64()._replace(position_noise_std=jnp.asarray(1e-3), velocity_noise_std=jnp.asarray(1e-3))
+    fine_dt = 1 / 300
+    unit, fine_params = _unit_offsets(params, fine_dt)
+    target = _fixed_targets(None)
+    for seed in range(2):
+        rng = np.random.default_rng(seed)
+        states, _, _ = _sample(fine_params, np.asarray(unit), [LANE_WIDTH / 2, 0.0, 0.0], 6001, _constant(CHANGE),
+                               _fixed_targets, rng)
+        ratios = {}
+        for every in (5, 12):
+            seen = states[::every]
+            y = _measure(seen, params, rng)
+            model = lateral_motion_model(params, np.tile(target, (len(seen), 1)), every * fine_dt,
+                                         initial_mean=seen[0], initial_std=np.array([0.1, 0.1, 0.5]))
+            loglik = [float(_mode_filter(model, q, target[q], y).log_likelihood) for q in range(3)]
+            ratios[every] = np.array([loglik[CHANGE] - loglik[KEEP], loglik[CHANGE] - loglik[PREPARE]])
+        assert np.all(ratios[5] > 50.0)
+        np.testing.assert_allclose(ratios[12], ratios[5], rtol=0.02, atol=2.0)
+
+
+NEAR_TARGET = 0.3
+"""Distance [m] from the new lane's centre at which a lane change ends."""
+
+
+def _lane_change_modes(dt):
+    """KEEP for 6 s, PREPARE for 3 s, CHANGE until the car is within `NEAR_TARGET` of the left lane's centre,
+    then KEEP."""
+    def mode_of(t, state, previous):
+        if t * dt < 6.0:
+            return KEEP
+        if t * dt < 9.0:
+            return PREPARE
+        if previous == CHANGE and abs(state[0] - 1.5 * LANE_WIDTH) < NEAR_TARGET:
+            return KEEP
+        return CHANGE if previous in (PREPARE, CHANGE) else KEEP
+    return mode_of
+
+
+def _lane_targets(state):
+    """KEEP: the current lane's centre; PREPARE: the right lane's centre 0.5 m toward the left lane; CHANGE:
+    the left lane's centre."""
+    lane = np.clip(np.floor(state[0] / LANE_WIDTH), 0, 1)
+    return np.array([(lane + 0.5) * LANE_WIDTH, LANE_WIDTH / 2 + 0.5, 1.5 * LANE_WIDTH])
+
+
+def _guard_log_transitions(measurements, dt):
+    """``[T-1, 3, 3]`` log transitions from rates [1/s]: KEEP -> PREPARE 0.3, PREPARE -> CHANGE 0.5 and -> KEEP
+    0.1, CHANGE -> KEEP 2 once the measured position is within `NEAR_TARGET` of the left lane's centre, 0.02
+    before; 0.01-0.02 elsewhere."""
+    near = np.abs(measurements[:-1, 0] - 1.5 * LANE_WIDTH) < NEAR_TARGET
+    rates = np.zeros((len(near), 3, 3))
+    rates[:, KEEP, PREPARE], rates[:, KEEP, CHANGE] = 0.3, 0.02
+    rates[:, PREPARE, KEEP], rates[:, PREPARE, CHANGE] = 0.1, 0.5
+    rates[:, CHANGE, KEEP], rates[:, CHANGE, PREPARE] = np.where(near, 2.0, 0.02), 0.01
+    probs = 1.0 - np.exp(-rates * dt)
+    diagonal = np.arange(3)
+    probs[:, diagonal, diagonal] = 1.0 - probs.sum(-1)
+    return np.log(probs)
+
+
+SWITCHING_FRAMES = 1200
+
+
+@pytest.mark.parametrize("hz", [25, 60])
+def test_gpb2_on_the_model_recovers_the_mode_path(x64, hz):
+    """A 20 s lane change sampled from the switching model (5 cm, 5 cm/s measurement noise) with a known mode
+    path, filtered by GPB2 with guard-like per-step transitions: the true mode has the highest filtered
+    probability on more than 90 % of the frames (measured: 0.96 at 25 Hz and 0.97-0.98 at 60 Hz, seeds 10-11).
+    The misses are the first frames after each switch, before the evidence for the new mode accumulates."""
+    params = _params64()
+    dt = 1.0 / hz
+    unit, model_params = _unit_offsets(params, dt)
+    frames = round(20.0 / dt)
+    shares = []
+    for seed in range(2):
+        rng = np.random.default_rng(10 + seed)
+        states, modes, targets = _sample(model_params, np.asarray(unit), [LANE_WIDTH / 2, 0.0, 0.0], frames,
+                                         _lane_change_modes(dt), _lane_targets, rng)
+        held = np.concatenate([targets, np.repeat(targets[-1:], SWITCHING_FRAMES - frames, axis=0)])
+        model = lateral_motion_model(params, held, dt)
+        y = _padded(_measure(states, params, rng), SWITCHING_FRAMES)
+        result = gpb2_filter(model.params, _guard_log_transitions(np.nan_to_num(y), dt), y, offsets=model.offsets)
+        predicted = np.argmax(np.asarray(result.mode_probs)[:frames], axis=1)
+        shares.append(float(np.mean(predicted == modes)))
+    assert min(shares) > 0.9, shares
+
+
+@pytest.mark.parametrize("hz", [25, 60])
+@pytest.mark.parametrize("mode", [KEEP, CHANGE])
+def test_true_mode_innovations_are_white_and_unit(x64, hz, mode):
+    """60 s in one mode, sampled exactly at the data's rate (5 cm, 5 cm/s measurement noise): the true-mode
+    Kalman filter's whitened innovations have lag-1 autocorrelation |rho| < 0.1 on each component (4 standard
+    errors at 25 Hz, 1 / sqrt(1500)) and unit mean square within 4 standard errors, 4 sqrt(2 / N): the
+    likelihood needs no temperature. Measured on 25 s samples over six seeds: |rho| <= 0.11 at 25 Hz and
+    <= 0.06 at 60 Hz, mean squares 0.85-1.10 at 25 Hz and 0.93-1.06 at 60 Hz."""
+    params = _params64()
+    dt = 1.0 / hz
+    unit, model_params = _unit_offsets(params, dt)
+    frames = round(60.0 / dt)
+    rng = np.random.default_rng(hz + mode)
+    target = _fixed_targets(None)
+    states, _, _ = _sample(model_params, np.asarray(unit), [LANE_WIDTH / 2, 0.0, 0.0], frames, _constant(mode),
+                           _fixed_targets, rng)
+    model = lateral_motion_model(params, np.tile(target, (frames, 1)), dt, initial_mean=states[0])
+    result = _mode_filter(model, mode, target[mode], _measure(states, params, rng))
+    chol = np.linalg.cholesky(np.asarray(result.innovation_covs)[:frames])
+    white = np.linalg.solve(chol, np.asarray(result.innovations)[:frames, :, None])[..., 0][1:]
+    rho = [np.corrcoef(component[:-1], component[1:])[0, 1] for component in white.T]
+    assert np.all(np.abs(rho) < 0.1), rho
+    np.testing.assert_allclose(np.mean(white**2, axis=0), 1.0, atol=4 * np.sqrt(2 / len(white)))
