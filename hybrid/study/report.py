@@ -107,9 +107,11 @@ def targets_table(headline: pd.DataFrame, operating_points: pd.DataFrame | None 
                          "met": margin >= TARGET_MARGIN, "by": margin - TARGET_MARGIN})
     m = HYBRID_FILTERED
     checks = (
-        ("lane changes detected before the lane exit", "detection_rate", TARGET_DETECTION, ">="),
+        ("lane changes detected before the lane exit (default operating point)", "detection_rate",
+         TARGET_DETECTION, ">="),
         ("mean anticipation [s]", "mean_anticipation_s", TARGET_ANTICIPATION, ">="),
-        ("false alarms per 10 min of lane keeping", "false_alarms_per_10_min", TARGET_FALSE_ALARMS, "<="),
+        ("false alarms per 10 min of lane keeping (default operating point)", "false_alarms_per_10_min",
+         TARGET_FALSE_ALARMS, "<="),
         ("ECE (vs true modes)", "ece_vs_mode", TARGET_ECE, "<="),
     )
     for text, column, goal, sense in checks:
@@ -124,7 +126,8 @@ def targets_table(headline: pd.DataFrame, operating_points: pd.DataFrame | None 
 
 def _anticipation_targets(points: pd.DataFrame, baselines: list) -> list:
     """The rows of the target on the anticipation at ``FALSE_ALARM_BUDGET`` false alarms per 10 min: each hybrid
-    posterior's margin over the best baseline's [s] (a baseline that never stays within the budget counts 0 s)."""
+    posterior's margin over the best baseline's [s] (a model none of whose thresholds stays within the budget
+    counts 0 s: it cannot alert at all within it)."""
     column = "anticipation_at_1_false_alarm_per_10_min_s"
     baseline_values = {b: float(points.loc[b, column]) for b in baselines if b in points.index}
     best = max(baseline_values, key=lambda b: np.nan_to_num(baseline_values[b], nan=0.0))
@@ -313,8 +316,8 @@ def report_markdown(result: StudyResult, tables: dict, figure_paths: dict, out: 
          f"at once. Anticipation [s] counts a missed lane change as 0 s; `anticipation_at_1_false_alarm_per_10_min_s`"
          f" is the largest over the thresholds with at most {FALSE_ALARM_BUDGET:g} false alarm per 10 min of lane "
          f"keeping, `false_alarms_per_10_min_at_95pct_detection` the fewest over those that detect at least "
-         f"{DETECTION_GOAL:.0%} of the lane changes before the lane exit (empty: no threshold qualifies). The "
-         "`default_` columns: the most probable mode, as in the headline."),
+         f"{DETECTION_GOAL:.0%} of the lane changes before the lane exit (NaN: no threshold of the sweep "
+         "qualifies). The `default_` columns: the most probable mode, as in the headline."),
         ("Calibration", "calibration", "Brier score and ECE against true modes and labels."),
         ("The hybrid posterior at other likelihood temperatures", "tempering",
          "Each step's dynamics log likelihood divided by the temperature. Successive motion residuals at 60 Hz are "

@@ -479,9 +479,17 @@ def test_operating_lines_equal_the_curves_and_mark_the_default_points(operating_
     ax = fig.axes[0]
     lines = {line.get_label(): line for line in ax.lines if not line.get_label().startswith("_")}
     assert list(lines) == ["SVM", "LR"]
+    thresholds = {line.get_gid(): line for line in ax.lines if (line.get_gid() or "").startswith("thresholds:")}
     for model, curve in curves.items():
-        np.testing.assert_array_equal(lines[model].get_xdata(), curve["false_alarms_per_10min"])
-        np.testing.assert_array_equal(lines[model].get_ydata(), curve["expected_anticipation_time"])
+        np.testing.assert_array_equal(thresholds[f"thresholds:{model}"].get_xdata(), curve["false_alarms_per_10min"])
+        np.testing.assert_array_equal(thresholds[f"thresholds:{model}"].get_ydata(),
+                                      curve["expected_anticipation_time"])
+        # the line: at each false-alarm rate, the best anticipation the table reads within it
+        rates = np.unique(curve["false_alarms_per_10min"])
+        np.testing.assert_array_equal(lines[model].get_xdata(), rates)
+        np.testing.assert_array_equal(lines[model].get_ydata(),
+                                      [metrics.anticipation_at_false_alarm_rate(curve, r) for r in rates])
+    assert lines["LR"].get_linestyle() != lines["SVM"].get_linestyle()
     # the SVM ramp crosses threshold s at 8 + 4 s seconds: anticipation 4 (1 - s) s, never a false alarm
     np.testing.assert_allclose(curves["SVM"]["expected_anticipation_time"], 4.0 * (1.0 - np.linspace(0.1, 0.9, 9)),
                                atol=0.1 + 1e-9)
@@ -491,7 +499,7 @@ def test_operating_lines_equal_the_curves_and_mark_the_default_points(operating_
     assert sorted(stars) == ["default:LR", "default:SVM"]
     assert stars["default:LR"].get_xdata()[0] == 0.5 and stars["default:LR"].get_ydata()[0] == 3.5
     assert stars["default:SVM"].get_color() == lines["SVM"].get_color()
-    assert ax.get_xscale() == "symlog" and ax.get_xlim()[0] == 0.0  # no false alarms has a place on the axis
+    assert ax.get_xscale() == "symlog" and ax.get_xlim()[0] < 0.0  # no false alarms has a place on the axis
     legend = [text.get_text() for text in ax.get_legend().get_texts()]
     assert legend[:2] == ["SVM", "LR"] and "1 false alarm / 10 min" in legend
     assert any(text.startswith("default operating point") for text in legend)
