@@ -22,7 +22,16 @@ import numpy as np
 import pandas as pd
 
 from ._checks import KEEP, as_modes, as_vector, check_positive, episode_layout, run_first_of_frame, runs
-from .manoeuvres import DEFAULT_MAX_HORIZON, DEFAULT_TOLERANCE, detect_lane_changes, false_alarms, frame_durations
+from .manoeuvres import (
+    DEFAULT_MAX_HORIZON,
+    DEFAULT_TOLERANCE,
+    alarms_of,
+    checked_frames,
+    detect_lane_changes,
+    detections,
+    false_alarms,
+    frame_durations,
+)
 
 DEFAULT_MIN_ALERT_DURATION = 0.2
 """Seconds a run of non-KEEP predictions must last to count as an alert."""
@@ -43,6 +52,22 @@ CURVE_COLUMNS = (
 )
 
 
+def _long_runs(alert: np.ndarray, layout, cumulative: np.ndarray, min_duration: float) -> np.ndarray:
+    """``alert [N]`` without its runs shorter than ``min_duration`` [s]; ``cumulative [N + 1]`` is the running sum
+    of the frame durations."""
+    first, last = runs(alert, layout)
+    if first.size == 0:
+        return alert
+    # A nanosecond's slack, so that 12 frames at 60 Hz make 0.2 s whatever the rounding of the sums.
+    short = cumulative[last + 1] - cumulative[first] < min_duration - 1e-9
+    run_of_frame = np.searchsorted(first, run_first_of_frame(alert, first))
+    return alert & ~short[np.minimum(run_of_frame, first.shape[0] - 1)]
+
+
+def _cumulative_durations(time: np.ndarray, layout) -> np.ndarray:
+    return np.concatenate([[0.0], np.cumsum(frame_durations(time, layout))])
+
+
 def suppress_short_alerts(time, prediction, *, min_duration: float = DEFAULT_MIN_ALERT_DURATION, episode=None,
                           n_modes: int = 3) -> np.ndarray:
     """``[N]`` the prediction with every non-KEEP run shorter than ``min_duration`` [s] set to KEEP.
@@ -59,29 +84,46 @@ def suppress_short_alerts(time, prediction, *, min_duration: float = DEFAULT_MIN
     min_duration = check_positive(min_duration, "min_duration", allow_zero=True)
     layout = episode_layout(episode, time)
     alert = prediction != KEEP
-    first, last = runs(alert, layout)
-    if first.size == 0:
-        return prediction.copy()
-    cumulative = np.concatenate([[0.0], np.cumsum(frame_durations(time, layout))])
-    # A nanosecond's slack, so that 12 frames at 60 Hz make 0.2 s whatever the rounding of the sums.
-    short = cumulative[last + 1] - cumulative[first] < min_duration - 1e-9
-    run_of_frame = np.searchsorted(first, run_first_of_frame(alert, first))
-    out = prediction.copy()
-    out[alert & short[np.minimum(run_of_frame, first.shape[0] - 1)]] = KEEP
-    return out
+    kept = _long_runs(alert, layout, _cumulative_durations(time, layout), min_duration)
+    return np.where(alert & ~kept, KEEP, prediction)
+
+
+def _probability(not_keep_probability, n: int) -> np.ndarray:
+    probability = as_vector(not_keep_probability, "not_keep_probability", length=n)
+    bad = (probability < 0) | (probability > 1)
+    if np.any(bad):
+        i = int(np.flatnonzero(bad)[0])
+        raise ValueError(f"not_keep_probability must lie in [0, 1], got {probability[i]} at index {i}")
+    return probability
+
+
+def _check_threshold(threshold) -> float:
+    if not 0.0 < float(threshold) <= 1.0:
+        raise ValueError(f"threshold must lie in (0, 1], got {threshold!r}")
+    return float(threshold)
 
 
 def threshold_alerts(time, not_keep_probability, threshold: float, *,
                      min_duration: float = DEFAULT_MIN_ALERT_DURATION, episode=None) -> np.ndarray:
     """``[N]`` 1 where ``P(not KEEP) >= threshold`` in an alert lasting at least ``min_duration`` [s], else 0."""
-    probability = as_vector(not_keep_probability, "not_keep_probability", length=np.shape(time)[0])
-    if np.any((probability < 0) | (probability > 1)):
-        i = int(np.flatnonzero((probability < 0) | (probability > 1))[0])
-        raise ValueError(f"not_keep_probability must lie in [0, 1], got {probability[i]} at index {i}")
-    if not 0.0 < float(threshold) <= 1.0:
-        raise ValueError(f"threshold must lie in (0, 1], got {threshold!r}")
-    raw = (probability >= threshold).astype(np.int64)
+    probability = _probability(not_keep_probability, np.shape(time)[0])
+    raw = (probability >= _check_threshold(threshold)).astype(np.int64)
     return suppress_short_alerts(time, raw, min_duration=min_duration, episode=episode, n_modes=2)
+
+
+def _scores(detected: pd.DataFrame, alarms) -> dict:
+    found = detected["detected"].to_numpy(bool)
+    anticipation = detected["anticipation_time"].to_numpy(float)
+    n = found.shape[0]
+    return {
+        "n_lane_changes": n,
+        "detection_rate": float(found.mean()) if n else float("nan"),
+        "mean_anticipation_time": float(anticipation[found].mean()) if found.any() else float("nan"),
+        "expected_anticipation_time": float(np.where(found, anticipation, 0.0).mean()) if n else float("nan"),
+        "false_alarms": alarms.count,
+        "keep_hours": alarms.keep_hours,
+        "false_alarms_per_10min": alarms.per_hour / 6.0,
+    }
 
 
 def operating_point(time, prediction, true_mode, exit_time, *, episode=None, exit_episode=None,
@@ -94,28 +136,19 @@ def operating_point(time, prediction, true_mode, exit_time, *, episode=None, exi
         ``expected_anticipation_time`` [s] (misses counted as 0 s), ``false_alarms``, ``keep_hours`` [h] and
         ``false_alarms_per_10min``.
     """
-    detections = detect_lane_changes(time, prediction, exit_time, episode=episode, exit_episode=exit_episode,
-                                     tolerance=tolerance, max_horizon=max_horizon, n_modes=n_modes)
+    detected = detect_lane_changes(time, prediction, exit_time, episode=episode, exit_episode=exit_episode,
+                                   tolerance=tolerance, max_horizon=max_horizon, n_modes=n_modes)
     alarms = false_alarms(time, prediction, true_mode, exit_time, episode=episode, exit_episode=exit_episode,
                           max_horizon=max_horizon, n_modes=n_modes)
-    detected = detections["detected"].to_numpy(bool)
-    anticipation = detections["anticipation_time"].to_numpy(float)
-    n = detected.shape[0]
-    return {
-        "n_lane_changes": n,
-        "detection_rate": float(detected.mean()) if n else float("nan"),
-        "mean_anticipation_time": float(anticipation[detected].mean()) if detected.any() else float("nan"),
-        "expected_anticipation_time": float(np.where(detected, anticipation, 0.0).mean()) if n else float("nan"),
-        "false_alarms": alarms.count,
-        "keep_hours": alarms.keep_hours,
-        "false_alarms_per_10min": alarms.per_hour / 6.0,
-    }
+    return _scores(detected, alarms)
 
 
 def operating_curve(time, not_keep_probability, true_mode, exit_time, *, episode=None, exit_episode=None,
                     thresholds=DEFAULT_THRESHOLDS, min_duration: float = DEFAULT_MIN_ALERT_DURATION,
                     tolerance: float = DEFAULT_TOLERANCE, max_horizon: float = DEFAULT_MAX_HORIZON) -> pd.DataFrame:
     """The per-manoeuvre scores of ``P(not KEEP) >= threshold`` alerts at every threshold.
+
+    The inputs are checked once; each threshold then costs one pass of numpy over the frames.
 
     Args:
         time: ``[N]`` frame times [s], strictly increasing within each episode.
@@ -132,11 +165,23 @@ def operating_curve(time, not_keep_probability, true_mode, exit_time, *, episode
     thresholds = as_vector(thresholds, "thresholds")
     if thresholds.size == 0:
         raise ValueError("thresholds must hold at least one threshold in (0, 1]")
+    for threshold in thresholds:
+        _check_threshold(threshold)
+    time = as_vector(time, "time")
+    n = time.shape[0]
+    probability = _probability(not_keep_probability, n)
+    frames = checked_frames(time, np.zeros(n, dtype=np.int64), exit_time, episode, exit_episode, n_modes=2)
+    true_mode = as_modes(true_mode, "true_mode", n_modes=3, length=n, allow_unknown=True)
+    min_duration = check_positive(min_duration, "min_duration", allow_zero=True)
+    tolerance = check_positive(tolerance, "tolerance", allow_zero=True)
+    max_horizon = check_positive(max_horizon, "max_horizon")
+    cumulative = _cumulative_durations(time, frames.layout)
+    keep_hours = float(np.sum(frame_durations(time, frames.layout)[true_mode == KEEP]) / 3600.0)
     rows = []
     for threshold in thresholds:
-        alerts = threshold_alerts(time, not_keep_probability, threshold, min_duration=min_duration, episode=episode)
-        point = operating_point(time, alerts, true_mode, exit_time, episode=episode, exit_episode=exit_episode,
-                                tolerance=tolerance, max_horizon=max_horizon)
+        alert = _long_runs(probability >= threshold, frames.layout, cumulative, min_duration)
+        point = _scores(detections(frames, alert, tolerance, max_horizon),
+                        alarms_of(frames, alert, true_mode, max_horizon, keep_hours))
         rows.append({"threshold": float(threshold), **point})
     return pd.DataFrame(rows, columns=list(CURVE_COLUMNS))
 

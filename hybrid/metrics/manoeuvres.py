@@ -47,7 +47,9 @@ DEFAULT_HORIZON_BINS = np.round(np.arange(0.0, 5.01, 0.5), 10)
 """Edges [s] of the time-to-exit bins of the horizon curve: 0-0.5, 0.5-1, ..., 4.5-5 s."""
 
 
-class _Frames(NamedTuple):
+class Frames(NamedTuple):
+    """Checked frames and lane exits of a per-manoeuvre evaluation (``checked_frames``)."""
+
     time: np.ndarray
     prediction: np.ndarray
     layout: EpisodeLayout
@@ -56,7 +58,9 @@ class _Frames(NamedTuple):
     exit_row: np.ndarray
 
 
-def _frames(time, prediction, exit_time, episode, exit_episode, n_modes: int) -> _Frames:
+def checked_frames(time, prediction, exit_time, episode, exit_episode, n_modes: int) -> Frames:
+    """The inputs of the per-manoeuvre metrics checked (``ValueError`` naming the argument), with the row of
+    each lane exit."""
     time = as_vector(time, "time")
     prediction = as_modes(prediction, "prediction", n_modes=n_modes, length=time.shape[0])
     layout = episode_layout(episode, time)
@@ -65,7 +69,7 @@ def _frames(time, prediction, exit_time, episode, exit_episode, n_modes: int) ->
     if exit_time.size and time.size == 0:
         raise ValueError("exit_time is given but there are no frames")
     exit_row = frame_at(time, layout, exit_code, exit_time, "exit_time")
-    return _Frames(time, prediction, layout, exit_time, exit_code, exit_row)
+    return Frames(time, prediction, layout, exit_time, exit_code, exit_row)
 
 
 def detect_lane_changes(
@@ -96,8 +100,12 @@ def detect_lane_changes(
     """
     tolerance = check_positive(tolerance, "tolerance", allow_zero=True)
     max_horizon = check_positive(max_horizon, "max_horizon")
-    f = _frames(time, prediction, exit_time, episode, exit_episode, n_modes)
-    alert = f.prediction != KEEP
+    f = checked_frames(time, prediction, exit_time, episode, exit_episode, n_modes)
+    return detections(f, f.prediction != KEEP, tolerance, max_horizon)
+
+
+def detections(f: Frames, alert: np.ndarray, tolerance: float, max_horizon: float) -> pd.DataFrame:
+    """``detect_lane_changes`` of checked frames ``f`` and an ``[N]`` alert mask."""
     first, _ = runs(alert, f.layout)
     run_start = run_first_of_frame(alert, first)
 
@@ -175,9 +183,15 @@ def false_alarms(
         ``FalseAlarms``; frame durations as in ``frame_durations``.
     """
     max_horizon = check_positive(max_horizon, "max_horizon")
-    f = _frames(time, prediction, exit_time, episode, exit_episode, n_modes)
+    f = checked_frames(time, prediction, exit_time, episode, exit_episode, n_modes)
     true_mode = as_modes(true_mode, "true_mode", n_modes=n_modes, length=f.time.shape[0], allow_unknown=True)
-    alert = f.prediction != KEEP
+    return alarms_of(f, f.prediction != KEEP, true_mode, max_horizon)
+
+
+def alarms_of(f: Frames, alert: np.ndarray, true_mode: np.ndarray, max_horizon: float,
+              keep_hours: float | None = None) -> FalseAlarms:
+    """``false_alarms`` of checked frames ``f``, an ``[N]`` alert mask and checked true modes (``keep_hours``
+    computed when not given)."""
     first, last = runs(alert, f.layout)
 
     order = np.argsort(f.exit_row, kind="stable")
@@ -190,7 +204,8 @@ def false_alarms(
         justified = has_next & (exit_code[nxt] == f.layout.code[first]) & (exit_t[nxt] <= f.time[last] + max_horizon)
     false = (true_mode[first] == KEEP) & ~justified
 
-    keep_hours = float(np.sum(frame_durations(f.time, f.layout)[true_mode == KEEP]) / 3600.0)
+    if keep_hours is None:
+        keep_hours = float(np.sum(frame_durations(f.time, f.layout)[true_mode == KEEP]) / 3600.0)
     count = int(np.sum(false))
     return FalseAlarms(
         count=count,
@@ -224,7 +239,7 @@ def horizon_recall(
     edges = as_vector(bin_edges, "bin_edges")
     if edges.shape[0] < 2 or np.any(np.diff(edges) <= 0) or edges[0] < 0:
         raise ValueError(f"bin_edges must be >= 2 strictly increasing times >= 0 [s], got {edges.tolist()}")
-    f = _frames(time, prediction, exit_time, episode, exit_episode, n_modes)
+    f = checked_frames(time, prediction, exit_time, episode, exit_episode, n_modes)
     n_bins = edges.shape[0] - 1
     order = np.argsort(f.exit_row, kind="stable")
     exit_row, exit_code, exit_t = f.exit_row[order], f.exit_code[order], f.exit_time[order]

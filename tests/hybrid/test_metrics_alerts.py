@@ -11,6 +11,7 @@ from hybrid.metrics import (
     anticipation_at_false_alarm_rate,
     false_alarms_at_detection_rate,
     operating_curve,
+    operating_point,
     suppress_short_alerts,
     threshold_alerts,
 )
@@ -89,3 +90,23 @@ def test_threshold_alerts_check_their_inputs():
         threshold_alerts(time, p + 1.0, 0.5, episode=episode)
     with pytest.raises(ValueError, match="curve"):
         anticipation_at_false_alarm_rate(pd.DataFrame({"threshold": [0.5]}))
+
+
+def test_the_sweep_equals_one_operating_point_per_threshold():
+    rng = np.random.default_rng(3)
+    n_episodes, n = 6, 600
+    time = np.tile(np.arange(n) / 60.0, n_episodes)
+    episode = np.repeat(np.arange(n_episodes), n)
+    true_mode = rng.integers(0, 3, size=n * n_episodes)
+    # A smooth probability with runs of every length, from a random walk through a logistic.
+    p = 1.0 / (1.0 + np.exp(-np.cumsum(rng.normal(size=n * n_episodes)) * 0.3))
+    exit_time = rng.uniform(1.0, 9.0, size=4)
+    exit_episode = np.array([0, 2, 2, 5])
+    thresholds = [0.1, 0.5, 0.9, 0.999]
+    curve = operating_curve(time, p, true_mode, exit_time, episode=episode, exit_episode=exit_episode,
+                            thresholds=thresholds)
+    for row, threshold in zip(curve.itertuples(), thresholds, strict=True):
+        alerts = threshold_alerts(time, p, threshold, episode=episode)
+        point = operating_point(time, alerts, true_mode, exit_time, episode=episode, exit_episode=exit_episode)
+        for key, value in point.items():
+            np.testing.assert_equal(getattr(row, key), value)
