@@ -22,6 +22,8 @@ import jax.numpy as jnp
 import numpy as np
 from jax.scipy.linalg import expm
 
+from hybrid.core._checks import check_finite, check_step, float_array, is_traced
+
 
 class DiscretisedSDE(NamedTuple):
     """One step of an exactly discretised linear SDE with state size ``D`` (units of the state).
@@ -58,34 +60,6 @@ def discretise_sde(drift_matrix, drift_offset, noise_matrix, noise_density, dt) 
     return DiscretisedSDE(transition, transition_cov, input_matrix, input_matrix @ drift_offset)
 
 
-def _is_traced(*values) -> bool:
-    return any(isinstance(leaf, jax.core.Tracer) for leaf in jax.tree_util.tree_leaves(values))
-
-
-def _float_array(name: str, value, ndim: int) -> jax.Array:
-    if value is None:
-        raise TypeError(f"{name}: expected an array, got None")
-    array = value if isinstance(value, jax.core.Tracer) else jnp.asarray(value)
-    if not (jnp.issubdtype(array.dtype, jnp.floating) or jnp.issubdtype(array.dtype, jnp.integer)):
-        raise TypeError(f"{name}: expected a real numeric array, got dtype {array.dtype}")
-    if array.ndim != ndim:
-        raise ValueError(f"{name}: expected {ndim} dimensions, got shape {tuple(array.shape)}")
-    return array
-
-
-def _check_finite(name: str, array) -> None:
-    if not _is_traced(array) and not np.all(np.isfinite(np.asarray(array))):
-        raise ValueError(f"{name}: expected finite values, got NaN or infinity")
-
-
-def check_step(name: str, dt) -> jax.Array:
-    """``dt`` as a scalar array; a concrete one must be finite and > 0 (ValueError naming ``name``)."""
-    step = _float_array(name, dt, 0)
-    if not _is_traced(step) and not (np.isfinite(float(step)) and float(step) > 0.0):
-        raise ValueError(f"{name}: expected a finite step > 0 [s], got {float(step)}")
-    return step
-
-
 def discretise_linear_sde(drift_matrix, noise_matrix, noise_density, dt, drift_offset=None) -> DiscretisedSDE:
     """Exact one-step model of ``ds = (A s + b) dt + L dW`` (spectral density ``Qc``) sampled ``dt`` apart.
 
@@ -104,24 +78,24 @@ def discretise_linear_sde(drift_matrix, noise_matrix, noise_density, dt, drift_o
         ValueError: a shape that does not fit, a non-finite value, an asymmetric or indefinite ``Qc``, or
             ``dt <= 0``, naming the argument (value checks are skipped under jit, vmap and grad).
     """
-    a = _float_array("drift_matrix", drift_matrix, 2)
+    a = float_array("drift_matrix", drift_matrix, 2)
     d = a.shape[0]
     if a.shape != (d, d) or d < 1:
         raise ValueError(f"drift_matrix: expected a square [D, D] matrix, got shape {list(a.shape)}")
-    lmat = _float_array("noise_matrix", noise_matrix, 2)
+    lmat = float_array("noise_matrix", noise_matrix, 2)
     if lmat.shape[0] != d:
         raise ValueError(f"noise_matrix: expected shape [{d}, P] to match drift_matrix, got {list(lmat.shape)}")
     p = lmat.shape[1]
-    qc = _float_array("noise_density", noise_density, 2)
+    qc = float_array("noise_density", noise_density, 2)
     if qc.shape != (p, p):
         raise ValueError(f"noise_density: expected shape [{p}, {p}] to match noise_matrix, got {list(qc.shape)}")
-    b = jnp.zeros((d,), a.dtype) if drift_offset is None else _float_array("drift_offset", drift_offset, 1)
+    b = jnp.zeros((d,), a.dtype) if drift_offset is None else float_array("drift_offset", drift_offset, 1)
     if b.shape != (d,):
         raise ValueError(f"drift_offset: expected shape [{d}] to match drift_matrix, got {list(b.shape)}")
     step = check_step("dt", dt)
     for name, array in (("drift_matrix", a), ("noise_matrix", lmat), ("noise_density", qc), ("drift_offset", b)):
-        _check_finite(name, array)
-    if not _is_traced(qc):
+        check_finite(name, array)
+    if not is_traced(qc):
         values = np.asarray(qc, dtype=float)
         scale = max(1.0, float(np.max(np.abs(values), initial=0.0)))
         if not np.allclose(values, values.T, rtol=1e-6, atol=1e-6 * scale):
@@ -135,4 +109,4 @@ def discretise_linear_sde(drift_matrix, noise_matrix, noise_density, dt, drift_o
 _discretise_jit = jax.jit(discretise_sde)
 
 
-__all__ = ["DiscretisedSDE", "check_step", "discretise_linear_sde", "discretise_sde"]
+__all__ = ["DiscretisedSDE", "discretise_linear_sde", "discretise_sde"]

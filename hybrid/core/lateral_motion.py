@@ -29,14 +29,8 @@ import jax.numpy as jnp
 import numpy as np
 
 from estimation.imm import IMMParams
-from hybrid.core.discretisation import (
-    DiscretisedSDE,
-    _check_finite,
-    _float_array,
-    _is_traced,
-    check_step,
-    discretise_sde,
-)
+from hybrid.core._checks import check_finite, check_positive, check_step, float_array, is_traced
+from hybrid.core.discretisation import DiscretisedSDE, discretise_sde
 
 POSITION, VELOCITY, DRIVER_ACCEL = 0, 1, 2
 """Indices of the latent state ``[y, v_y, a_d]``."""
@@ -170,10 +164,9 @@ def validate_lateral_motion_params(params: LateralMotionParams, name: str = "par
     arrays = {}
     for field in LateralMotionParams._fields:
         scalar = field.endswith("_noise_std")
-        array = _float_array(f"{name}.{field}", getattr(params, field), 0 if scalar else 1)
-        _check_finite(f"{name}.{field}", array)
-        if not _is_traced(array) and not np.all(np.asarray(array) > 0):
-            raise ValueError(f"{name}.{field}: expected values > 0, got {np.asarray(array)}")
+        array = float_array(f"{name}.{field}", getattr(params, field), 0 if scalar else 1)
+        check_finite(f"{name}.{field}", array)
+        check_positive(f"{name}.{field}", array)
         arrays[field] = array
     k = arrays["natural_frequency"].shape[0]
     if k < 1:
@@ -212,10 +205,10 @@ def lateral_motion_model(params: LateralMotionParams, targets, dt, *, log_initia
     params = validate_lateral_motion_params(params)
     k = params.natural_frequency.shape[0]
     dtype = params.natural_frequency.dtype
-    r = _float_array("targets", targets, 2)
+    r = float_array("targets", targets, 2)
     if r.shape[0] < 1 or r.shape[1] != k:
         raise ValueError(f"targets: expected shape [T >= 1, {k}] to match params, got {list(r.shape)}")
-    _check_finite("targets", r)
+    check_finite("targets", r)
     step = check_step("dt", dt)
     optional = {}
     for name, value, shape in (("log_initial_mode_probs", log_initial_mode_probs, (k,)),
@@ -223,16 +216,16 @@ def lateral_motion_model(params: LateralMotionParams, targets, dt, *, log_initia
                                ("initial_std", initial_std, (STATE_SIZE,))):
         if value is None:
             continue
-        array = _float_array(name, value, 1)
+        array = float_array(name, value, 1)
         if array.shape != shape:
             raise ValueError(f"{name}: expected shape {list(shape)}, got {list(array.shape)}")
         if name == "log_initial_mode_probs":
-            if not _is_traced(array) and not np.isclose(float(jax.scipy.special.logsumexp(array)), 0.0, atol=1e-4):
+            if not is_traced(array) and not np.isclose(float(jax.scipy.special.logsumexp(array)), 0.0, atol=1e-4):
                 raise ValueError(f"{name}: expected log probabilities that sum to 1")
         else:
-            _check_finite(name, array)
-            if name == "initial_std" and not _is_traced(array) and not np.all(np.asarray(array) > 0):
-                raise ValueError(f"{name}: expected values > 0, got {np.asarray(array)}")
+            check_finite(name, array)
+            if name == "initial_std":
+                check_positive(name, array)
         optional[name] = array.astype(dtype)
     return switching_lateral_model(params, r.astype(dtype), step.astype(dtype), **optional)
 

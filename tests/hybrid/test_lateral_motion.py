@@ -1,17 +1,13 @@
-"""Exact discretisation of linear SDEs and the continuous-time lateral motion model built on it.
-
-References are independent of the code under test: scipy's zero-order hold, closed-form variances of the
-Ornstein-Uhlenbeck and Wiener-velocity models, finite differences, and the estimation package's filters.
-"""
+"""The continuous-time lateral motion model as a switching linear-Gaussian model: exact composition across rates,
+likelihood ratios that agree between 25 and 60 Hz, mode recovery by the estimation package's GPB2 filter, white
+innovations of the true mode's Kalman filter, and gradients through the discretisation."""
 
 import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
-from scipy.signal import cont2discrete
 
 from estimation import LinearGaussianSSM, gpb2_filter, kalman_filter
-from hybrid.core.discretisation import discretise_linear_sde
 from hybrid.core.lateral_motion import (
     LateralMotionParams,
     default_lateral_motion_params,
@@ -20,98 +16,6 @@ from hybrid.core.lateral_motion import (
 
 LANE_WIDTH = 3.75
 KEEP, PREPARE, CHANGE = 0, 1, 2
-
-
-def _oscillator():
-    drift = np.array([[0.0, 1.0, 0.0], [-0.8, -0.6, 1.0], [0.0, 0.0, -1.5]])
-    noise = np.array([[0.0], [0.3], [1.0]])
-    return drift, noise, np.array([[0.4]]), np.array([0.2, -0.5, 0.1])
-
-
-@pytest.mark.parametrize("dt", [0.01, 0.04, 0.5])
-def test_transition_and_input_match_scipy_zero_order_hold(x64, dt):
-    drift, noise, density, offset = _oscillator()
-    step = discretise_linear_sde(drift, noise, density, dt, offset)
-    f, g, *_ = cont2discrete((drift, np.eye(3), np.eye(3), np.zeros((3, 3))), dt, method="zoh")
-    np.testing.assert_allclose(step.transition_matrix, f, rtol=1e-12, atol=1e-14)
-    np.testing.assert_allclose(step.input_matrix, g, rtol=1e-12, atol=1e-14)
-    np.testing.assert_allclose(step.offset, g @ offset, rtol=1e-12, atol=1e-14)
-
-
-@pytest.mark.parametrize("dt", [0.01, 0.3, 2.0])
-def test_ornstein_uhlenbeck_variance_is_exact(x64, dt):
-    theta, sigma = 1.7, 0.6
-    step = discretise_linear_sde([[-theta]], [[1.0]], [[sigma**2]], dt)
-    np.testing.assert_allclose(step.transition_matrix, [[np.exp(-theta * dt)]], rtol=1e-13)
-    expected = sigma**2 / (2 * theta) * (1 - np.exp(-2 * theta * dt))
-    np.testing.assert_allclose(step.transition_cov, [[expected]], rtol=1e-12)
-
-
-@pytest.mark.parametrize("dt", [1 / 60, 0.04, 1.0])
-def test_wiener_velocity_covariance_is_the_closed_form(x64, dt):
-    q = 0.35
-    step = discretise_linear_sde([[0.0, 1.0], [0.0, 0.0]], [[0.0], [1.0]], [[q]], dt)
-    expected = q * np.array([[dt**3 / 3, dt**2 / 2], [dt**2 / 2, dt]])
-    np.testing.assert_allclose(step.transition_cov, expected, rtol=1e-12, atol=1e-18)
-    np.testing.assert_allclose(step.transition_matrix, [[1.0, dt], [0.0, 1.0]], rtol=1e-14)
-
-
-def test_two_steps_compose_to_one_of_twice_the_length(x64):
-    drift, noise, density, offset = _oscillator()
-    one = discretise_linear_sde(drift, noise, density, 0.05, offset)
-    two = discretise_linear_sde(drift, noise, density, 0.1, offset)
-    f, q, c = one.transition_matrix, one.transition_cov, one.offset
-    np.testing.assert_allclose(two.transition_matrix, f @ f, rtol=1e-12, atol=1e-14)
-    np.testing.assert_allclose(two.transition_cov, f @ q @ f.T + q, rtol=1e-11, atol=1e-16)
-    np.testing.assert_allclose(two.offset, f @ c + c, rtol=1e-12, atol=1e-14)
-
-
-def test_gradients_match_central_differences(x64):
-    _, noise, density, offset = _oscillator()
-
-    def summary(theta):
-        stiffness, damping, rate = theta[0], theta[1], theta[2]
-        drift = jnp.array([[0.0, 1.0, 0.0], [-stiffness, -damping, 1.0], [0.0, 0.0, -rate]])
-        step = discretise_linear_sde(drift, noise, density * theta[3], 0.2, offset)
-        weights = jnp.arange(1.0, 10.0).reshape(3, 3)
-        return (jnp.sum(weights * step.transition_matrix) + jnp.sum(weights.T * step.transition_cov)
-                + jnp.sum(step.offset * jnp.array([1.0, -2.0, 3.0])))
-
-    theta = jnp.array([0.8, 0.6, 1.5, 1.0])
-    grad = np.asarray(jax.grad(summary)(theta))
-    assert np.all(np.isfinite(grad))
-    h = 1e-6
-    numeric = [(summary(theta.at[i].add(h)) - summary(theta.at[i].add(-h))) / (2 * h) for i in range(4)]
-    np.testing.assert_allclose(grad, numeric, rtol=1e-6, atol=1e-8)
-
-
-def test_float32_jit_and_vmap():
-    drift, noise, density, offset = (np.asarray(a, np.float32) for a in _oscillator())
-    step = discretise_linear_sde(drift, noise, density, np.float32(0.04), offset)
-    assert step.transition_cov.dtype == jnp.float32
-    batched = jax.jit(jax.vmap(lambda dt: discretise_linear_sde(drift, noise, density, dt, offset)))(
-        jnp.array([0.02, 0.04], jnp.float32))
-    np.testing.assert_allclose(batched.transition_cov[1], step.transition_cov, rtol=1e-5, atol=1e-9)
-    assert np.all(np.linalg.eigvalsh(np.asarray(step.transition_cov, np.float64)) > -1e-9)
-
-
-@pytest.mark.parametrize(("kwargs", "name"), [
-    ({"dt": 0.0}, "dt"),
-    ({"dt": -0.1}, "dt"),
-    ({"dt": float("nan")}, "dt"),
-    ({"drift_matrix": np.ones((3, 2))}, "drift_matrix"),
-    ({"drift_matrix": np.full((3, 3), np.inf)}, "drift_matrix"),
-    ({"noise_matrix": np.ones((2, 1))}, "noise_matrix"),
-    ({"noise_density": np.ones((2, 2))}, "noise_density"),
-    ({"noise_density": np.array([[-1.0]])}, "noise_density"),
-    ({"drift_offset": np.ones(2)}, "drift_offset"),
-])
-def test_bad_sde_inputs_name_the_argument(kwargs, name):
-    drift, noise, density, offset = _oscillator()
-    args = {"drift_matrix": drift, "noise_matrix": noise, "noise_density": density, "dt": 0.1,
-            "drift_offset": offset} | kwargs
-    with pytest.raises(ValueError, match=name):
-        discretise_linear_sde(**args)
 
 
 def test_bad_lateral_inputs_name_the_argument():
@@ -208,9 +112,10 @@ def test_likelihood_ratios_agree_between_25_and_60_hz(x64):
     The modes share the driver's noise density, so in continuous time they are mutually absolutely continuous
     and the ratio has a limit as the rate grows; with small noise both rates sit near it. Measured: the two
     rates differ by at most 9 nats (0.15 %) on ratios of 5400 to 7400 nats over two paths; the difference comes from
-    the independent measurement noise at each rate and the path between 25 Hz samples. The test allows 2 % +
-    2 nats. (With unequal noise densities the same comparison differed by up to 45 %: the ratio then grows
-    with the rate, and a model whose modes differ in diffusion is not portable across rates.)
+    the independent measurement noise at each rate and the path between 25 Hz samples. The test allows
+    0.5 % + 2 nats. With the modes' noise densities unequal (0.02, 0.05 and 0.18 m^2/s^5, other frequencies),
+    the same comparison gave ratios 11 % apart at this noise and 44 % apart at 10 um: the ratio then grows with
+    the rate, and a model whose modes differ in diffusion is not portable across rates.
     """
     params = _params64()._replace(position_noise_std=jnp.asarray(1e-3), velocity_noise_std=jnp.asarray(1e-3))
     fine_dt = 1 / 300
@@ -229,7 +134,7 @@ def test_likelihood_ratios_agree_between_25_and_60_hz(x64):
             loglik = [float(_mode_filter(model, q, target[q], y).log_likelihood) for q in range(3)]
             ratios[every] = np.array([loglik[CHANGE] - loglik[KEEP], loglik[CHANGE] - loglik[PREPARE]])
         assert np.all(ratios[5] > 50.0)
-        np.testing.assert_allclose(ratios[12], ratios[5], rtol=0.02, atol=2.0)
+        np.testing.assert_allclose(ratios[12], ratios[5], rtol=0.005, atol=2.0)
 
 
 NEAR_TARGET = 0.3
@@ -282,19 +187,13 @@ def test_gpb2_on_the_model_recovers_the_mode_path(x64, hz):
     probability on more than 90 % of the frames (measured: 0.96 at 25 Hz and 0.97-0.98 at 60 Hz, seeds 10-11).
     The misses are the first frames after each switch, before the evidence for the new mode accumulates."""
     params = _params64()
-    dt = 1.0 / hz
-    unit, model_params = _unit_offsets(params, dt)
-    frames = round(20.0 / dt)
     shares = []
     for seed in range(2):
-        rng = np.random.default_rng(10 + seed)
-        states, modes, targets = _sample(model_params, np.asarray(unit), [LANE_WIDTH / 2, 0.0, 0.0], frames,
-                                         _lane_change_modes(dt), _lane_targets, rng)
-        held = np.concatenate([targets, np.repeat(targets[-1:], SWITCHING_FRAMES - frames, axis=0)])
-        model = lateral_motion_model(params, held, dt)
-        y = _padded(_measure(states, params, rng), SWITCHING_FRAMES)
-        result = gpb2_filter(model.params, _guard_log_transitions(np.nan_to_num(y), dt), y, offsets=model.offsets)
-        predicted = np.argmax(np.asarray(result.mode_probs)[:frames], axis=1)
+        y, modes, targets = _lane_change_episode(params, hz, seed=10 + seed)
+        model = lateral_motion_model(params, targets, 1.0 / hz)
+        result = gpb2_filter(model.params, _guard_log_transitions(np.nan_to_num(y), 1.0 / hz), y,
+                             offsets=model.offsets)
+        predicted = np.argmax(np.asarray(result.mode_probs)[:len(modes)], axis=1)
         shares.append(float(np.mean(predicted == modes)))
     assert min(shares) > 0.9, shares
 
@@ -322,3 +221,31 @@ def test_true_mode_innovations_are_white_and_unit(x64, hz, mode):
     rho = [np.corrcoef(component[:-1], component[1:])[0, 1] for component in white.T]
     assert np.all(np.abs(rho) < 0.1), rho
     np.testing.assert_allclose(np.mean(white**2, axis=0), 1.0, atol=4 * np.sqrt(2 / len(white)))
+
+
+def _lane_change_episode(params, hz, seed):
+    """Measurements ``[T, 2]``, true modes ``[T]`` and mode targets ``[T, K]`` of one sampled 20 s lane change,
+    padded to `SWITCHING_FRAMES`."""
+    dt = 1.0 / hz
+    unit, model_params = _unit_offsets(params, dt)
+    frames = round(20.0 / dt)
+    rng = np.random.default_rng(seed)
+    states, modes, targets = _sample(model_params, np.asarray(unit), [LANE_WIDTH / 2, 0.0, 0.0], frames,
+                                     _lane_change_modes(dt), _lane_targets, rng)
+    held = np.concatenate([targets, np.repeat(targets[-1:], SWITCHING_FRAMES - frames, axis=0)])
+    return _padded(_measure(states, params, rng), SWITCHING_FRAMES), modes, held
+
+
+def test_lateral_model_in_float32():
+    params = default_lateral_motion_params()
+    targets = np.tile(np.asarray(_fixed_targets(None), np.float32), (50, 1))
+    model = lateral_motion_model(params, targets, 0.04)
+    leaves = [*model.params, model.offsets]
+    assert all(leaf.dtype == jnp.float32 for leaf in leaves)
+    assert all(np.all(np.isfinite(np.asarray(leaf))) for leaf in leaves)
+    assert np.all(np.linalg.eigvalsh(np.asarray(model.params.transition_covs, np.float64)) > -1e-9)
+    with jax.enable_x64(True):
+        reference = lateral_motion_model(_params64(), targets.astype(np.float64), 0.04)
+        np.testing.assert_allclose(model.offsets, reference.offsets, rtol=1e-5, atol=1e-7)
+        np.testing.assert_allclose(model.params.transition_covs, reference.params.transition_covs, rtol=1e-3,
+                                   atol=1e-10)
