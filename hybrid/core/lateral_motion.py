@@ -142,7 +142,7 @@ def switching_lateral_model(params: LateralMotionParams, targets, dt, log_initia
     covs = jax.vmap(jnp.diag)(std**2)
     if log_initial_mode_probs is None:
         log_initial_mode_probs = jnp.full((k,), -jnp.log(k), dtype)
-    emission = jnp.zeros((len(MEASURED), STATE_SIZE), dtype).at[jnp.arange(len(MEASURED)), jnp.asarray(MEASURED)].set(1)
+    emission = jnp.eye(STATE_SIZE, dtype=dtype)[jnp.asarray(MEASURED)]
     noise = jnp.diag(jnp.stack([params.position_noise_std, params.velocity_noise_std]) ** 2)
     imm = IMMParams(
         log_initial_mode_probs=jnp.asarray(log_initial_mode_probs, dtype),
