@@ -115,59 +115,121 @@ def _simulate(args) -> int:
     return 0
 
 
-def _fit_recorded(args) -> int:
-    import numpy as np
+def _fail(message) -> int:
+    print(f"hybrid-intent: error: {message}", file=sys.stderr)
+    return 2
 
-    def fail(message) -> int:
-        print(f"hybrid-intent: error: {message}", file=sys.stderr)
-        return 2
 
-    if args.ngsim is not None and (args.recordings is not None or args.direction is not None):
-        return fail("--recordings and --direction select highD recordings; NGSIM takes --location")
+def _read_recorded(args, highd=None, ngsim=None, recordings=None):
+    """``(dataset, source)`` read from ``highd`` or ``ngsim`` with ``args``' import options; raises ``ValueError``
+    (or ``FileNotFoundError``) with the message to print."""
     from hybrid.data.recorded.highd import FrameRateError, read_highd
     from hybrid.data.recorded.highd_format import HIGHD_FRAME_RATE
 
     try:
-        if args.highd is not None:
-            dataset = read_highd(args.highd, args.recordings, driving_direction=args.direction,
+        if highd is not None:
+            dataset = read_highd(highd, recordings, driving_direction=args.direction,
                                  expected_frame_rate=None if args.any_frame_rate else HIGHD_FRAME_RATE)
-            source = {"format": "highD", "path": str(args.highd), "recordings": args.recordings,
+            source = {"format": "highD", "path": str(highd), "recordings": recordings,
                       "driving_direction": args.direction}
         else:
             from hybrid.data.recorded.ngsim import read_ngsim
 
-            dataset = read_ngsim(args.ngsim if len(args.ngsim) > 1 else args.ngsim[0], location=args.location)
-            source = {"format": "NGSIM", "paths": [str(p) for p in args.ngsim], "location": args.location}
+            dataset = read_ngsim(ngsim if len(ngsim) > 1 else ngsim[0], location=args.location)
+            source = {"format": "NGSIM", "paths": [str(p) for p in ngsim], "location": args.location}
     except FrameRateError as err:
-        return fail(f"{err} (on the command line: --any-frame-rate)")
-    except (FileNotFoundError, ValueError) as err:
-        return fail(err)
+        raise ValueError(f"{err} (on the command line: --any-frame-rate)") from None
     if dataset.n_episodes == 0:
-        return fail("the recording holds no episode long enough to use (see its import summary)")
-    from hybrid.study.recorded_fit import dataset_posterior, fit_recorded, manoeuvre_evaluation
-    from hybrid.study.recorded_report import write_recorded_report
+        raise ValueError(f"{source.get('path') or source.get('paths')}: the recording holds no episode long enough "
+                         "to use (see its import summary)")
+    return dataset, source
 
-    print(f"read {dataset!r}")
-    try:
-        model, report = fit_recorded(dataset, args.objective, args.window, args.max_windows, args.steps,
-                                     args.batch_size, args.polish_steps, args.seed)
-    except ValueError as err:
-        return fail(err)
-    print(f"fitted ({report.objective}) on {report.n_windows} windows of {report.window_frames} frames in "
-          f"{report.seconds:.1f} s, final loss {report.final_loss:.3f}, likelihood temperature "
-          f"{model.likelihood_temperature:.3g}")
-    filtered, smoothed = dataset_posterior(model, dataset, likelihood_temperature=args.likelihood_temperature)
-    detections, _, evaluation = manoeuvre_evaluation(dataset, np.argmax(filtered, axis=1), model.graph.n_modes)
-    summary = write_recorded_report(args.out, dataset, model, report, filtered, smoothed, detections, evaluation,
-                                    max_figures=args.max_figures, posterior_format=args.posterior_format,
-                                    source=source, likelihood_temperature=args.likelihood_temperature)
+
+def _check_recorded_args(args) -> str | None:
+    if args.ngsim is not None and (args.recordings is not None or args.direction is not None):
+        return "--recordings and --direction select highD recordings; NGSIM takes --location"
+    return None
+
+
+def _print_evaluation(summary: dict, out) -> None:
     ev = summary["evaluation"]
     mean = ev["mean_anticipation_time"]
     rate = ev["false_alarms_per_hour"]
     print(f"lane changes: {ev['n_lane_changes']}, detected {ev['n_detected']}, mean anticipation "
           f"{'n/a' if mean is None else f'{mean:.2f} s'}, false alarms {ev['false_alarms']} "
           f"({'n/a' if rate is None else f'{rate:.2f}'} per hour of lane keeping)")
-    print(f"wrote {args.out} (summary: {summary['files']['summary']})")
+    print(f"wrote {out} (summary: {summary['files']['summary']})")
+
+
+def _fit_recorded(args) -> int:
+    if (message := _check_recorded_args(args)) is not None:
+        return _fail(message)
+    if args.test is not None and args.ngsim is None and len(args.test) > 1:
+        return _fail("--test takes one highD path (a folder, a recording's file or its prefix) with --highd")
+    if args.test is None and args.test_recordings is not None:
+        return _fail("--test-recordings selects recordings of --test")
+    from hybrid.study.recorded_report import check_output_folder
+
+    try:
+        out = check_output_folder(args.out)
+        dataset, source = _read_recorded(args, args.highd, args.ngsim, args.recordings)
+        test = None
+        if args.test is not None:
+            highd_test = args.test[0] if args.highd is not None else None
+            test, test_source = _read_recorded(args, highd_test, args.test if args.ngsim is not None else None,
+                                               args.test_recordings)
+    except (FileNotFoundError, ValueError) as err:
+        return _fail(err)
+    from hybrid.study.apply import _copy, report_posterior
+    from hybrid.study.recorded_fit import fit_recorded
+
+    print(f"read {dataset!r}")
+    try:
+        model, report = fit_recorded(dataset, args.objective, args.window, args.max_windows, args.steps,
+                                     args.batch_size, args.polish_steps, args.seed)
+    except ValueError as err:
+        return _fail(err)
+    print(f"fitted ({report.objective}) on {report.n_frames} frames ({100 * report.share_of_frames:.1f} %, "
+          f"{report.sampler}) in {report.n_windows} windows of {report.window_frames} frames, "
+          f"{report.n_lane_changes} of {report.n_lane_changes_total} lane changes, in {report.seconds:.1f} s, final "
+          f"loss {report.final_loss:.3f}, likelihood temperature {model.likelihood_temperature:.3g}")
+    options = dict(fit_report=report, likelihood_temperature=args.likelihood_temperature,
+                   min_alert_duration=args.min_alert_duration, max_figures=args.max_figures,
+                   posterior_format=args.posterior_format)
+    if test is None:
+        summary = report_posterior(model, dataset, out, save_model=True, evaluated_on="training", source=source,
+                                   **options)
+    else:
+        print(f"test {test!r}")
+        out.mkdir(parents=True, exist_ok=True)
+        model_path = model.save(out / "model.npz")
+        on_test = _copy(model)
+        on_test.config = model.config._replace(road=test.road)
+        training = {"episodes": dataset.n_episodes, "frames": dataset.n_frames, "source": source}
+        summary = report_posterior(on_test, test, out, model_path=model_path, evaluated_on="test",
+                                   training=training, source=test_source, **options)
+    _print_evaluation(summary, out)
+    return 0
+
+
+def _apply(args) -> int:
+    if (message := _check_recorded_args(args)) is not None:
+        return _fail(message)
+    from hybrid.study.apply import apply_model, load_model
+    from hybrid.study.recorded_report import check_output_folder
+
+    try:
+        out = check_output_folder(args.out)
+        model_path = args.model / "model.npz" if args.model.is_dir() else args.model
+        model = load_model(model_path)
+        dataset, source = _read_recorded(args, args.highd, args.ngsim, args.recordings)
+    except (FileNotFoundError, ValueError) as err:
+        return _fail(err)
+    print(f"read {dataset!r}")
+    summary = apply_model(model, dataset, out, likelihood_temperature=args.likelihood_temperature,
+                          min_alert_duration=args.min_alert_duration, max_figures=args.max_figures,
+                          posterior_format=args.posterior_format, source=source, model_path=model_path)
+    _print_evaluation(summary, out)
     return 0
 
 
@@ -213,6 +275,7 @@ def build_parser() -> argparse.ArgumentParser:
     _add_drive(sub)
     _add_simulate(sub)
     _add_fit_recorded(sub)
+    _add_apply(sub)
     _add_reproduce(sub)
     return parser
 
@@ -264,44 +327,88 @@ def _add_simulate(sub) -> None:
     simulate.set_defaults(run=_simulate)
 
 
+def _add_recorded_source(parser) -> None:
+    """The import options of ``fit-recorded`` and ``apply``."""
+    source = parser.add_mutually_exclusive_group(required=True)
+    source.add_argument("--highd", type=Path, help="highD folder, one of a recording's files, or its prefix")
+    source.add_argument("--ngsim", type=Path, nargs="+", help="NGSIM trajectory file(s) or folder")
+    parser.add_argument("--recordings", type=int, nargs="+", default=None,
+                        help="highD: recording numbers to read from a folder (default all)")
+    parser.add_argument("--direction", type=int, choices=(1, 2), default=None,
+                        help="highD: drivingDirection to read (1 upper, 2 lower; default both)")
+    parser.add_argument("--any-frame-rate", action="store_true",
+                        help="highD: accept a frameRate other than 25 Hz (e.g. an exported simulated dataset)")
+    parser.add_argument("--location", default=None, help="NGSIM: us-101 or i-80")
+
+
+def _add_posterior_report(parser) -> None:
+    """The posterior and report options of ``fit-recorded`` and ``apply``."""
+    parser.add_argument("--likelihood-temperature", type=_positive(float), default=None,
+                        help="divide each step's dynamics log likelihood by this in the posterior (default: the "
+                             "temperature fitted from the training residuals; 1: steps counted as independent; "
+                             "larger trusts the motion less against the guard)")
+    parser.add_argument("--min-alert-duration", type=_non_negative, default=0.2,
+                        help="shortest alert [s]: shorter runs of a mode other than KEEP read as KEEP (0: none)")
+    parser.add_argument("--max-figures", type=int, default=12, help="most posterior-trace figures written")
+    parser.add_argument("--posterior-format", choices=("parquet", "csv"), default="parquet",
+                        help="file format of the per-frame posterior")
+
+
+def _non_negative(text):
+    try:
+        value = float(text)
+    except ValueError as err:
+        raise argparse.ArgumentTypeError(f"expected a number, got {text!r}") from err
+    if not (value >= 0 and math.isfinite(value)):
+        raise argparse.ArgumentTypeError(f"expected a finite value >= 0, got {text!r}")
+    return value
+
+
 def _add_fit_recorded(sub) -> None:
     """``fit-recorded``: a model fitted to a highD or NGSIM recording, and its files."""
     recorded = sub.add_parser(
         "fit-recorded",
         help="import a highD or NGSIM recording, fit a hybrid model, write posteriors, figures and a summary",
-        description="Import recorded traffic, fit a HybridModel on windows of it (supervised on the recorded "
+        description="Import recorded traffic, fit a HybridModel on every frame of it (supervised on the recorded "
         "KEEP/CHANGE labels by default, or latent), and write to --out: model.npz, the per-frame posterior, "
-        "lane_changes.csv, posterior traces around lane changes (figures/), anticipation.png, summary.json and "
-        "summary.md.",
+        "lane_changes.csv, operating_curve.csv, posterior traces around lane changes (figures/), anticipation.png, "
+        "summary.json and summary.md; with --test, of other recordings than the ones fitted on.",
     )
-    source = recorded.add_mutually_exclusive_group(required=True)
-    source.add_argument("--highd", type=Path, help="highD folder, one of a recording's files, or its prefix")
-    source.add_argument("--ngsim", type=Path, nargs="+", help="NGSIM trajectory file(s) or folder")
-    recorded.add_argument("--recordings", type=int, nargs="+", default=None,
-                          help="highD: recording numbers to read from a folder (default all)")
-    recorded.add_argument("--direction", type=int, choices=(1, 2), default=None,
-                          help="highD: drivingDirection to read (1 upper, 2 lower; default both)")
-    recorded.add_argument("--any-frame-rate", action="store_true",
-                          help="highD: accept a frameRate other than 25 Hz (e.g. an exported simulated dataset)")
-    recorded.add_argument("--location", default=None, help="NGSIM: us-101 or i-80")
+    _add_recorded_source(recorded)
+    recorded.add_argument("--test", type=Path, nargs="+", default=None,
+                          help="recordings to report on (same format as --highd / --ngsim) instead of the ones "
+                               "fitted on")
+    recorded.add_argument("--test-recordings", type=int, nargs="+", default=None,
+                          help="highD: recording numbers to read from the --test folder (default all)")
     recorded.add_argument("--objective", choices=("supervised", "latent"), default="supervised",
                           help="supervised on the recorded labels (KEEP -> CHANGE allowed), or latent (modes "
                           "summed out, PREPARE before CHANGE)")
     recorded.add_argument("--window", type=_positive(float), default=8.0, help="fitting window [s]")
-    recorded.add_argument("--max-windows", type=_positive(int), default=64, help="most windows fitted on")
+    recorded.add_argument("--max-windows", type=_positive(int), default=None,
+                          help="fit on a balanced sample of this many windows (default: windows tiling every frame)")
     recorded.add_argument("--steps", type=_positive(int), default=200, help="Adam steps")
     recorded.add_argument("--polish-steps", type=int, default=20, help="L-BFGS iterations after Adam (0: none)")
     recorded.add_argument("--batch-size", type=_positive(int), default=16, help="windows per Adam step")
     recorded.add_argument("--seed", type=int, default=0, help="seed of the windows and minibatches")
-    recorded.add_argument("--likelihood-temperature", type=_positive(float), default=None,
-                          help="divide each step's dynamics log likelihood by this in the posterior (default: the "
-                               "temperature fitted from the training residuals; 1: steps counted as independent; "
-                               "larger trusts the motion less against the guard)")
-    recorded.add_argument("--max-figures", type=int, default=12, help="most posterior-trace figures written")
-    recorded.add_argument("--posterior-format", choices=("parquet", "csv"), default="parquet",
-                          help="file format of the per-frame posterior")
+    _add_posterior_report(recorded)
     recorded.add_argument("--out", type=Path, default=Path("results/fit-recorded"), help="output folder")
     recorded.set_defaults(run=_fit_recorded)
+
+
+def _add_apply(sub) -> None:
+    """``apply``: a fitted model's posterior on other recordings, without fitting."""
+    apply = sub.add_parser(
+        "apply",
+        help="apply a fitted model (fit-recorded's model.npz) to a highD or NGSIM recording, without fitting",
+        description="Import recorded traffic, compute a fitted HybridModel's mode posterior on every frame and "
+        "write to --out: the per-frame posterior, lane_changes.csv, operating_curve.csv, posterior traces around "
+        "lane changes (figures/), anticipation.png, summary.json and summary.md.",
+    )
+    apply.add_argument("--model", type=Path, required=True, help="model.npz (or the folder holding it)")
+    _add_recorded_source(apply)
+    _add_posterior_report(apply)
+    apply.add_argument("--out", type=Path, default=Path("results/apply"), help="output folder")
+    apply.set_defaults(run=_apply)
 
 
 def _add_reproduce(sub) -> None:

@@ -6,24 +6,34 @@ its mode posterior on every frame, and the per-manoeuvre evaluation of that post
   CHANGE from the labelled onsets; no label leads into PREPARE, so the fit drives its probability toward zero.
   The latent fit sums the modes out (labels unused) on the study's graph, where a change must pass through
   PREPARE, so the fit has to find a PREPARE phase in the motion before each change itself.
-* Windows: the batched fit needs episodes of one length, so the fit sees windows of ``window`` frames cut from the
-  episodes: one around each lane change (its first frame in the new lane at 60 % of the window, moved to stay
-  inside the episode), then non-overlapping tiles of every episode from its start, drawn at random (``seed``) to
-  fill ``max_windows``. Episodes shorter than a window are not fitted on.
+* Windows: the batched fit needs episodes of one length, so the fit sees windows of ``window`` seconds cut from
+  the episodes. By default (``max_windows=None``) they tile every episode (``tiling_windows``): consecutive
+  windows share one frame, so every step of the recording is fitted on exactly once, and an episode's last window
+  (or an episode shorter than a window) is padded by repeating its last frame with weight 0 on the padded steps.
+  With ``max_windows``, a balanced sample (``training_windows``): windows around lane changes (the first frame in
+  the new lane at 60 % of the window, moved to stay inside the episode), at most half of ``max_windows`` of them
+  drawn at random (``seed``) when lane-keeping tiles can fill the rest, then non-overlapping tiles of the episodes
+  from their starts; episodes shorter than a window are left out. ``FitReport`` says how many frames and lane
+  changes the fit saw.
 * Posterior on whole episodes: episodes are padded to a multiple of ``bucket`` frames (repeating the last frame,
   with weight 0 on the padded steps, so their likelihoods are 1 for every mode) and run in batches of
   ``batch_size``: the filtered and smoothed probabilities of the real frames are those of the unpadded episode,
   and the number of compiled shapes stays small. Frame ``k`` carries the posterior of the mode that drove the step
   from frame ``k`` to ``k + 1`` (the filter uses the data up to frame ``k + 1``: one frame of look-ahead); an
   episode's last frame repeats the one before.
-* Evaluation (``hybrid.metrics.manoeuvres``): the prediction is the most probable mode of the filter (causal); a
-  lane change is detected when an alert (any mode but KEEP) is on at its lane exit or ends at most ``tolerance``
-  before it, and its anticipation time is the exit time minus the alert's start; false alarms are alerts during
-  recorded KEEP that no lane exit follows, per hour of KEEP.
+* Evaluation (``hybrid.metrics.manoeuvres``, ``hybrid.metrics.alerts``): the prediction is the most probable mode
+  of the filter (causal); an alert is a run of predictions other than KEEP lasting at least
+  ``min_alert_duration`` seconds (shorter runs read as KEEP); a lane change is detected when an alert is on at
+  its lane exit or ends at most ``tolerance`` before it, and its anticipation time is the exit time minus the
+  alert's start; false alarms are alerts starting during recorded KEEP that no lane exit follows, per hour (and
+  per 10 minutes) of KEEP, counted by the ego's speed and the time since its last lane change where they start
+  (``false_alarm_breakdown``). ``operating_curves`` sweeps a threshold on ``1 - P(KEEP)`` of the filtered and
+  the smoothed posterior (``hybrid.metrics.operating_curve``).
 """
 
 from __future__ import annotations
 
+import itertools
 import math
 from typing import NamedTuple
 
@@ -37,10 +47,21 @@ from hybrid.models.hybrid_model import HybridModel
 OBJECTIVES = (SUPERVISED, LATENT)
 
 
+SPEED_BINS = (5.0, 15.0)
+"""Ego speeds [m/s] that split the false alarms: below 5, 5 to 15, 15 and above."""
+
+SINCE_CHANGE_BINS = (3.0, 10.0)
+"""Seconds since the vehicle's last lane change that split the false alarms: below 3, 3 to 10, 10 and above or
+none before."""
+
+
 class FitReport(NamedTuple):
     """How the model was fitted: ``objective``, ``window_frames``, ``n_windows``, ``n_lane_change_windows``,
-    ``episodes_too_short`` (shorter than a window), ``n_steps``, ``final_loss`` (mean negative log-likelihood
-    per step), ``seconds``."""
+    ``episodes_too_short`` (shorter than a window and left out; 0 when tiling), ``n_steps`` (optimiser steps),
+    ``final_loss`` (mean negative log-likelihood per step), ``seconds``, then what the fit saw: ``sampler``
+    (``"every frame"`` or ``"balanced sample"``), ``n_frames`` (distinct frames of the recording in a window),
+    ``share_of_frames`` (of all the recording's frames), ``n_lane_changes`` (distinct lane changes with a frame in
+    a window) and ``n_lane_changes_total`` (in the recording)."""
 
     objective: str
     window_frames: int
@@ -50,6 +71,11 @@ class FitReport(NamedTuple):
     n_steps: int
     final_loss: float
     seconds: float
+    sampler: str = ""
+    n_frames: int = 0
+    share_of_frames: float = float("nan")
+    n_lane_changes: int = 0
+    n_lane_changes_total: int = 0
 
 
 def recorded_model(dataset, objective: str = SUPERVISED) -> HybridModel:
@@ -61,7 +87,8 @@ def recorded_model(dataset, objective: str = SUPERVISED) -> HybridModel:
 
 
 def training_windows(dataset, window_frames: int, max_windows: int, seed: int = 0) -> tuple[np.ndarray, int]:
-    """First rows ``[W]`` of the fitting windows (module docstring) and how many hold a lane change."""
+    """First rows ``[W]`` of a balanced sample of ``max_windows`` fitting windows (module docstring) and how many
+    are around a lane change (the first ones)."""
     if not (isinstance(window_frames, int) and window_frames >= 3):
         raise ValueError(f"window_frames must be an int >= 3, got {window_frames!r}")
     if not (isinstance(max_windows, int) and max_windows >= 1):
@@ -92,7 +119,9 @@ def training_windows(dataset, window_frames: int, max_windows: int, seed: int = 
         or [np.zeros(0, np.int64)]
     ).astype(np.int64)
     rng = np.random.default_rng(seed)
-    around = around[:max_windows] if len(around) <= max_windows else np.sort(rng.choice(around, max_windows, False))
+    # balance: lane-change windows fill at most half the sample when lane-keeping tiles can fill the rest
+    cap = max(max_windows - len(tiles), -(-max_windows // 2))
+    around = around if len(around) <= cap else np.sort(rng.choice(around, cap, False))
     room = max_windows - len(around)
     if room and len(tiles):
         tiles = np.sort(rng.choice(tiles, min(room, len(tiles)), replace=False))
@@ -101,16 +130,61 @@ def training_windows(dataset, window_frames: int, max_windows: int, seed: int = 
     return np.concatenate([around, tiles]), len(around)
 
 
-def _gather(arrays, starts, length):
-    index = starts[:, None] + np.arange(length)[None, :]
+def tiling_windows(dataset, window_frames: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """``(starts, first_new, n_real)``, each ``[W]``: windows of ``window_frames`` frames tiling every episode so
+    that each step (frame ``k`` to ``k + 1``) counts in exactly one window.
+
+    Consecutive windows of an episode share one frame; an episode's last window ends at the episode's end and
+    counts only its steps from ``first_new`` on (the earlier ones are the previous window's). An episode shorter
+    than a window has one window whose first ``n_real`` frames are the episode's (the rest padding). Episodes of
+    one frame have no step and no window.
+    """
+    if not (isinstance(window_frames, int) and window_frames >= 3):
+        raise ValueError(f"window_frames must be an int >= 3, got {window_frames!r}")
+    starts, first_new, n_real = [], [], []
+    for first, end in itertools.pairwise(dataset.episode_bounds.tolist()):
+        length = end - first
+        if length < 2:
+            continue
+        if length <= window_frames:
+            starts.append(first), first_new.append(0), n_real.append(length)
+            continue
+        tiles = np.arange(first, end - window_frames + 1, window_frames - 1).tolist()
+        starts += tiles
+        first_new += [0] * len(tiles)
+        covered_to = tiles[-1] + window_frames - 1  # the last frame covered so far
+        if covered_to < end - 1:
+            starts.append(end - window_frames)
+            first_new.append(covered_to - (end - window_frames))
+        n_real += [window_frames] * (len(starts) - len(n_real))
+    return tuple(np.asarray(a, np.int64) for a in (starts, first_new, n_real))
+
+
+def _gather(arrays, starts, n_real, length):
+    index = starts[:, None] + np.minimum(np.arange(length)[None, :], n_real[:, None] - 1)
     return [a[index] for a in arrays]
+
+
+def window_coverage(dataset, starts, n_real) -> tuple[int, int, int]:
+    """Distinct frames in the windows, distinct lane changes with a frame in them, lane changes in ``dataset``."""
+    covered = np.zeros(dataset.n_frames + 1, np.int64)
+    np.add.at(covered, starts, 1)
+    np.add.at(covered, starts + n_real, -1)
+    covered = np.cumsum(covered[:-1]) > 0
+    change = dataset.frames.get("lane_change_id")
+    if change is None:
+        return int(covered.sum()), 0, 0
+    episode, change = np.asarray(dataset.frames["episode"]), np.asarray(change)
+    pairs = np.unique(np.stack([episode, change])[:, change >= 0], axis=1)
+    seen = np.unique(np.stack([episode, change])[:, covered & (change >= 0)], axis=1)
+    return int(covered.sum()), int(seen.shape[1]), int(pairs.shape[1])
 
 
 def fit_recorded(
     dataset,
     objective: str = SUPERVISED,
     window: float = 8.0,
-    max_windows: int = 64,
+    max_windows: int | None = None,
     n_steps: int = 200,
     batch_size: int = 16,
     polish_steps: int = 20,
@@ -123,7 +197,8 @@ def fit_recorded(
         objective: ``"supervised"`` (recorded labels, KEEP -> CHANGE allowed) or ``"latent"`` (modes summed out,
             PREPARE before CHANGE).
         window: window length [s].
-        max_windows: most windows fitted on.
+        max_windows: None (default) fits on every frame (``tiling_windows``); a number fits on a balanced sample
+            of that many windows (``training_windows``).
         n_steps, batch_size, polish_steps: as ``hybrid.core.fitting.fit`` (Adam steps, windows per step, L-BFGS
             iterations at the end).
         seed: windows drawn and minibatches.
@@ -135,25 +210,53 @@ def fit_recorded(
         raise ValueError(f"window must be a positive number of seconds, got {window!r}")
     model = recorded_model(dataset, objective)
     window_frames = max(3, round(window / dataset.dt))
-    starts, n_around = training_windows(dataset, window_frames, max_windows, seed)
     lengths = dataset.episodes["n_frames"]
-    too_short = int(np.sum(lengths < window_frames))
-    if not len(starts):
-        raise ValueError(
-            f"no episode is as long as a window of {window:g} s ({window_frames} frames; the longest has "
-            f"{int(lengths.max()) if len(lengths) else 0}); pass a shorter window"
-        )
+    if max_windows is None:
+        window_frames = min(window_frames, max(3, int(np.max(lengths, initial=0))))  # no window of padding only
+        starts, first_new, n_real = tiling_windows(dataset, window_frames)
+        too_short, sampler = 0, "every frame"
+        change = dataset.frames.get("lane_change_id")
+        n_around = 0 if change is None else int(np.sum(
+            [np.any(np.asarray(change)[s : s + n] >= 0) for s, n in zip(starts, n_real, strict=True)]))
+        if not len(starts):
+            raise ValueError("no episode has two frames to fit on")
+    else:
+        starts, n_around = training_windows(dataset, window_frames, max_windows, seed)
+        n_real = np.full(len(starts), window_frames, np.int64)
+        first_new = np.zeros(len(starts), np.int64)
+        too_short, sampler = int(np.sum(lengths < window_frames)), "balanced sample"
+        if not len(starts):
+            raise ValueError(
+                f"no episode is as long as a window of {window:g} s ({window_frames} frames; the longest has "
+                f"{int(lengths.max()) if len(lengths) else 0}); pass a shorter window"
+            )
     ego, positions, velocities, present = feature_inputs(dataset)
     labels = np.asarray(dataset.frames["label"], np.int32)
     ego, positions, velocities, present, labels = _gather((ego, positions, velocities, present, labels), starts,
-                                                          window_frames)
+                                                          n_real, window_frames)
     train = model.episodes(ego, positions, velocities, present, labels)
-    model.fit(train, objective=objective, n_steps=int(n_steps), batch_size=int(batch_size),
-              polish_steps=int(polish_steps), eval_every=max(1, min(10, int(n_steps))),
+    offset = np.arange(window_frames)[None, :]
+    counted_steps = (offset[:, :-1] >= first_new[:, None]) & (offset[:, 1:] < n_real[:, None])
+    # each frame once: a window's first frame is the previous window's last unless it starts its episode
+    frame_from = np.where(first_new > 0, first_new + 1, (~np.isin(starts, dataset.episode_bounds[:-1])).astype(int))
+    real = (offset < n_real[:, None]) & (offset >= frame_from[:, None])
+    windows_overlap = not (real.all() and counted_steps.all())
+    if windows_overlap:
+        import jax.numpy as jnp
+
+        from hybrid.core.features import fit_normaliser
+
+        train = train._replace(weights=jnp.asarray(counted_steps, jnp.float32))
+        model.normaliser = fit_normaliser(np.asarray(train.features)[real])  # each frame of the recording once
+    model.fit(train, objective=objective, refit_normaliser=not windows_overlap, n_steps=int(n_steps),
+              batch_size=int(batch_size), polish_steps=int(polish_steps), eval_every=max(1, min(10, int(n_steps))),
               seed=seed)
     history = model.history
+    n_frames, n_changes, n_changes_total = window_coverage(dataset, starts, n_real)
     report = FitReport(objective, int(window_frames), len(starts), int(n_around), too_short, int(n_steps),
-                       float(history.train_loss[-1]) if history.train_loss else float("nan"), float(history.seconds))
+                       float(history.train_loss[-1]) if history.train_loss else float("nan"), float(history.seconds),
+                       sampler, n_frames, n_frames / dataset.n_frames if dataset.n_frames else float("nan"),
+                       n_changes, n_changes_total)
     return model, report
 
 
@@ -201,33 +304,131 @@ def dataset_posterior(model: HybridModel, dataset, batch_size: int = 32, bucket:
 
 
 def manoeuvre_evaluation(dataset, prediction, n_modes: int, tolerance: float | None = None,
-                         max_horizon: float | None = None):
+                         max_horizon: float | None = None, min_alert_duration: float | None = None):
     """``(detections, alarms, summary)``: per lane change (with an observed lane exit) whether and how early the
-    ``prediction [N]`` announced it, the false alarms, and ``hybrid.metrics.manoeuvre_summary`` plus counts."""
+    ``prediction [N]`` announced it with alerts of at least ``min_alert_duration`` [s] (default
+    ``hybrid.metrics.DEFAULT_MIN_ALERT_DURATION``), the false alarms, and ``hybrid.metrics.manoeuvre_summary`` plus
+    counts, false alarms per 10 min and ``false_alarm_breakdown``."""
     from hybrid.metrics import (
         DEFAULT_MAX_HORIZON,
+        DEFAULT_MIN_ALERT_DURATION,
         DEFAULT_TOLERANCE,
         detect_lane_changes,
         false_alarms,
         manoeuvre_summary,
+        suppress_short_alerts,
     )
 
     tolerance = DEFAULT_TOLERANCE if tolerance is None else tolerance
     max_horizon = DEFAULT_MAX_HORIZON if max_horizon is None else max_horizon
+    min_alert_duration = DEFAULT_MIN_ALERT_DURATION if min_alert_duration is None else min_alert_duration
     changes = dataset_lane_changes(dataset)
+    all_changes = changes
     observed = np.isfinite(changes["lane_exit_time"])
     changes = {key: np.asarray(v)[observed] for key, v in changes.items()}
     frames = dataset.frames
+    alerts = suppress_short_alerts(frames["time"], prediction, min_duration=min_alert_duration,
+                                   episode=frames["episode"], n_modes=n_modes)
     common = dict(episode=frames["episode"], exit_episode=changes["episode"], max_horizon=max_horizon,
                   n_modes=n_modes)
-    detections = detect_lane_changes(frames["time"], prediction, changes["lane_exit_time"], tolerance=tolerance,
+    detections = detect_lane_changes(frames["time"], alerts, changes["lane_exit_time"], tolerance=tolerance,
                                      **common)
     for key in ("episode", "index_in_episode", "direction", "lane_exit_time", "lane_crossing_time", "onset_time"):
         detections.insert(len(detections.columns), key, changes[key])
-    alarms = false_alarms(frames["time"], prediction, frames["label"], changes["lane_exit_time"], **common)
+    alarms = false_alarms(frames["time"], alerts, frames["label"], changes["lane_exit_time"], **common)
     summary = manoeuvre_summary(detections, alarms)
     summary["n_detected"] = int(detections["detected"].sum())
     summary["lane_exits_not_observed"] = int(np.sum(~observed))
     summary["tolerance"] = float(tolerance)
     summary["max_horizon"] = float(max_horizon)
+    summary["min_alert_duration"] = float(min_alert_duration)
+    summary["false_alarms_per_10min"] = float(alarms.per_hour) / 6.0
+    summary["alerts"] = int(alarms.alert_count)
+    summary["alerts_removed_as_too_short"] = _run_count(np.asarray(prediction) != 0, frames["episode"]) - \
+        int(alarms.alert_count)
+    change_time = np.where(np.isfinite(all_changes["lane_crossing_time"]), all_changes["lane_crossing_time"],
+                           all_changes["lane_exit_time"])
+    summary["false_alarm_breakdown"] = false_alarm_breakdown(
+        frames["time"], ego_speed(dataset), frames["episode"], alarms.start_index, all_changes["episode"],
+        change_time)
     return detections, alarms, summary
+
+
+def _run_count(on: np.ndarray, episode) -> int:
+    """Runs of ``on`` frames, a run broken at every episode boundary."""
+    episode = np.asarray(episode)
+    start = on & np.r_[True, ~on[:-1] | (episode[1:] != episode[:-1])] if on.size else on
+    return int(np.sum(start))
+
+
+def ego_speed(dataset) -> np.ndarray:
+    """``[N]`` the ego's speed [m/s] per frame (the norm of its velocity)."""
+    return np.hypot(np.asarray(dataset.frames["ego_vx"], np.float64), np.asarray(dataset.frames["ego_vy"], np.float64))
+
+
+def false_alarm_breakdown(time, speed, episode, start_index, change_episode, change_time) -> dict:
+    """Where false alarms start: counts by the ego's speed and by the time since its last lane change.
+
+    Args:
+        time: ``[N]`` frame times [s]; ``speed``: ``[N]`` ego speed [m/s]; ``episode``: ``[N]`` episode ids.
+        start_index: ``[A]`` first frame of each false alarm.
+        change_episode, change_time: ``[C]`` the episode and time [s] of every lane change (its lane crossing);
+            NaN times are ignored.
+
+    Returns:
+        ``{"by_speed": {"< 5 m/s": n, "5-15 m/s": n, ">= 15 m/s": n}, "by_time_since_lane_change": {"< 3 s": n,
+        "3-10 s": n, ">= 10 s or none": n}}`` with the bins of ``SPEED_BINS`` and ``SINCE_CHANGE_BINS``.
+    """
+    start = np.asarray(start_index, np.int64)
+    time = np.asarray(time, np.float64)
+    speed_at = np.asarray(speed, np.float64)[start]
+    lo, hi = SPEED_BINS
+    by_speed = {f"< {lo:g} m/s": int(np.sum(speed_at < lo)),
+                f"{lo:g}-{hi:g} m/s": int(np.sum((speed_at >= lo) & (speed_at < hi))),
+                f">= {hi:g} m/s": int(np.sum(speed_at >= hi))}
+    change_episode = np.asarray(change_episode)
+    change_time = np.asarray(change_time, np.float64)
+    since = np.full(start.shape[0], np.inf)
+    for i, row in enumerate(start):
+        before = change_time[(change_episode == np.asarray(episode)[row]) & (change_time <= time[row])]
+        if before.size:
+            since[i] = time[row] - before.max()
+    lo, hi = SINCE_CHANGE_BINS
+    by_since = {f"< {lo:g} s": int(np.sum(since < lo)), f"{lo:g}-{hi:g} s": int(np.sum((since >= lo) & (since < hi))),
+                f">= {hi:g} s or none": int(np.sum(since >= hi))}
+    return {"by_speed": by_speed, "by_time_since_lane_change": by_since}
+
+
+def operating_curves(dataset, filtered, smoothed, min_alert_duration: float | None = None,
+                     tolerance: float | None = None, max_horizon: float | None = None):
+    """``(curve, headline)``: ``hybrid.metrics.operating_curve`` of ``1 - P(KEEP)`` for the ``filtered`` and the
+    ``smoothed`` posterior ``[N, K]`` (one table, a ``posterior`` column first), and per posterior the
+    anticipation [s] at 1 false alarm per 10 min and the false alarms per 10 min at 95 % detection."""
+    import pandas as pd
+
+    from hybrid.metrics import (
+        DEFAULT_MAX_HORIZON,
+        DEFAULT_MIN_ALERT_DURATION,
+        DEFAULT_TOLERANCE,
+        anticipation_at_false_alarm_rate,
+        false_alarms_at_detection_rate,
+        operating_curve,
+    )
+
+    changes = dataset_lane_changes(dataset)
+    observed = np.isfinite(changes["lane_exit_time"])
+    frames = dataset.frames
+    options = dict(episode=frames["episode"], exit_episode=np.asarray(changes["episode"])[observed],
+                   min_duration=DEFAULT_MIN_ALERT_DURATION if min_alert_duration is None else min_alert_duration,
+                   tolerance=DEFAULT_TOLERANCE if tolerance is None else tolerance,
+                   max_horizon=DEFAULT_MAX_HORIZON if max_horizon is None else max_horizon)
+    tables, headline = [], {}
+    for name, posterior in (("filtered", filtered), ("smoothed", smoothed)):
+        not_keep = np.clip(1.0 - np.asarray(posterior, np.float64)[:, 0], 0.0, 1.0)
+        curve = operating_curve(frames["time"], not_keep, frames["label"],
+                                np.asarray(changes["lane_exit_time"])[observed], **options)
+        curve.insert(0, "posterior", name)
+        tables.append(curve)
+        headline[name] = {"anticipation_at_1_false_alarm_per_10min": anticipation_at_false_alarm_rate(curve, 1.0),
+                          "false_alarms_per_10min_at_95_detection": false_alarms_at_detection_rate(curve, 0.95)}
+    return pd.concat(tables, ignore_index=True), headline

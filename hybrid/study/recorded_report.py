@@ -1,12 +1,16 @@
-"""The files of a fit on recorded data (``hybrid-intent fit-recorded``): model, per-frame posterior, per-manoeuvre
-table, posterior traces around lane changes, the anticipation figure and a summary in JSON and Markdown.
+"""The files of a model's posterior on recorded data (``hybrid-intent fit-recorded`` and ``hybrid-intent apply``):
+model, per-frame posterior, per-manoeuvre table, operating curve, posterior traces around lane changes, the
+anticipation figure and a summary in JSON and Markdown.
 
 ``write_recorded_report(out, dataset, model, fit_report, ...)`` writes, all atomically:
 
-* ``model.npz``: the fitted ``HybridModel`` (``HybridModel.load`` reads it).
-* ``posterior.parquet`` (or ``posterior.csv``): one row per frame: ``episode, frame, time`` [s], ``label`` (the
-  recorded KEEP/CHANGE), ``lane_change_id``, ``filtered_<MODE>`` and ``smoothed_<MODE>`` for each mode, and
-  ``predicted`` (the filter's most probable mode, what the evaluation scores); see ``hybrid.study.recorded_fit``.
+* ``model.npz``: the fitted ``HybridModel`` (``HybridModel.load`` reads it); not with ``save_model=False``
+  (``apply``, which names the model file it read instead).
+* ``posterior.parquet`` (or ``posterior.csv``): one row per frame: ``episode, frame`` (index within the episode),
+  ``time`` [s], ``recording_id, track_id, recording_frame`` (the recording's own ids and frame number: highD's
+  recording id, track id and frame; NGSIM's file index, Vehicle_ID and Frame_ID), ``label`` (the recorded
+  KEEP/CHANGE), ``lane_change_id``, ``filtered_<MODE>`` and ``smoothed_<MODE>`` for each mode, and ``predicted``
+  (the filter's most probable mode, before the shortest-alert rule); see ``hybrid.study.recorded_fit``.
 * ``lane_changes.csv``: one row per lane change with an observed lane exit: ``episode, index_in_episode,
   direction`` (+1 left), ``onset_time, lane_crossing_time, lane_exit_time`` [s], ``detected``,
   ``alert_start_time`` and ``anticipation_time`` [s] (NaN when missed).
@@ -14,8 +18,12 @@ table, posterior traces around lane changes, the anticipation figure and a summa
   ``before`` seconds before to ``after`` seconds after each lane exit, shaded by the recorded mode, the exit
   marked; at most ``max_figures`` (lane changes in table order).
 * ``anticipation.png``: the anticipation time of every lane change, detected vs missed.
+* ``operating_curve.csv``: ``hybrid.study.recorded_fit.operating_curves``, when given: per posterior (filtered,
+  smoothed) and threshold on ``1 - P(KEEP)``, the detection rate, anticipation and false alarms per 10 min.
 * ``summary.json`` and ``summary.md``: lane changes, detected, detection rate, mean and median anticipation [s],
-  false alarms and false alarms per hour of recorded KEEP, the fit, the import summary, and the files written.
+  false alarms per hour and per 10 min of recorded KEEP and where they start (ego speed, time since a lane
+  change), the operating curve's two headline numbers, the fit (and how many frames and lane changes it saw),
+  which data the numbers are of (``evaluated_on``), the import summary, and the files written.
 """
 
 from __future__ import annotations
@@ -33,10 +41,14 @@ def posterior_table(dataset, filtered, smoothed, mode_names):
     import pandas as pd
 
     frames = dataset.frames
+    recording_id, track_id = recording_ids(dataset)
     table = {
         "episode": frames["episode"],
         "frame": frames["frame"],
         "time": frames["time"],
+        "recording_id": recording_id,
+        "track_id": track_id,
+        "recording_frame": np.asarray(frames.get("source_frame", frames["frame"])),
         "label": frames["label"],
         "lane_change_id": frames.get("lane_change_id", np.full(dataset.n_frames, -1, np.int16)),
     }
@@ -46,6 +58,31 @@ def posterior_table(dataset, filtered, smoothed, mode_names):
         table[f"smoothed_{name}"] = smoothed[:, j]
     table["predicted"] = np.argmax(filtered, axis=1).astype(np.int8)
     return pd.DataFrame(table)
+
+
+def recording_ids(dataset) -> tuple[np.ndarray, np.ndarray]:
+    """``[N]`` recording id and track id of every frame: the episode columns ``recording_id, track_id`` (highD) or
+    ``session, vehicle_id`` (NGSIM); -1 where the dataset has neither."""
+    episodes = dataset.episodes
+    lengths = episodes["n_frames"]
+    ids = []
+    for names in (("recording_id", "session"), ("track_id", "vehicle_id")):
+        column = next((episodes[n] for n in names if n in episodes), None)
+        ids.append(np.repeat(np.asarray(column, np.int64), lengths) if column is not None
+                   else np.full(dataset.n_frames, -1, np.int64))
+    return ids[0], ids[1]
+
+
+def check_output_folder(out) -> Path:
+    """``out`` as a Path, after checking that it can be a folder (it and every existing parent is one); raises
+    ``ValueError`` naming the file in the way."""
+    out = Path(out)
+    for path in (out, *out.parents):
+        if path.exists():
+            if not path.is_dir():
+                raise ValueError(f"--out {str(out)!r}: {str(path)!r} is a file, not a folder")
+            break
+    return out
 
 
 def write_recorded_report(
@@ -64,16 +101,30 @@ def write_recorded_report(
     posterior_format: str = "parquet",
     source: dict | None = None,
     likelihood_temperature: float | None = None,
+    curve=None,
+    headline: dict | None = None,
+    save_model: bool = True,
+    model_path=None,
+    evaluated_on: str = "training",
+    training: dict | None = None,
 ) -> dict:
     """Write the files of the module docstring to ``out``; returns the summary written (with ``files``).
-    ``likelihood_temperature``: the one the posterior was computed at (default the model's own), recorded in the
-    summary beside the model's fitted one."""
+
+    Args:
+        likelihood_temperature: the one the posterior was computed at (default the model's own), recorded in the
+            summary beside the model's fitted one.
+        curve, headline: ``hybrid.study.recorded_fit.operating_curves``'s (written when given).
+        save_model: write ``model.npz`` (fit-recorded) or not (apply: ``model_path`` names the file it read).
+        fit_report: None when the model was not fitted here.
+        evaluated_on: which data the numbers are of: ``"training"`` (the recordings fitted on), ``"test"``
+            (others, ``training`` describing the fitted ones) or ``"applied"`` (a model fitted elsewhere).
+    """
     if posterior_format not in ("parquet", "csv"):
         raise ValueError(f"posterior_format must be 'parquet' or 'csv', got {posterior_format!r}")
-    out = Path(out)
+    out = check_output_folder(out)
     out.mkdir(parents=True, exist_ok=True)
     names = list(model.graph.names)
-    files = {"model": str(model.save(out / "model.npz"))}
+    files = {"model": str(model.save(out / "model.npz")) if save_model else str(model_path)}
     table = posterior_table(dataset, filtered, smoothed, names)
     posterior_path = out / f"posterior.{posterior_format}"
     if posterior_format == "parquet":
@@ -85,7 +136,15 @@ def write_recorded_report(
     files["traces"] = _write_traces(out / "figures", dataset, detections, filtered, smoothed, names,
                                     max(0, int(max_figures)), before, after)
     files["anticipation"] = str(_write_anticipation(out / "anticipation.png", detections, summary, fit_report))
-    full = json_safe(_summary(dataset, model, fit_report, summary, source, likelihood_temperature, files))
+    if curve is not None:
+        files["operating_curve"] = str(atomic_write(out / "operating_curve.csv",
+                                                    lambda tmp: curve.to_csv(tmp, index=False)))
+    full = _summary(dataset, model, fit_report, summary, source, likelihood_temperature, files)
+    full.update(evaluated_on=evaluated_on, training=training, operating_curve=headline, model_file=str(model_path)
+                if model_path is not None else files["model"])
+    if fit_report is None:
+        full["schema"] = "hybrid-intent/apply"
+    full = json_safe(full)
     files["summary"] = str(out / "summary.json")
     files["summary_markdown"] = str(out / "summary.md")
     full["files"] = json_safe(files)
@@ -126,10 +185,11 @@ def _write_anticipation(path: Path, detections, summary: dict, fit_report) -> Pa
     from hybrid.study.figures import plot_anticipation
 
     tick_labels = [f"{ep}/{i}" for ep, i in zip(detections["episode"], detections["index_in_episode"], strict=True)]
+    how = f"{fit_report.objective} fit" if fit_report is not None else "model applied"
     return plot_anticipation(
         detections["anticipation_time"].to_numpy(float), detections["detected"].to_numpy(bool), tick_labels,
         max_horizon=summary.get("max_horizon"),
-        title=f"Anticipation of {len(detections)} lane changes ({fit_report.objective} fit)",
+        title=f"Anticipation of {len(detections)} lane changes ({how})",
         path=path)
 
 
@@ -142,10 +202,11 @@ def _summary(dataset, model, fit_report, evaluation: dict, source, likelihood_te
         "dataset": {"episodes": dataset.n_episodes, "frames": dataset.n_frames, "frame_rate": 1.0 / dataset.dt,
                     "road": dataset.meta["road"], "source": dataset.meta.get("source")},
         "evaluation": evaluation,
-        "fit": fit_report._asdict(),
+        "fit": fit_report._asdict() if fit_report is not None else None,
         "likelihood_temperature": float(model.likelihood_temperature if likelihood_temperature is None
                                         else likelihood_temperature),
         "fitted_likelihood_temperature": float(model.likelihood_temperature),
+        "model_frame_rate": 1.0 / float(model.config.dt),
         "modes": list(model.graph.names),
         "import_summary": {k: v for k, v in dataset.meta.get("import_summary", {}).items() if k != "per_recording"},
         "files": files,
@@ -160,19 +221,73 @@ def _number(value, unit: str = "", digits: int = 2) -> str:
     return f"{value:.{digits}f}{unit}"
 
 
+def _fit_line(fit: dict | None, summary: dict) -> list[str]:
+    if fit is None:
+        return [f"Model: `{summary['model_file']}`, applied without fitting (fitted at "
+                f"{summary['model_frame_rate']:g} Hz)."]
+    seen = ""
+    if fit.get("sampler"):
+        share = None if fit["share_of_frames"] is None else 100 * fit["share_of_frames"]
+        seen = (f" The fit saw {fit['n_frames']} of the training recordings' frames ({_number(share, ' %', 1)}, "
+                f"{fit['sampler']}) and {fit['n_lane_changes']} of their {fit['n_lane_changes_total']} lane changes.")
+    return [f"Fit: {fit['objective']}, {fit['n_windows']} windows of {fit['window_frames']} frames "
+            f"({fit['n_lane_change_windows']} with a lane change), {fit['n_steps']} steps, final loss "
+            f"{_number(fit['final_loss'], digits=3)}, {fit['seconds']:.1f} s.{seen}"]
+
+
+def _evaluated_on(summary: dict) -> list[str]:
+    where = summary.get("evaluated_on", "training")
+    if where == "test":
+        train = summary.get("training") or {}
+        return [f"**Numbers of the test recordings**: the model was fitted on other recordings "
+                f"({train.get('episodes', '?')} episodes, {train.get('frames', '?')} frames) and every number below "
+                f"is of the test data, which the fit did not see.", ""]
+    if where == "applied":
+        return ["Every number below is of these recordings, with a model fitted elsewhere.", ""]
+    return ["Every number below is of the recordings the model was fitted on (pass `--test` to score others).", ""]
+
+
+def _where_false_alarms_start(ev: dict) -> list[str]:
+    breakdown = ev.get("false_alarm_breakdown")
+    if not breakdown:
+        return []
+    speed = ", ".join(f"{k}: {v}" for k, v in breakdown["by_speed"].items())
+    since = ", ".join(f"{k}: {v}" for k, v in breakdown["by_time_since_lane_change"].items())
+    return [f"Where the {ev['false_alarms']} false alarms start: by ego speed {speed}; by time since the "
+            f"vehicle's last lane change {since}.", ""]
+
+
+def _operating_curve(summary: dict) -> list[str]:
+    headline = summary.get("operating_curve")
+    if not headline:
+        return []
+    lines = ["Operating curve (`operating_curve.csv`): alert when `1 - P(KEEP) >= threshold` for at least the "
+             "minimum duration, thresholds swept.", "",
+             "| posterior | anticipation at 1 false alarm / 10 min | false alarms / 10 min at 95 % detection |",
+             "|---|---|---|"]
+    for name, numbers in headline.items():
+        lines.append(f"| {name} | {_number(numbers['anticipation_at_1_false_alarm_per_10min'], ' s')} | "
+                     f"{_number(numbers['false_alarms_per_10min_at_95_detection'])} |")
+    return [*lines, ""]
+
+
 def _markdown(summary: dict) -> str:
     ev, fit, data = summary["evaluation"], summary["fit"], summary["dataset"]
+    rate_warning = []
+    if abs(summary["model_frame_rate"] - data["frame_rate"]) > 1e-6 * data["frame_rate"]:
+        rate_warning = [f"Warning: the model was fitted at {summary['model_frame_rate']:g} Hz and these data are at "
+                        f"{data['frame_rate']:g} Hz; its mode dynamics are those of its own frame rate.", ""]
     lines = [
         "# Mode posterior on recorded lane changes",
         "",
+        *_evaluated_on(summary),
         f"Data: {data['episodes']} episodes, {data['frames']} frames at {data['frame_rate']:g} Hz "
         f"({data['source']}); road {data['road']['n_lanes']} lanes of {data['road']['lane_width']:.2f} m.",
-        f"Fit: {fit['objective']}, {fit['n_windows']} windows of {fit['window_frames']} frames "
-        f"({fit['n_lane_change_windows']} around lane changes), {fit['n_steps']} steps, final loss "
-        f"{_number(fit['final_loss'], digits=3)}, {fit['seconds']:.1f} s.",
+        *_fit_line(fit, summary),
         f"Posterior at likelihood temperature {summary['likelihood_temperature']:.3g} (fitted from the training "
         f"residuals: {summary['fitted_likelihood_temperature']:.3g}).",
         "",
+        *rate_warning,
         "| measure | value |",
         "|---|---|",
         f"| lane changes (lane exit observed) | {ev['n_lane_changes']} |",
@@ -183,11 +298,15 @@ def _markdown(summary: dict) -> str:
         f"| false alarms | {ev['false_alarms']} |",
         f"| recorded lane keeping | {_number(ev['keep_hours'], ' h', 3)} |",
         f"| false alarms per hour of lane keeping | {_number(ev['false_alarms_per_hour'], ' /h')} |",
+        f"| false alarms per 10 min of lane keeping | {_number(ev.get('false_alarms_per_10min'))} |",
         "",
-        f"Prediction: the filter's most probable mode; an alert is any mode but KEEP. Detected: an alert on at "
-        f"the lane exit or ending at most {ev['tolerance']:g} s before it; anticipation capped at "
-        f"{ev['max_horizon']:g} s.",
+        f"Prediction: the filter's most probable mode; an alert is a run of modes other than KEEP lasting at least "
+        f"{ev.get('min_alert_duration', 0.0):g} s ({ev.get('alerts_removed_as_too_short', 0)} shorter runs read as "
+        f"KEEP). Detected: an alert on at the lane exit or ending at most {ev['tolerance']:g} s before it; "
+        f"anticipation capped at {ev['max_horizon']:g} s.",
         "",
+        *_where_false_alarms_start(ev),
+        *_operating_curve(summary),
         "Files: " + ", ".join(f"`{Path(p).name}`" for k, p in summary["files"].items() if isinstance(p, str)) +
         f", {len(summary['files']['traces'])} trace figures in `figures/`.",
         "",

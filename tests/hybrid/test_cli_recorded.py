@@ -120,8 +120,13 @@ def test_bad_input_gets_a_clear_error_and_exit_code_2(tmp_path, capsys, run):
     assert main(["fit-recorded", "--highd", str(fast), "--out", str(tmp_path / "out")]) == 2
     assert "expected 25 Hz" in (err := capsys.readouterr().err) and "--any-frame-rate" in err
 
-    assert main(["fit-recorded", "--highd", str(prefix), "--window", "60", "--out", str(tmp_path / "out")]) == 2
+    assert main(["fit-recorded", "--highd", str(prefix), "--window", "60", "--max-windows", "8", "--out",
+                 str(tmp_path / "out")]) == 2
     assert "no episode is as long as a window of 60 s" in capsys.readouterr().err
+    blocker = tmp_path / "a_file"
+    blocker.write_text("")
+    assert main(["fit-recorded", "--highd", str(prefix), "--out", str(blocker / "out")]) == 2
+    assert "is a file, not a folder" in capsys.readouterr().err
 
     assert main(["fit-recorded", "--ngsim", str(missing), "--location", "us-101", "--out", str(tmp_path / "o")]) == 2
     assert str(missing) in capsys.readouterr().err
@@ -202,3 +207,91 @@ def test_report_files_are_readable_by_others_under_umask_022(tmp_path):
     assert {"model.npz", "posterior.csv", "lane_changes.csv", "anticipation.png", "summary.json"} <= names
     assert any(p.parent.name == "figures" and p.suffix == ".png" for p in files)
     assert {p.name: oct(stat.S_IMODE(p.stat().st_mode)) for p in files} == {p.name: oct(0o644) for p in files}
+
+
+def test_the_fit_sees_every_frame_and_lane_change_and_says_so(run):
+    _, prefix, out = run
+    dataset = read_highd(prefix)
+    fit = json.loads((out / "summary.json").read_text())["fit"]
+    assert fit["sampler"] == "every frame" and fit["n_frames"] == dataset.n_frames == 400
+    assert fit["share_of_frames"] == 1.0 and fit["n_lane_changes"] == fit["n_lane_changes_total"] == 2
+    assert fit["episodes_too_short"] == 0
+    markdown = (out / "summary.md").read_text()
+    assert "The fit saw 400 of the training recordings' frames (100.0 %, every frame) and 2 of their 2 lane " \
+           "changes" in markdown
+    assert "Every number below is of the recordings the model was fitted on" in markdown
+
+
+def test_tiling_counts_every_step_once_and_the_sample_is_balanced(tmp_path):
+    from hybrid.study.recorded_fit import tiling_windows, training_windows, window_coverage
+
+    dataset = read_highd(write_recording(tmp_path))
+    last_frames = dataset.episode_bounds[1:] - 1
+    for window in (3, 30, 50, 100, 150):
+        starts, first_new, n_real = tiling_windows(dataset, window)
+        counted = np.zeros(dataset.n_frames, int)
+        for start, first, real in zip(starts, first_new, n_real, strict=True):
+            counted[start + first : start + real - 1] += 1  # steps from frame k to k + 1, counted at k
+        expected = np.ones(dataset.n_frames, int)
+        expected[last_frames] = 0
+        np.testing.assert_array_equal(counted, expected)
+        assert np.all(dataset.frames["episode"][starts] == dataset.frames["episode"][starts + n_real - 1])
+        assert window_coverage(dataset, starts, n_real) == (400, 2, 2)
+    # a sample: at most half the windows around lane changes when lane keeping can fill the rest
+    starts, n_around = training_windows(dataset, 50, 2)
+    assert len(starts) == 2 and n_around == 1
+    starts, n_around = training_windows(dataset, 50, 4)
+    assert len(starts) == 4 and n_around == 2
+    covered = np.zeros(dataset.n_frames, bool)
+    for start in starts:
+        covered[start : start + 50] = True
+    change = dataset.frames["lane_change_id"]
+    seen = {(e, c) for e, c, on in zip(dataset.frames["episode"], change, covered, strict=True) if on and c >= 0}
+    assert window_coverage(dataset, starts, np.full(4, 50)) == (covered.sum(), len(seen), 2)
+
+
+def test_short_alerts_are_not_alerts_and_false_alarms_are_located(tmp_path):
+    from hybrid.study.recorded_fit import false_alarm_breakdown, manoeuvre_evaluation
+
+    dataset = read_highd(write_recording(tmp_path))
+    keeper = np.flatnonzero(dataset.episodes["n_lane_changes"] == 0)[0]
+    lo = dataset.episode_bounds[keeper]
+    prediction = np.zeros(dataset.n_frames, np.int64)
+    prediction[lo + 10 : lo + 14] = 1  # 4 frames at 25 Hz: 0.16 s
+    prediction[lo + 40 : lo + 46] = 2  # 6 frames: 0.24 s
+    _, _, summary = manoeuvre_evaluation(dataset, prediction, 3)
+    assert summary["false_alarms"] == 1 and summary["alerts_removed_as_too_short"] == 1
+    assert summary["false_alarms_per_10min"] == pytest.approx(summary["false_alarms_per_hour"] / 6)
+    _, alarms, summary = manoeuvre_evaluation(dataset, prediction, 3, min_alert_duration=0.0)
+    assert summary["false_alarms"] == 2 and list(alarms.start_index) == [lo + 10, lo + 40]
+    speed = float(np.hypot(dataset.frames["ego_vx"][lo + 10], dataset.frames["ego_vy"][lo + 10]))
+    assert speed >= 15 and summary["false_alarm_breakdown"]["by_speed"][">= 15 m/s"] == 2
+
+    # by hand: two episodes, lane changes at 2 s (episode 1) and 20 s (episode 2)
+    time = np.r_[np.arange(0, 30, 0.5), np.arange(0, 30, 0.5)]
+    episode = np.repeat([1, 2], 60)
+    speed = np.r_[np.full(60, 3.0), np.full(60, 20.0)]
+    speed[[10, 11]] = 5.0, 14.9
+    start = np.array([10, 11, 12, 30, 60 + 30, 60 + 41, 60 + 59])  # times 5, 5.5, 6, 15 | 15, 20.5, 29.5
+    breakdown = false_alarm_breakdown(time, speed, episode, start, np.array([1, 2, 2]), np.array([2.0, 20.0, np.nan]))
+    assert breakdown["by_speed"] == {"< 5 m/s": 2, "5-15 m/s": 2, ">= 15 m/s": 3}
+    # since a lane change: 3, 3.5, 4, 13 (episode 1); none, 0.5, 9.5 (episode 2)
+    assert breakdown["by_time_since_lane_change"] == {"< 3 s": 1, "3-10 s": 4, ">= 10 s or none": 2}
+
+
+def test_fit_recorded_reports_on_test_recordings(run, tmp_path):
+    _, prefix, _ = run
+    test = write_recording(tmp_path / "test", number=2)
+    out = tmp_path / "out"
+    with pytest.MonkeyPatch.context() as patch:
+        patch.setenv("HYBRID_INTENT_JAX_CACHE", "off")
+        assert main(["fit-recorded", "--highd", str(prefix), "--test", str(test), "--max-figures", "0", "--out",
+                     str(out), *FAST]) == 0
+    summary = json.loads((out / "summary.json").read_text())
+    assert summary["evaluated_on"] == "test" and summary["source"]["path"] == str(test)
+    assert summary["training"]["source"]["path"] == str(prefix) and summary["training"]["frames"] == 400
+    assert summary["fit"]["n_frames"] == 400
+    posterior = pd.read_parquet(out / "posterior.parquet")
+    assert set(posterior["recording_id"]) == {2}  # the test recording's frames, not the training ones
+    assert HybridModel.load(out / "model.npz").config.dt == pytest.approx(0.04)
+    assert "**Numbers of the test recordings**" in (out / "summary.md").read_text()
