@@ -105,7 +105,8 @@ def check_covariance(name: str, cov, *, strict: bool = True) -> None:
 
 
 def check_log_probabilities(name: str, log_probs, axis: int = -1) -> None:
-    """Raise unless concrete log probabilities have no NaN or +inf and allow something along ``axis``.
+    """Raise unless concrete log probabilities have no NaN or +inf, allow something along ``axis`` and are
+    normalised there (probabilities summing to 1 within 1e-9 in float64, 1e-4 otherwise).
 
     Used for log initial probabilities ``[K]`` and log transition matrices ``[..., K, K]`` whose rows
     (``axis=-1``) must each allow at least one next mode (-inf marks a forbidden one).
@@ -120,6 +121,13 @@ def check_log_probabilities(name: str, log_probs, axis: int = -1) -> None:
         where = np.argwhere(~allowed)[0].tolist()
         raise ValueError(f"{name}: every row must allow at least one mode, but row at index {where} is "
                          "all -inf (it allows nothing)")
+    tolerance = 1e-9 if array.dtype == np.float64 else 1e-4
+    totals = np.sum(np.exp(array.astype(np.float64)), axis=axis)
+    off = np.abs(totals - 1.0) > tolerance
+    if np.any(off):
+        where = np.argwhere(off)[0].tolist()
+        raise ValueError(f"{name}: expected normalised log probabilities (each row's probabilities sum to 1 "
+                         f"within {tolerance:g}), but row at index {where} sums to {totals[tuple(where)]:.6g}")
 
 
 def measurement_mask(name: str, mask, measurements: jax.Array, *,

@@ -287,8 +287,8 @@ def hmm_backward(log_transition_matrices, log_likelihoods) -> jax.Array:
     The last row is 0. Arguments as in `hmm_filter`.
     """
     num_modes = jnp.shape(log_likelihoods)[-1] if jnp.ndim(log_likelihoods) == 2 else 1
-    log_init = jnp.zeros((num_modes,))
-    _, log_trans, log_lik = _validate(log_init, log_transition_matrices, log_likelihoods)
+    uniform = jnp.full((num_modes,), -jnp.log(num_modes))  # only so that _validate checks the other two
+    _, log_trans, log_lik = _validate(uniform, log_transition_matrices, log_likelihoods)
     return _hmm_backward(log_trans, log_lik)
 
 

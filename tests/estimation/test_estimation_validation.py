@@ -155,3 +155,16 @@ def test_public_functions_still_jit_vmap_and_grad():
     log_init, log_trans, log_lik = _hmm_inputs()
     value = jax.jit(lambda ll: hmm_filter(log_init, log_trans, ll).marginal_log_likelihood)(log_lik)
     np.testing.assert_allclose(value, 0.0, atol=1e-6)
+
+
+@pytest.mark.parametrize("function", [hmm_filter, hmm_smoother, hmm_viterbi])
+def test_transition_rows_must_be_normalised(function):
+    """Rows of 0.9 each are no transition matrix: the filter used to return a marginal likelihood above 1."""
+    log_init, log_trans, log_lik = _hmm_inputs()
+    with pytest.raises(ValueError, match=r"log_transition_matrices: expected normalised.*row at index \[0, 0\] sums"):
+        function(log_init, jnp.full_like(log_trans, jnp.log(0.9)), log_lik)
+    with pytest.raises(ValueError, match="log_initial_probs: expected normalised"):
+        function(log_init + 0.01, log_trans, log_lik)
+    # float32 rounding of a softmax is within the tolerance.
+    rows = jax.nn.log_softmax(jax.random.normal(jax.random.key(0), log_trans.shape, jnp.float32) * 5, axis=-1)
+    function(log_init.astype(jnp.float32), rows, log_lik.astype(jnp.float32))
