@@ -180,7 +180,7 @@ def _fit_recorded(args) -> int:
                                                args.test_recordings)
     except (FileNotFoundError, ValueError) as err:
         return _fail(err)
-    from hybrid.study.apply import _copy, report_posterior
+    from hybrid.study.apply import report_posterior, with_road
     from hybrid.study.recorded_fit import fit_recorded
 
     print(f"read {dataset!r}")
@@ -203,8 +203,7 @@ def _fit_recorded(args) -> int:
         print(f"test {test!r}")
         out.mkdir(parents=True, exist_ok=True)
         model_path = model.save(out / "model.npz")
-        on_test = _copy(model)
-        on_test.config = model.config._replace(road=test.road)
+        on_test = with_road(model, test.road)
         training = {"episodes": dataset.n_episodes, "frames": dataset.n_frames, "source": source}
         summary = report_posterior(on_test, test, out, model_path=model_path, evaluated_on="test",
                                    training=training, source=test_source, **options)

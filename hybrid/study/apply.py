@@ -76,16 +76,15 @@ def apply_model(model, dataset, out, *, likelihood_temperature: float | None = N
     if not isinstance(model, HybridModel):
         model_path = Path(model) / "model.npz" if Path(model).is_dir() else Path(model)
         model = load_model(model_path, dataset)
-    else:
-        model = _copy(model)
-    model.config = model.config._replace(road=dataset.road)
+    model = with_road(model, dataset.road)
     return report_posterior(model, dataset, out, model_path=model_path if model_path is not None else "(in memory)",
                             likelihood_temperature=likelihood_temperature, min_alert_duration=min_alert_duration,
                             max_figures=max_figures, posterior_format=posterior_format, source=source)
 
 
-def _copy(model: HybridModel) -> HybridModel:
-    """A shallow copy whose config can change without touching ``model``."""
+def with_road(model: HybridModel, road) -> HybridModel:
+    """A copy of ``model`` (sharing its parameters) whose features are measured against ``road``."""
     twin = HybridModel.__new__(HybridModel)
     twin.__dict__.update(model.__dict__)
+    twin.config = model.config._replace(road=road)
     return twin

@@ -307,7 +307,8 @@ def _markdown(summary: dict) -> str:
         "",
         *_where_false_alarms_start(ev),
         *_operating_curve(summary),
-        "Files: " + ", ".join(f"`{Path(p).name}`" for k, p in summary["files"].items() if isinstance(p, str)) +
+        "Files: " + ", ".join(f"`{Path(p).name}`" for k, p in summary["files"].items()
+                              if isinstance(p, str) and (k != "model" or fit is not None)) +
         f", {len(summary['files']['traces'])} trace figures in `figures/`.",
         "",
     ]
