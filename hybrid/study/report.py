@@ -166,9 +166,11 @@ def targets_table(headline: pd.DataFrame, operating_points: pd.DataFrame | None 
     if low_speed is not None and len(low_speed):
         slow = low_speed.set_index("model")
         for m in [m for m in causal if m in slow.index]:
-            value = float(slow.loc[m, "alerting_share"])  # NaN when no test frame is that slow: not met
-            rows.append(_target("share of frames below 5 m/s inside an alert (stop-and-go)", m, value,
-                                f"<= {TARGET_LOW_SPEED_ALERTS:g}", high=TARGET_LOW_SPEED_ALERTS))
+            # in percent, so that the printed decimals resolve a share near its bound of 0.005 (NaN when no test
+            # frame is that slow: not met)
+            value = 100.0 * float(slow.loc[m, "alerting_share"])
+            rows.append(_target("frames below 5 m/s inside an alert (stop-and-go) [%]", m, value,
+                                f"<= {100 * TARGET_LOW_SPEED_ALERTS:g}", high=100 * TARGET_LOW_SPEED_ALERTS))
     return pd.DataFrame(rows)
 
 

@@ -86,3 +86,16 @@ def test_the_report_says_why_individual_vs_global_is_empty():
     assert "|" not in section  # no (empty) table
     # the headline, which has rows, is still a table
     assert "| LR" in text.split("## Headline")[1].split("\n## ")[0]
+
+
+def test_the_stop_and_go_share_is_judged_in_percent_so_its_decimals_resolve_the_bound():
+    # 0.0054 printed as a fraction at 3 decimals reads 0.005 and would pass a bound of 0.005; in percent it reads
+    # 0.540 against 0.5
+    accuracy = {"SVM": 0.88, "RF": 0.88, "LR": 0.88}
+    low_speed = pd.DataFrame({"model": [HYBRID_FILTERED], "slow_frames": [1000], "share_of_frames": [0.1],
+                              "alerting_share": [0.0054]})
+    printed = _printed(report.targets_table(_headline(accuracy), low_speed=low_speed))
+    assert _row(printed, "frames below 5 m/s inside an alert", HYBRID_FILTERED) == ("0.540", "False", "0.040")
+    low_speed["alerting_share"] = 0.00499
+    printed = _printed(report.targets_table(_headline(accuracy), low_speed=low_speed))
+    assert _row(printed, "frames below 5 m/s inside an alert", HYBRID_FILTERED) == ("0.499", "True", "-0.001")
