@@ -844,7 +844,7 @@ class _StopOnSignal:
 _INPUTS = {"fit-recorded": ("--highd", "--ngsim", "--test"), "apply": ("--model", "--highd", "--ngsim"),
            "reproduce": ("--data", "--out-of-family-data")}
 _OUTPUT_FOLDERS = {"simulate": {"--out": ()}, "fit-recorded": {"--out": ("figures",)},
-                   "apply": {"--out": ("figures",)}, "reproduce": {"--out": ("tables", "figures")}}
+                   "apply": {"--out": ("figures",)}, "reproduce": {"--out": ("tables", "figures", "stages")}}
 _OUTPUT_FILES = {"drive": ("--out",)}
 
 

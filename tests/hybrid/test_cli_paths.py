@@ -84,14 +84,15 @@ def test_a_folder_that_cannot_be_written_into_is_found_before_any_work(command, 
     assert f"{str(tmp_path)!r} cannot be written into (Permission denied)" in err and err.count("\n") == 1
 
 
-@pytest.mark.parametrize("command", ["fit-recorded", "apply", "reproduce"])
-def test_a_subfolder_the_command_writes_that_is_a_file_is_found_before_any_work(command, tmp_path, capsys,
-                                                                              no_work):
+@pytest.mark.parametrize(("command", "subfolder"), [("fit-recorded", "figures"), ("apply", "figures"),
+                                                    ("reproduce", "figures"), ("reproduce", "stages")])
+def test_a_subfolder_the_command_writes_that_is_a_file_is_found_before_any_work(command, subfolder, tmp_path,
+                                                                              capsys, no_work):
     out = tmp_path / "out"
     out.mkdir()
-    (out / "figures").write_text("")
+    (out / subfolder).write_text("")
     assert main(_command(command, out, tmp_path)) == 2
-    assert f"{str(out / 'figures')!r} is a file, not a folder" in capsys.readouterr().err
+    assert f"{str(out / subfolder)!r} is a file, not a folder" in capsys.readouterr().err
 
 
 @pytest.mark.parametrize("command", COMMANDS)
