@@ -7,14 +7,17 @@ lateral position ``r_q(t)`` [m] (the context: the lane centre for KEEP, the shif
 new lane for CHANGE),
 
     ``dy   = v_y dt``
-    ``dv_y = (-omega_q^2 (y - r_q) - 2 zeta_q omega_q v_y + a_d) dt``
+    ``dv_y = (-omega_q^2 (y - r_q) - 2 zeta_q omega_q v_y + a_d) dt + dW_v``,  ``E[dW_v^2] = c_v dt``,
     ``da_d = -a_d / tau_q dt + dW``,  ``E[dW^2] = c_q dt``,
 
 a damped second-order pull of the offset ``e_y = y - r_q`` to 0 (natural frequency ``omega_q`` [rad/s], damping
 ratio ``zeta_q``) driven by an Ornstein-Uhlenbeck driver acceleration (time constant ``tau_q`` [s], spectral
-density ``c_q`` [m^2/s^5]; stationary variance ``c_q tau_q / 2``). The target enters only through the drift
-offset ``b_q = [0, omega_q^2 r_q, 0]``, so the modes differ in ``F_q``, ``Q_q`` and a per-step offset, and
-one state carries over a switch. Measurements are ``[y, v_y]`` with independent Gaussian noise.
+density ``c_q`` [m^2/s^5]; stationary variance ``c_q tau_q / 2``), plus white noise on the velocity (spectral
+density ``c_v`` [m^2/s^3], shared by the modes): short bursts of lateral acceleration, such as a steering step
+when the driver's reference changes, move the velocity by an amount the state keeps, where measurement noise
+would be forgotten by the next frame and leave a run of innovations of one sign. The target enters only
+through the drift offset ``b_q = [0, omega_q^2 r_q, 0]``, so the modes differ in ``F_q``, ``Q_q`` and a per-step
+offset, and one state carries over a switch. Measurements are ``[y, v_y]`` with independent Gaussian noise.
 
 Every parameter is a rate, a time constant or a spectral density: `lateral_motion_model` discretises them
 exactly (`hybrid.core.discretisation`) for the data's own ``dt``, so one model applies at 10, 25 or 60 Hz.
@@ -49,6 +52,8 @@ class LateralMotionParams(NamedTuple):
         driver_accel_density: ``[K]`` ``c_q`` [m^2/s^5] > 0, spectral density of the white noise driving it.
         position_noise_std: scalar [m] > 0, standard deviation of the measured lateral position.
         velocity_noise_std: scalar [m/s] > 0, standard deviation of the measured lateral velocity.
+        velocity_density: scalar ``c_v`` [m^2/s^3] > 0, spectral density of the white noise on the lateral
+            velocity, shared by the modes.
     """
 
     natural_frequency: jax.Array
@@ -57,6 +62,11 @@ class LateralMotionParams(NamedTuple):
     driver_accel_density: jax.Array
     position_noise_std: jax.Array
     velocity_noise_std: jax.Array
+    velocity_density: jax.Array
+
+
+SCALAR_FIELDS = ("position_noise_std", "velocity_noise_std", "velocity_density")
+"""The `LateralMotionParams` fields shared by the modes (scalars); the others are ``[K]``."""
 
 
 class SwitchingLateralModel(NamedTuple):
@@ -74,7 +84,9 @@ class SwitchingLateralModel(NamedTuple):
 def default_lateral_motion_params(dtype=jnp.float32) -> LateralMotionParams:
     """Typical KEEP, PREPARE, CHANGE values: KEEP and PREPARE the same law toward their own targets, a lane
     change a little less damped, within 0.3 m of the new lane about 3.5 s after it starts; the driver's
-    lateral acceleration wanders by 0.1 m/s^2 (standard deviation) over about a second.
+    lateral acceleration wanders by 0.1 m/s^2 (standard deviation) over about a second; white velocity noise of
+    0.02 m^2/s^3 (0.14 m/s over a second); 1 cm and 2 cm/s measurement noise (the simulator's ego states are
+    exact, so a fit moves both down from there).
 
     The modes share the driver's noise density: modes whose diffusions differ are told apart by the quadratic
     variation of the path alone in continuous time, so their likelihood ratio would grow without bound with
@@ -85,8 +97,9 @@ def default_lateral_motion_params(dtype=jnp.float32) -> LateralMotionParams:
         damping_ratio=jnp.asarray([1.0, 1.0, 0.8], dtype),
         driver_time_constant=jnp.asarray([1.0, 1.0, 1.0], dtype),
         driver_accel_density=jnp.asarray([0.02, 0.02, 0.02], dtype),
-        position_noise_std=jnp.asarray(0.05, dtype),
-        velocity_noise_std=jnp.asarray(0.05, dtype),
+        position_noise_std=jnp.asarray(0.01, dtype),
+        velocity_noise_std=jnp.asarray(0.02, dtype),
+        velocity_density=jnp.asarray(0.02, dtype),
     )
 
 
@@ -95,7 +108,7 @@ def continuous_lateral_model(params: LateralMotionParams):
 
     Returns:
         ``(drift_matrices [K, 3, 3] A_q [1/s], target_inputs [K, 3] (b_q per metre of target [1/s^2]),
-        noise_matrix [3, 1] L, noise_densities [K, 1, 1] c_q [m^2/s^5])``.
+        noise_matrix [3, 2] L (velocity, driver acceleration), noise_densities [K, 2, 2] ``diag(c_v, c_q)``)``.
     """
     omega, zeta, tau = params.natural_frequency, params.damping_ratio, params.driver_time_constant
     zero, one = jnp.zeros_like(omega), jnp.ones_like(omega)
@@ -105,8 +118,10 @@ def continuous_lateral_model(params: LateralMotionParams):
         jnp.stack([zero, zero, -1.0 / tau], -1),
     ], -2)
     target_inputs = jnp.stack([zero, omega**2, zero], -1)
-    noise_matrix = jnp.zeros((STATE_SIZE, 1), omega.dtype).at[DRIVER_ACCEL, 0].set(1.0)
-    return drift, target_inputs, noise_matrix, params.driver_accel_density[:, None, None]
+    noise_matrix = jnp.zeros((STATE_SIZE, 2), omega.dtype).at[VELOCITY, 0].set(1.0).at[DRIVER_ACCEL, 1].set(1.0)
+    velocity_density = jnp.broadcast_to(params.velocity_density, omega.shape)
+    densities = jax.vmap(jnp.diag)(jnp.stack([velocity_density, params.driver_accel_density], -1))
+    return drift, target_inputs, noise_matrix, densities
 
 
 def stationary_driver_accel_var(params: LateralMotionParams) -> jax.Array:
@@ -163,7 +178,7 @@ def validate_lateral_motion_params(params: LateralMotionParams, name: str = "par
         raise TypeError(f"{name}: expected a LateralMotionParams, got {type(params).__name__}")
     arrays = {}
     for field in LateralMotionParams._fields:
-        scalar = field.endswith("_noise_std")
+        scalar = field in SCALAR_FIELDS
         array = float_array(f"{name}.{field}", getattr(params, field), 0 if scalar else 1)
         check_finite(f"{name}.{field}", array)
         check_positive(f"{name}.{field}", array)
@@ -234,6 +249,7 @@ __all__ = [
     "DRIVER_ACCEL",
     "MEASURED",
     "POSITION",
+    "SCALAR_FIELDS",
     "STATE_SIZE",
     "VELOCITY",
     "LateralMotionParams",

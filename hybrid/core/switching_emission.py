@@ -4,7 +4,8 @@ Where the one-step emission (`hybrid.core.mode_dynamics`) scores each step's res
 independent noise, this emission treats the measured lateral position and velocity ``y_t = [y, v_y]`` (road
 frame, from the ego state) as noisy observations of the latent ``[y, v_y, a_d]`` of
 `hybrid.core.lateral_motion`: a damped pull toward each mode's target lateral position, driven by an
-Ornstein-Uhlenbeck driver acceleration that carries the correlation of the driver's input over time. The mode
+Ornstein-Uhlenbeck driver acceleration that carries the correlation of the driver's input over time, and white
+noise on the velocity that takes up short bursts of acceleration (a steering step when a mode switches). The mode
 targets are those of the one-step emission (`hybrid.core.mode_dynamics.lateral_target`: the lane centre, the
 centre shifted by ``prepare_offset``, the new lane); the parameters are continuous-time rates, time constants
 and spectral densities, discretised exactly for the episode's ``dt``.

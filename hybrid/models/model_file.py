@@ -7,7 +7,9 @@ of it and returns the pieces (``ModelFile``) that ``HybridModel.load`` builds th
 features gets a ``ValueError``; a truncated, garbled or edited file, or a newer schema, a
 ``hybrid.data.dataset.BadFileError`` (a ``ValueError``) that names the file and says which. Files of schema
 version 1, written before models carried a temperature, load with temperature 1; files of versions 1 and 2,
-written before the switching emission, load as one-step models with the default switching parameters.
+written before the switching emission, load as one-step models with the default switching parameters; switching
+models of version 3, written before the lateral motion model had white noise on the velocity, load with that
+noise's density at `_V3_LOG_VELOCITY_DENSITY` (none to speak of: the model they were fitted as).
 """
 
 from __future__ import annotations
@@ -35,10 +37,14 @@ from hybrid.data.dataset import BadFileError
 from hybrid.data.files import atomic_write
 
 SCHEMA = "hybrid-intent/model"
-SCHEMA_VERSION = 3
-READABLE_VERSIONS = (1, 2, 3)
+SCHEMA_VERSION = 4
+READABLE_VERSIONS = (1, 2, 3, 4)
 _SWITCHING_LEAVES = "['params'].log_motion"
 """Prefix of the parameter leaves that files before schema version 3 do not hold."""
+_VELOCITY_DENSITY_LEAF = "['params'].log_motion.velocity_density"
+"""The parameter leaf that files of schema version 3 do not hold."""
+_V3_LOG_VELOCITY_DENSITY = -30.0
+"""Log of the velocity noise density [m^2/s^3] a version-3 file loads with: ``e^-30``, the model without it."""
 
 
 def _leaves(params: HybridParams, normaliser: Normaliser) -> dict:
@@ -148,6 +154,9 @@ def _model_from(path: Path, header: dict, stored: dict) -> ModelFile:
                            path)
     config = HybridConfig(graph, spec.check(), road, float(header["dt"]), tuple(header["observed"]), emission)
     template = {"params": init_hybrid_params(config, controls), "normaliser": _unit_normaliser(spec.size)}
+    if version == 3 and _VELOCITY_DENSITY_LEAF not in stored:
+        like = stored.get("['params'].log_motion.velocity_noise_std", np.zeros((), np.float32))
+        stored = {**stored, _VELOCITY_DENSITY_LEAF: np.asarray(_V3_LOG_VELOCITY_DENSITY, like.dtype)}
     tree = _stored_like(path, template, stored, defaults_for=_SWITCHING_LEAVES if version < 3 else None)
     innovation = header.get("innovation_temperature")
     if innovation is not None and not (isinstance(innovation, int | float) and np.isfinite(innovation)

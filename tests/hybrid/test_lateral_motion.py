@@ -182,7 +182,7 @@ SWITCHING_FRAMES = 1200
 
 @pytest.mark.parametrize("hz", [25, 60])
 def test_gpb2_on_the_model_recovers_the_mode_path(x64, hz):
-    """A 20 s lane change sampled from the switching model (5 cm, 5 cm/s measurement noise) with a known mode
+    """A 20 s lane change sampled from the switching model (1 cm, 2 cm/s measurement noise) with a known mode
     path, filtered by GPB2 with guard-like per-step transitions: the true mode has the highest filtered
     probability on more than 90 % of the frames (measured: 0.96 at 25 Hz and 0.97-0.98 at 60 Hz, seeds 10-11).
     The misses are the first frames after each switch, before the evidence for the new mode accumulates."""
@@ -201,7 +201,7 @@ def test_gpb2_on_the_model_recovers_the_mode_path(x64, hz):
 @pytest.mark.parametrize("hz", [25, 60])
 @pytest.mark.parametrize("mode", [KEEP, CHANGE])
 def test_true_mode_innovations_are_white_and_unit(x64, hz, mode):
-    """60 s in one mode, sampled exactly at the data's rate (5 cm, 5 cm/s measurement noise): the true-mode
+    """60 s in one mode, sampled exactly at the data's rate (1 cm, 2 cm/s measurement noise): the true-mode
     Kalman filter's whitened innovations have lag-1 autocorrelation |rho| < 0.1 on each component (4 standard
     errors at 25 Hz, 1 / sqrt(1500)) and unit mean square within 4 standard errors, 4 sqrt(2 / N): the
     likelihood needs no temperature. Measured on 25 s samples over six seeds: |rho| <= 0.11 at 25 Hz and
@@ -249,3 +249,29 @@ def test_lateral_model_in_float32():
         np.testing.assert_allclose(model.offsets, reference.offsets, rtol=1e-5, atol=1e-7)
         np.testing.assert_allclose(model.params.transition_covs, reference.params.transition_covs, rtol=1e-3,
                                    atol=1e-10)
+
+
+def test_the_velocity_and_driver_noise_discretise_as_the_integral_of_their_diffusion(x64):
+    """Every mode's one-step covariance at 10 Hz against ``int_0^dt expm(A u) L Qc L^T expm(A u)^T du`` by
+    Gauss-Legendre quadrature of scipy's ``expm`` (not Van Loan's block exponential), ``A``, ``L`` and ``Qc``
+    written out here from the model's equations: the white velocity noise ``c_v`` enters ``v_y`` and the driver's
+    ``c_q`` enters ``a_d``. The transition matrix is checked against scipy's ``expm`` too."""
+    from scipy.linalg import expm
+
+    params = _params64()._replace(velocity_density=jnp.asarray(0.03), driver_accel_density=jnp.asarray([0.02,
+                                                                                                         0.05, 0.1]))
+    dt = 0.1
+    _, model_params = _unit_offsets(params, dt)
+    nodes, weights = np.polynomial.legendre.leggauss(40)
+    nodes, weights = 0.5 * dt * (nodes + 1.0), 0.5 * dt * weights
+    for q in range(3):
+        omega, zeta, tau = (float(getattr(params, f)[q]) for f in ("natural_frequency", "damping_ratio",
+                                                                    "driver_time_constant"))
+        a = np.array([[0.0, 1.0, 0.0], [-omega**2, -2.0 * zeta * omega, 1.0], [0.0, 0.0, -1.0 / tau]])
+        diffusion = np.diag([0.0, float(params.velocity_density), float(params.driver_accel_density[q])])
+        expected = sum(w * expm(a * u) @ diffusion @ expm(a * u).T for u, w in zip(nodes, weights, strict=True))
+        np.testing.assert_allclose(model_params.transition_covs[q], expected, rtol=1e-10, atol=1e-16)
+        np.testing.assert_allclose(model_params.transition_matrices[q], expm(a * dt), rtol=1e-12, atol=1e-14)
+    # Both channels matter: without the velocity noise the covariance differs by more than the tolerance.
+    without = np.asarray(_unit_offsets(params._replace(velocity_density=jnp.asarray(1e-12)), dt)[1].transition_covs)
+    assert np.max(np.abs(without - np.asarray(model_params.transition_covs))) > 1e-4

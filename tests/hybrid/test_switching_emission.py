@@ -27,7 +27,7 @@ def test_path_kalman_is_the_joint_gaussian_of_the_measurements(x64):
     closed form; the Kalman filter's log likelihood must be that Gaussian's log density."""
     rng = np.random.default_rng(0)
     params = LateralMotionParams(*(jnp.asarray(a, jnp.float64) for a in (
-        [1.2, 0.8, 0.6], [0.9, 1.1, 0.7], [0.8, 1.5, 1.1], [0.05, 0.02, 0.08], 0.07, 0.04)))
+        [1.2, 0.8, 0.6], [0.9, 1.1, 0.7], [0.8, 1.5, 1.1], [0.05, 0.02, 0.08], 0.07, 0.04, 0.03)))
     frames, dt = 7, 0.1
     targets = rng.normal(size=(frames, 3))
     path = rng.integers(0, 3, size=frames)
@@ -96,7 +96,7 @@ def test_supervised_fit_recovers_a_known_switching_driver_within_four_standard_e
     standard errors from the inverse Hessian of the negative log likelihood."""
     rng = np.random.default_rng(1)
     true = LateralMotionParams(*(jnp.asarray(a, jnp.float64) for a in (
-        [1.0, 1.4, 0.8], [1.0, 0.8, 0.7], [1.0, 1.0, 1.0], [0.05, 0.05, 0.05], 0.05, 0.03)))
+        [1.0, 1.4, 0.8], [1.0, 0.8, 0.7], [1.0, 1.0, 1.0], [0.05, 0.05, 0.05], 0.05, 0.01, 0.004)))
     dt, frames = 0.1, 300
     targets, paths, ys = _sample_paths(true, dt, 10, frames, rng)
 
@@ -132,7 +132,7 @@ def test_supervised_fit_recovers_a_known_switching_driver_within_four_standard_e
 def test_innovations_are_white_under_the_true_model(x64):
     rng = np.random.default_rng(2)
     true = LateralMotionParams(*(jnp.asarray(a, jnp.float64) for a in (
-        [1.0, 1.4, 0.8], [1.0, 0.8, 0.7], [1.0, 1.0, 1.0], [0.05, 0.05, 0.05], 0.05, 0.03)))
+        [1.0, 1.4, 0.8], [1.0, 0.8, 0.7], [1.0, 1.0, 1.0], [0.05, 0.05, 0.05], 0.05, 0.03, 0.002)))
     dt, frames = 1 / 25, 600
     targets, paths, ys = _sample_paths(true, dt, 4, frames, rng)
     white = []
@@ -142,8 +142,9 @@ def test_innovations_are_white_under_the_true_model(x64):
     white = np.asarray(white)[:, 1:]
     assert np.var(white) == pytest.approx(1.0, abs=0.1)
     assert ar1_temperature(white) == pytest.approx(1.0, abs=0.1)
-    # a model whose driver noise is 10 times too small sees correlated, oversized innovations
-    wrong = true._replace(driver_accel_density=true.driver_accel_density / 10)
+    # a model whose driver and velocity noise are 10 times too small sees correlated, oversized innovations
+    wrong = true._replace(driver_accel_density=true.driver_accel_density / 10,
+                          velocity_density=true.velocity_density / 10)
     inputs = _inputs(wrong, jnp.asarray(targets[0]), dt, frames, jnp.zeros(3), jnp.asarray([0.3, 0.3, 0.3]))
     bad = np.asarray(path_kalman(inputs._replace(measurements=jnp.asarray(ys[0])), jnp.asarray(paths[0])).innovations)
     assert ar1_temperature(bad[1:]) > 1.2
@@ -183,6 +184,36 @@ def test_switching_model_file_round_trip(tmp_path, switching_data):
     assert loaded.innovation_temperature == model.innovation_temperature
     one = jax.tree_util.tree_map(lambda a: a[0], episodes)
     np.testing.assert_array_equal(loaded.posterior(one).filtered, model.posterior(one).filtered)
+
+
+def test_a_schema_3_switching_file_loads_without_velocity_noise(tmp_path, switching_data):
+    """A file written before the velocity noise (schema 3: no such leaf) loads as the model without it: every
+    stored parameter as saved, the velocity noise density e^-30 m^2/s^3, and the same posterior as the fitted
+    model with that density."""
+    import json
+
+    model, episodes, _ = switching_data
+    path = model.save(tmp_path / "switching.npz")
+    leaf = "['params'].log_motion.velocity_density"
+    with np.load(path) as f:
+        arrays = {k: f[k] for k in f.files}
+    header = json.loads(str(arrays["__header__"]))
+    del arrays[header["array_keys"].pop(leaf)]
+    del header["arrays"][leaf]
+    header["schema_version"] = 3
+    arrays["__header__"] = np.array(json.dumps(header))
+    np.savez(tmp_path / "v3.npz", **arrays)
+    loaded = HybridModel.load(tmp_path / "v3.npz")
+    motion, fitted = loaded.params.log_motion, model.params.log_motion
+    assert float(motion.velocity_density) == -30.0
+    for field in motion._fields[:-1]:
+        np.testing.assert_array_equal(getattr(motion, field), getattr(fitted, field))
+    model.params = model.params._replace(log_motion=fitted._replace(velocity_density=motion.velocity_density))
+    try:
+        one = jax.tree_util.tree_map(lambda a: a[0], episodes)
+        np.testing.assert_allclose(loaded.posterior(one).filtered, model.posterior(one).filtered, atol=1e-6)
+    finally:
+        model.params = model.params._replace(log_motion=fitted)
 
 
 def test_switching_latent_objective_has_the_finite_difference_gradient(x64):
