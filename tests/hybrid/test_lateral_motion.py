@@ -184,7 +184,7 @@ SWITCHING_FRAMES = 1200
 def test_gpb2_on_the_model_recovers_the_mode_path(x64, hz):
     """A 20 s lane change sampled from the switching model (1 cm, 2 cm/s measurement noise) with a known mode
     path, filtered by GPB2 with guard-like per-step transitions: the true mode has the highest filtered
-    probability on more than 90 % of the frames (measured: 0.96 at 25 Hz and 0.97-0.98 at 60 Hz, seeds 10-11).
+    probability on more than 90 % of the frames (measured: 0.93-0.97 at 25 Hz and 0.95 at 60 Hz, seeds 10-11).
     The misses are the first frames after each switch, before the evidence for the new mode accumulates."""
     params = _params64()
     shares = []
