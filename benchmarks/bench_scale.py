@@ -34,6 +34,7 @@ from __future__ import annotations
 import argparse
 import json
 import os
+import shutil
 import subprocess
 import sys
 import time
@@ -261,6 +262,26 @@ def _corpus(folder: Path, recordings: int, minutes: float) -> Path:
     return highd
 
 
+def _distinct_roads(highd: Path, out: Path) -> Path:
+    """A copy of the corpus in ``out`` in which every recording's lane markings are another few centimetres apart
+    (recording ``i``'s lanes ``0.3 i`` % wider about each carriageway's first marking, the cars left where they
+    are), as highD's recordings differ: each recording is then on a road of its own."""
+    import pandas as pd
+
+    out.mkdir(parents=True, exist_ok=True)
+    for k, meta_path in enumerate(sorted(highd.glob("*_recordingMeta.csv"))):
+        prefix = meta_path.name.split("_")[0]
+        for kind in ("tracks", "tracksMeta"):
+            shutil.copyfile(highd / f"{prefix}_{kind}.csv", out / f"{prefix}_{kind}.csv")
+        meta = pd.read_csv(meta_path)
+        for column in ("upperLaneMarkings", "lowerLaneMarkings"):
+            marks = np.array([float(v) for v in str(meta.loc[0, column]).split(";")])
+            marks = marks[0] + (marks - marks[0]) * (1.0 + 0.003 * k)
+            meta[column] = ";".join(f"{v:.3f}" for v in marks)
+        meta.to_csv(out / meta_path.name, index=False)
+    return out
+
+
 def _stacked_recording(highd: Path, out: Path, frames: int) -> tuple[Path, int]:
     """One recording of about ``frames`` frames (vehicle-frames, as highD counts its tracks' rows) made of copies of
     the corpus's first recording one after the other (frames and track ids shifted), so that memory is measured
@@ -344,7 +365,7 @@ def apply_part(quick: bool) -> Part:
     with tempfile.TemporaryDirectory(prefix="bench-apply-") as tmp:
         tmp = Path(tmp)
         t0 = time.perf_counter()
-        highd = _corpus(tmp, recordings, minutes)
+        highd = _distinct_roads(_corpus(tmp, recordings, minutes), tmp / "roads")
         corpus_seconds = time.perf_counter() - t0
         model = str(HybridModel(graph=three_mode_graph(allow_keep_to_change=True), dt=1 / 25).save(tmp / "model.npz"))
         common = {"model": model, "highd": str(highd), "max_figures": 12}
@@ -363,11 +384,10 @@ def apply_part(quick: bool) -> Part:
     report_s = one["seconds"] - sum(r["seconds"] for r in one["recordings"])
     large_rate = rows / large["recordings"][0]["seconds"]
     # highD on 2 processes: 30 recordings of HIGHD_RECORDING_FRAMES each at the highD-size recording's rate slowed
-    # by the contention measured, one compile per distinct road, the report once
+    # by the contention measured (the corpus's recordings each on a road of its own, so the steady rate includes
+    # whatever a new road costs), one compile per lane count (highD has 2 and 3 lanes per direction), the report once
     per_process = 30 * HIGHD_RECORDING_FRAMES / (large_rate * contention)
-    highd_all_roads = (per_process + 30 * compile_two + report_s) / 60
-    highd_six_roads = (per_process + 3 * compile_two + report_s) / 60
-    highd_no_compile = (per_process + report_s) / 60
+    highd_minutes = (per_process + 2 * compile_two + report_s) / 60
     rss_big = large["peak_rss_mib"]
     table = [
         [f"1 process, the corpus's {n} recordings", f"{frames:,}", f"{one['seconds']:.1f} s",
@@ -379,8 +399,8 @@ def apply_part(quick: bool) -> Part:
         [f"1 process, one recording of {rows:,} rows (highD's size), compiled before", f"{rows:,}",
          f"{large['recordings'][0]['seconds']:.1f} s", f"{large_rate:,.0f}", "-", f"{rss_big:,.0f} MiB"],
         [f"highD extrapolated: 60 recordings, {HIGHD_FRAMES / 1e6:.0f} M rows, 2 processes", f"{HIGHD_FRAMES:,}",
-         f"{highd_all_roads:.1f} min (60 roads), {highd_six_roads:.1f} min (6 roads), {highd_no_compile:.1f} min "
-         "(no compile)", "-", "-", f"{rss_big:,.0f} MiB per process, {2 * rss_big:,.0f} MiB for both"],
+         f"{highd_minutes:.1f} min (60 roads, 2 lane counts)", "-", "-",
+         f"{rss_big:,.0f} MiB per process, {2 * rss_big:,.0f} MiB for both"],
     ]
     notes = (
         f"Target: the whole of highD in under 10 minutes on 2 cores, peak memory under 4 GB. Corpus: "
@@ -391,14 +411,13 @@ def apply_part(quick: bool) -> Part:
         "highD-size recording is the corpus's first one repeated (frames and track ids shifted). Extrapolation: "
         "each process does 30 recordings of 750,000 rows at the highD-size recording's rate times the slow-down "
         f"two processes showed ({contention:.2f}), the report once ({report_s:.1f} s with 12 trace figures) and "
-        "one compile per road it meets: the model's road (lane count and width) is a static argument of its "
-        "compiled programs, so every recording with other lane markings compiles again; highD's recordings "
-        "come from 6 locations, so 6 to 60 distinct roads.")
+        "one compile per lane count (2 and 3 lanes per direction in highD). Each of the corpus's recordings has "
+        "lane markings 0.3 % further apart than the one before (a road of its own, as highD's 60 recordings): the "
+        "lane width is a traced argument of the compiled programs, so a new road of a known lane count compiles "
+        "nothing, and the steady rate above includes any cost a new road still has.")
     data = {"one": one, "two": two, "large": large, "large_rows": rows, "corpus_seconds": corpus_seconds,
             "frames_per_s": rate, "compile_s": compile_s, "contention": contention, "report_s": report_s,
-            "large_frames_per_s": large_rate, "highd_minutes": {"60 roads": highd_all_roads,
-                                                                "6 roads": highd_six_roads,
-                                                                "no compile": highd_no_compile}}
+            "large_frames_per_s": large_rate, "highd_minutes": highd_minutes}
     return Part("apply: posteriors over many recordings",
                 ["run", "rows", "wall time", "rows / s (steady)", "compile", "peak RSS"], table, notes, data)
 

@@ -7,6 +7,7 @@ from __future__ import annotations
 
 from typing import NamedTuple
 
+import jax
 import jax.numpy as jnp
 import numpy as np
 
@@ -17,12 +18,20 @@ class Road(NamedTuple):
     """Straight multi-lane road.
 
     Attributes:
-        n_lanes: number of lanes (a Python int, fixed under jit).
-        lane_width: lane width [m].
+        n_lanes: number of lanes (a Python int, fixed under jit: part of the pytree's structure).
+        lane_width: lane width [m] (the pytree's one leaf: traced when a road is a compiled program's argument).
     """
 
     n_lanes: int = 2
     lane_width: float = 3.7
+
+
+# A pytree whose lane count is structure and whose lane width is a leaf: passed to a compiled program as an
+# argument, roads that differ only in width share one program (the width is traced), while the lane count, which
+# sets array shapes and loop bounds, still selects its own.
+jax.tree_util.register_pytree_node(
+    Road, lambda road: ((road.lane_width,), road.n_lanes), lambda n_lanes, leaves: Road(n_lanes, leaves[0])
+)
 
 
 def check_road(road: Road) -> None:

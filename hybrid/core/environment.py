@@ -57,7 +57,7 @@ def episode_environment(
     return _episode_environment(jnp.asarray(ego_states), positions, velocities, jnp.asarray(present, bool), road, spec)
 
 
-@jax.jit(static_argnames=("road", "spec"))
+@jax.jit(static_argnames=("spec",))
 def _episode_environment(ego_states, positions, velocities, present, road, spec):
     return jax.vmap(environment, in_axes=(0, 0, 0, 0, None, None))(
         ego_states, positions, velocities, present, road, spec

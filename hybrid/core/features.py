@@ -263,7 +263,7 @@ def episode_features(
     return _episode_features(ego_states, positions, velocities, present.astype(bool), road, spec)
 
 
-@jax.jit(static_argnames=("road", "spec"))
+@jax.jit(static_argnames=("spec",))
 def _episode_features(ego_states, positions, velocities, present, road, spec):
     return jax.vmap(features, in_axes=(0, 0, 0, 0, None, None))(ego_states, positions, velocities, present, road, spec)
 

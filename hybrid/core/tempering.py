@@ -20,7 +20,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from hybrid.core.joint import episode_switching_inputs, step_modes_as_frames
+from hybrid.core.joint import episode_switching_inputs, road_apart, step_modes_as_frames
 from hybrid.core.mode_dynamics import mode_step
 from hybrid.core.switching_emission import path_kalman
 
@@ -52,7 +52,7 @@ def ar1_temperature(residuals, weights=None) -> float:
     return (1.0 + rho) / (1.0 - rho)
 
 
-@jax.jit(static_argnames=("road", "dt"))
+@jax.jit(static_argnames=("dt",))
 def _standardised_residuals(params, vehicle, episode, step_modes, base_modes, observed, road, dt):
     dynamics = params.dynamics
 
@@ -90,7 +90,9 @@ def _step_modes(model, episodes, modes):
 
 
 @jax.jit(static_argnames=("config",))
-def _whitened_innovations(params, normaliser, episodes, step_modes, *, config):
+def _whitened_innovations(params, normaliser, episodes, step_modes, road, *, config):
+    config = config._replace(road=road)
+
     def one(e, q):
         inputs = episode_switching_inputs(params, config, normaliser, e)
         return path_kalman(inputs, step_modes_as_frames(q)).innovations[1:]
@@ -103,7 +105,8 @@ def innovation_temperature(model, episodes, modes=None) -> float:
     innovations on ``episodes`` along the modes that drove each step (``modes [E, T - 1]``, default the labels, as
     for `residual_temperature`): 1 when successive innovations are uncorrelated, as the model says they are."""
     step_modes = _step_modes(model, episodes, modes)
-    white = _whitened_innovations(model.params, model.normaliser, episodes, step_modes, config=model.config)
+    config, road = road_apart(model.config)
+    white = _whitened_innovations(model.params, model.normaliser, episodes, step_modes, road, config=config)
     return ar1_temperature(white, episodes.weights)
 
 
