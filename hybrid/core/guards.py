@@ -61,6 +61,37 @@ def transition_log_matrices(params: GuardParams, features, allowed):
     return jax.vmap(guard_log_probs, in_axes=(None, 0, None))(params, features, allowed)
 
 
+def rescaled_log_transitions(log_p, ratio):
+    """Log transition matrices ``[..., K, K]`` of one time step carried to a step ``ratio`` times as long, holding
+    each mode's hazards constant: the guard read as the competing hazards ``lambda_ij`` of leaving mode ``i`` for
+    ``j`` over a step of ``dt0`` (``P_ii = exp(-Lambda_i dt0)``, ``P_ij = (1 - P_ii) lambda_ij / Lambda_i``), the
+    same hazards over ``ratio dt0``:
+
+        ``log P'_ii = ratio log P_ii``,  ``log P'_ij = log(1 - P'_ii) - log(1 - P_ii) + log P_ij``.
+
+    The chance of leaving each mode within a given time, and where to, are then the same at any frame rate (up to
+    the second jumps within one step, which a per-step guard cannot represent). ``ratio`` 1 returns ``log_p``
+    as it is; a mode that never leaves (``P_ii = 1``) keeps never leaving, forbidden moves stay ``-inf``.
+    """
+    log_p = jnp.asarray(log_p)
+    k = log_p.shape[-1]
+    eye = jnp.eye(k, dtype=bool)
+    log_stay = jnp.sum(jnp.where(eye, log_p, 0.0), axis=-1, keepdims=True)  # [..., K, 1]
+    # log(1 - e^x) for x <= 0, as -inf at x = 0 (a mode that never leaves)
+    stays = log_stay >= 0.0
+    safe = jnp.where(stays, -1.0, log_stay)
+    new_stay = ratio * safe
+    leave_gain = _log1mexp(new_stay) - _log1mexp(safe)
+    moved = jnp.where(stays, log_p, log_p + leave_gain)
+    new = jnp.where(eye, jnp.where(stays, 0.0, new_stay), moved)
+    return jnp.where(ratio == 1.0, log_p, new)
+
+
+def _log1mexp(x):
+    """``log(1 - e^x)`` for ``x < 0``, accurate near 0 and far from it."""
+    return jnp.where(x > -0.6931471805599453, jnp.log(-jnp.expm1(x)), jnp.log1p(-jnp.exp(x)))
+
+
 def weight_penalty(weights, allowed=None, l2: float = 0.0, l1: float = 0.0):
     """``l2/2 ||w||^2 + l1 ||w||_1`` over the weights (masked edges of a guard excluded); biases are free."""
     if allowed is not None:

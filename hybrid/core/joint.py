@@ -29,7 +29,7 @@ from dynamics.params import VehicleParams
 from dynamics.road import Road
 from estimation import hmm_filter
 from hybrid.core.features import FeatureSpec, Normaliser
-from hybrid.core.guards import GuardParams, init_guard, transition_log_matrices
+from hybrid.core.guards import GuardParams, init_guard, rescaled_log_transitions, transition_log_matrices
 from hybrid.core.lateral_motion import LateralMotionParams
 from hybrid.core.mode_dynamics import ModeDynamicsParams, default_mode_dynamics, transition_log_likelihoods
 from hybrid.core.modes import ModeGraph
@@ -75,6 +75,9 @@ class HybridConfig(NamedTuple):
         dt: sample time of the episodes [s].
         observed: ego state components the one-step dynamics likelihood uses.
         emission: ``"one_step"`` or ``"switching"`` (module docstring).
+        guard_dt: the time step [s] the guard's per-step transition probabilities are of, where it differs from
+            ``dt`` (a switching model fitted at one rate and applied at another); None: ``dt``. The guard's
+            matrices are then carried to ``dt`` by ``guard_step_log_probs``.
     """
 
     graph: ModeGraph
@@ -83,6 +86,7 @@ class HybridConfig(NamedTuple):
     dt: float
     observed: tuple
     emission: str = ONE_STEP
+    guard_dt: float | None = None
 
     def __hash__(self):
         return hash(
@@ -95,11 +99,19 @@ class HybridConfig(NamedTuple):
                 self.dt,
                 self.observed,
                 self.emission,
+                self.guard_dt,
             )
         )
 
     def __eq__(self, other):
         return isinstance(other, HybridConfig) and hash(self) == hash(other)
+
+
+def road_apart(config: HybridConfig) -> tuple[HybridConfig, Road]:
+    """``(config without its road, the road)``: compiled programs take the road as an argument (a pytree whose lane
+    width is traced) and the rest of the config as static, so roads with the same lane count share one program;
+    inside, ``config._replace(road=road)`` puts it back."""
+    return config._replace(road=None), config.road
 
 
 def init_hybrid_params(config: HybridConfig, controls: ControllerParams) -> HybridParams:
@@ -159,11 +171,20 @@ def episode_terms(
     return jax.nn.log_softmax(params.initial_logits), log_trans, log_lik
 
 
+def guard_step_log_probs(config: HybridConfig, log_p):
+    """The guard's log transition matrices ``[..., K, K]`` for a step of ``config.dt``: as they are, or, when the
+    guard was fitted at another step (``config.guard_dt``), carried to ``dt`` with each mode's hazards held
+    (``hybrid.core.guards.rescaled_log_transitions``)."""
+    if config.guard_dt is None or config.guard_dt == config.dt:
+        return log_p
+    return rescaled_log_transitions(log_p, config.dt / config.guard_dt)
+
+
 def episode_switching_inputs(params: HybridParams, config: HybridConfig, normaliser,
                              episode: Episode) -> SwitchingInputs:
     """The switching emission's filter inputs of one episode (`hybrid.core.switching_emission`)."""
     z = normaliser(episode.features)
-    log_guard = transition_log_matrices(params.guard, z[:-2], config.graph.allowed)
+    log_guard = guard_step_log_probs(config, transition_log_matrices(params.guard, z[:-2], config.graph.allowed))
     return switching_inputs(jax.nn.log_softmax(params.initial_logits), log_guard, params.log_motion,
                             params.dynamics, episode.states, episode.contexts, episode.weights, config.road,
                             config.graph.base_modes, config.dt)

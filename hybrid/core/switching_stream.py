@@ -9,7 +9,7 @@ from estimation import imm_start, imm_update
 from hybrid.core.environment import environment
 from hybrid.core.features import features
 from hybrid.core.guards import guard_log_probs
-from hybrid.core.joint import HybridConfig, HybridParams
+from hybrid.core.joint import HybridConfig, HybridParams, guard_step_log_probs
 from hybrid.core.switching_emission import lateral_measurements, switching_inputs
 
 
@@ -55,7 +55,8 @@ class StreamingSwitchingPosterior:
     def _next(self, state, x_prev, ctx_prev, z_before, x):
         cfg = self.config
         inputs = self._model(x_prev, ctx_prev, x)
-        log_trans = guard_log_probs(self.params.guard, self.normaliser(z_before), cfg.graph.allowed)
+        log_trans = guard_step_log_probs(
+            cfg, guard_log_probs(self.params.guard, self.normaliser(z_before), cfg.graph.allowed))
         return imm_update(state, inputs.params, log_trans, inputs.measurements[1], offset=inputs.offsets[0])
 
     def update(self, ego_state, positions, velocities, present):

@@ -20,7 +20,15 @@ from hybrid.core.features import (
     fit_normaliser,
 )
 from hybrid.core.fitting import SUPERVISED, fit
-from hybrid.core.joint import EMISSIONS, ONE_STEP, SWITCHING, Episode, HybridConfig, init_hybrid_params
+from hybrid.core.joint import (
+    EMISSIONS,
+    ONE_STEP,
+    SWITCHING,
+    Episode,
+    HybridConfig,
+    init_hybrid_params,
+    road_apart,
+)
 from hybrid.core.mode_dynamics import OBSERVED
 from hybrid.core.modes import ModeGraph, three_mode_graph
 from hybrid.core.posterior import StreamingPosterior, check_likelihood_temperature, episode_posterior
@@ -30,7 +38,7 @@ from hybrid.core.tempering import innovation_temperature, residual_temperature
 from hybrid.models.model_file import ModelFile, read_model_file, write_model_file
 
 
-@jax.jit(static_argnames=("road", "spec"))
+@jax.jit(static_argnames=("spec",))
 def _batch_features(ego_states, positions, velocities, present, road, spec):
     def one(x, p, v, m):
         return _episode_features(x, p, v, m, road, spec), episode_environment(x, p, v, m, road, spec)
@@ -39,7 +47,9 @@ def _batch_features(ego_states, positions, velocities, present, road, spec):
 
 
 @jax.jit(static_argnames=("config", "batched"))
-def _posterior(params, vehicle, normaliser, episode, likelihood_temperature, *, config, batched):
+def _posterior(params, vehicle, normaliser, episode, likelihood_temperature, road, *, config, batched):
+    config = config._replace(road=road)
+
     def one(e):
         return episode_posterior(params, config, vehicle, normaliser, e, likelihood_temperature)
 
@@ -48,8 +58,11 @@ def _posterior(params, vehicle, normaliser, episode, likelihood_temperature, *, 
 
 @jax.jit(static_argnames=("config", "n_batch"))
 def _sample(
-    key, params, vehicle, normaliser, initial_state, initial_mode, positions, velocities, present, *, config, n_batch
+    key, params, vehicle, normaliser, initial_state, initial_mode, positions, velocities, present, road, *, config,
+    n_batch
 ):
+    config = config._replace(road=road)
+
     def one(k, x0, q0, p, v, m):
         return sample_rollout(k, params, config, vehicle, normaliser, x0, q0, p, v, m)
 
@@ -261,8 +274,11 @@ class HybridModel:
 
     def at_time_step(self, dt: float) -> HybridModel:
         """A copy of this switching-emission model (sharing its parameters) for episodes sampled every ``dt`` [s]:
-        its parameters are continuous-time, so it applies at any rate. The one-step emission's are those of its own
-        ``dt`` (a ``ValueError`` unless ``dt`` is that)."""
+        its motion parameters are continuous-time, so it applies at any rate, and its guard's per-step transition
+        probabilities are carried from the step they were fitted at to ``dt`` with each mode's hazards held
+        (``config.guard_dt``, ``hybrid.core.guards.rescaled_log_transitions``): the chance of leaving a mode within
+        a second is the same at 25 Hz as at 60 Hz. The one-step emission's are those of its own ``dt`` (a
+        ``ValueError`` unless ``dt`` is that)."""
         step = float(dt)
         if not (np.isfinite(step) and step > 0):
             raise ValueError(f"dt must be a finite number of seconds > 0, got {dt!r}")
@@ -271,9 +287,11 @@ class HybridModel:
         if self.emission != SWITCHING:
             raise ValueError(f"dt: a one-step model applies only at its own time step ({self.config.dt:g} s), got "
                              f"{step:g} s; a switching-emission model applies at any")
+        guard_dt = self.config.guard_dt if self.config.guard_dt is not None else self.config.dt
         twin = HybridModel.__new__(HybridModel)
         twin.__dict__.update(self.__dict__)
-        twin.config = self.config._replace(dt=step)
+        twin.config = self.config._replace(dt=step, guard_dt=None if abs(step - guard_dt) <= 1e-9 * guard_dt
+                                           else guard_dt)
         return twin
 
     @property
@@ -436,7 +454,8 @@ class HybridModel:
         ``likelihood_temperature`` (estimated by ``fit``, 1 for a model that was not fitted)."""
         tau = self.checked_temperature(likelihood_temperature)
         batched = self.check_episode(episode, "episode")
-        return _posterior(self.params, self.vehicle, self.normaliser, episode, jnp.float32(tau), config=self.config,
+        config, road = road_apart(self.config)
+        return _posterior(self.params, self.vehicle, self.normaliser, episode, jnp.float32(tau), road, config=config,
                           batched=batched)
 
     def stream(self, likelihood_temperature=None) -> StreamingPosterior:
@@ -464,6 +483,7 @@ class HybridModel:
         shapes, types or values get a ``ValueError``/``TypeError`` naming the argument."""
         key, initial_state, initial_mode, positions, velocities, present, batch = _sample_batch(
             self, key, initial_state, initial_mode, positions, velocities, present)
+        config, road = road_apart(self.config)
         return _sample(
             key,
             self.params,
@@ -474,14 +494,17 @@ class HybridModel:
             jnp.asarray(positions),
             jnp.asarray(velocities),
             jnp.asarray(present, bool),
-            config=self.config,
+            road,
+            config=config,
             n_batch=len(batch),
         )
 
     def save(self, path):
         """Write the fitted model to ``path`` (``.npz``) atomically; see ``hybrid.models.model_file``. Returns
-        ``path``."""
-        stored = ModelFile(self.config, self.vehicle, self.params, self.normaliser, self.likelihood_temperature,
+        ``path``. A model carried to another rate (``at_time_step``) is written at the rate its guard was fitted
+        at (its other parameters are continuous-time): loading it gives the fitted model."""
+        model = self if self.config.guard_dt is None else self.at_time_step(self.config.guard_dt)
+        stored = ModelFile(model.config, self.vehicle, self.params, self.normaliser, self.likelihood_temperature,
                            self.innovation_temperature)
         return write_model_file(path, stored)
 

@@ -15,6 +15,7 @@ from hybrid.core.guards import (
     guard_log_probs,
     guard_row_log_probs,
     init_guard,
+    rescaled_log_transitions,
     transition_log_matrices,
     weight_penalty,
 )
@@ -162,3 +163,54 @@ def test_static_classifier_is_a_scikit_learn_estimator():
         fitted.predict(np.zeros((2, 3)))
     with pytest.raises(ValueError, match="single class"):
         StaticIntentClassifier().fit(x, np.zeros(len(x)))
+
+
+def _first_jump_matrix(rates, dt):
+    """``P(dt)`` of competing hazards ``rates [K, K]`` (off-diagonal, per second) with at most one jump per step,
+    computed by hand: stay ``exp(-Lambda dt)``, move to ``j`` with ``(1 - stay) rates_ij / Lambda``."""
+    total = rates.sum(axis=1)
+    stay = np.exp(-total * dt)
+    p = (1.0 - stay)[:, None] * np.divide(rates, total[:, None], out=np.zeros_like(rates),
+                                          where=total[:, None] > 0)
+    p[np.diag_indices_from(p)] = stay
+    return p
+
+
+def test_rescaled_transitions_keep_the_hazards_of_each_mode_at_any_frame_rate(x64):
+    from scipy.linalg import expm
+
+    # KEEP -> PREPARE 0.3/s; PREPARE -> KEEP 0.2/s, -> CHANGE 0.5/s; CHANGE -> KEEP 1/s; and an absorbing 4th mode
+    rates = np.array([[0, 0.3, 0, 0], [0.2, 0, 0.5, 0], [1.0, 0, 0, 0], [0, 0, 0, 0]], float)
+    at_60 = _first_jump_matrix(rates, 1 / 60)
+    with np.errstate(divide="ignore"):
+        log_60 = np.log(at_60)
+    at_25 = np.exp(np.asarray(rescaled_log_transitions(jnp.asarray(log_60, jnp.float64), 60 / 25)))
+    np.testing.assert_allclose(at_25, _first_jump_matrix(rates, 1 / 25), atol=1e-12)
+    np.testing.assert_allclose(at_25.sum(axis=1), 1.0, atol=1e-12)
+    assert at_25[3, 3] == 1.0 and np.all(at_25[3, :3] == 0.0)  # never leaves, forbidden moves stay impossible
+    # the chance of having left KEEP within 2 s is the same at both rates, and close to the chain's own
+    np.testing.assert_allclose(1 - at_25[0, 0] ** 50, 1 - at_60[0, 0] ** 120, rtol=1e-10)
+    generator = rates - np.diag(rates.sum(axis=1))
+    # the chain itself, up to the second jumps within a step: (Lambda dt)^2 / 2, about 1e-3 here
+    np.testing.assert_allclose(at_25, expm(generator / 25), atol=1e-3)
+    # ratio 1 changes nothing, and there and back is the identity
+    np.testing.assert_array_equal(np.asarray(rescaled_log_transitions(jnp.asarray(log_60), 1.0)),
+                                  np.asarray(jnp.asarray(log_60)))
+    back = rescaled_log_transitions(rescaled_log_transitions(jnp.asarray(log_60, jnp.float64), 2.4), 1 / 2.4)
+    np.testing.assert_allclose(np.exp(np.asarray(back)), at_60, atol=1e-12)
+
+
+def test_rescaled_guard_matrices_are_finite_with_finite_gradients():
+    guard = random_guard(jax.random.key(3))
+    z = jax.random.normal(jax.random.key(4), (7, 5))
+
+    def total(p, ratio):
+        log_p = rescaled_log_transitions(transition_log_matrices(p, z, GRAPH.allowed), ratio)
+        return jnp.sum(jnp.where(GRAPH.allowed, log_p, 0.0))
+
+    for ratio in (0.4, 1.0, 2.4):
+        log_p = rescaled_log_transitions(transition_log_matrices(guard, z, GRAPH.allowed), ratio)
+        np.testing.assert_allclose(np.exp(np.asarray(log_p)).sum(axis=-1), 1.0, atol=1e-5)
+        assert np.all(np.isneginf(np.asarray(log_p)[:, ~GRAPH.allowed]))
+        grads = jax.grad(total)(guard, ratio)
+        assert all(np.all(np.isfinite(np.asarray(g))) for g in jax.tree_util.tree_leaves(grads))

@@ -236,3 +236,73 @@ def test_label_noise_model_learns_how_labels_were_corrupted(data):
         np.testing.assert_allclose(confusion[q], truth_row, atol=0.04)
     post = model.posterior(batch)
     assert np.mean(np.asarray(post.smoothed).argmax(-1) == modes[:, :-1]) > 0.97
+
+
+def test_roads_of_one_lane_count_share_compiled_programs_and_differ_only_in_geometry(data):
+    """A road is a compiled program's argument with the lane width traced: applying one model to recordings whose
+    lane markings differ by centimetres compiles nothing new, while the features and the posterior still follow
+    each road (the lateral offset checked by hand); another lane count compiles its own program."""
+    from dynamics.road import Road
+    from dynamics.state import PY
+    from hybrid.models import hybrid_model
+    from hybrid.study.apply import with_road
+
+    model, states, modes, pos, vel, present = data
+    spec = model.config.spec
+    offset = spec.names.index("ego_lateral_offset")
+
+    def applied(road):
+        twin = with_road(model, road)
+        episodes = twin.episodes(states[:2], pos[:2], vel[:2], present[:2], modes[:2])
+        return episodes, twin.posterior(episodes)
+
+    applied(Road(2, 3.7))
+    programs = hybrid_model._posterior._cache_size(), hybrid_model._batch_features._cache_size()
+    results = {width: applied(Road(2, width)) for width in (3.5, 3.9)}
+    assert (hybrid_model._posterior._cache_size(), hybrid_model._batch_features._cache_size()) == programs
+    for width, (episodes, _) in results.items():
+        y = states[:2, :, PY].astype(np.float64)
+        lane = np.clip(np.floor(y / width), 0, 1)
+        np.testing.assert_allclose(np.abs(np.asarray(episodes.features[..., offset])),
+                                   np.abs(y - (lane + 0.5) * width), atol=2e-5)
+    assert not np.allclose(results[3.5][1].filtered, results[3.9][1].filtered)
+    applied(Road(3, 3.7))
+    assert hybrid_model._posterior._cache_size() == programs[0] + 1
+
+
+def test_a_switching_model_at_another_rate_keeps_its_guards_hazards(data, tmp_path):
+    """Fitted at 60 Hz and applied at 25 Hz, the guard's chance of leaving a mode within a given time, and where
+    to, stay those fitted: its per-step matrices are those of constant hazards over the longer step (computed by
+    hand from the 60-Hz matrix), in the batch filter and the stream alike; the model file keeps the fitted rate."""
+    from hybrid.core.joint import episode_switching_inputs
+
+    _, states, modes, pos, vel, present = data
+    fitted = true_model(emission="switching", dt=1 / 60)
+    guard = fitted.params.guard
+    # no feature weights: one matrix at every step
+    fitted.params = fitted.params._replace(guard=guard._replace(weights=jnp.zeros_like(guard.weights)))
+    at_25 = fitted.at_time_step(1 / 25)
+    assert at_25.config.dt == 1 / 25 and at_25.config.guard_dt == 1 / 60 and fitted.config.guard_dt is None
+    episode = at_25.episode(states[0, :40], pos[0, :40], vel[0, :40], present[0, :40])
+
+    allowed = np.asarray(fitted.graph.allowed)
+    logits = np.where(allowed, np.asarray(guard.bias, np.float64), -np.inf)
+    p60 = np.exp(logits - np.log(np.exp(logits).sum(axis=1, keepdims=True)))
+    stay = np.diag(p60) ** (60 / 25)
+    expected = (1 - stay)[:, None] * p60 / (1 - np.diag(p60))[:, None]
+    expected[np.diag_indices_from(expected)] = stay
+    inputs = episode_switching_inputs(at_25.params, at_25.config, at_25.normaliser, episode)
+    got = np.exp(np.asarray(inputs.log_transition_matrices[1:], np.float64))
+    np.testing.assert_allclose(got, np.broadcast_to(expected, got.shape), rtol=2e-4, atol=1e-7)
+    same = episode_switching_inputs(fitted.params, fitted.config, fitted.normaliser, episode)
+    np.testing.assert_allclose(np.exp(np.asarray(same.log_transition_matrices[1:])),
+                               np.broadcast_to(p60, got.shape), rtol=2e-4, atol=1e-7)
+
+    stream = at_25.stream()
+    online = [stream.update(states[0, t], pos[0, t], vel[0, t], present[0, t]) for t in range(40)]
+    np.testing.assert_allclose(np.stack(online[1:]), np.asarray(at_25.posterior(episode).filtered), atol=2e-4)
+
+    at_25.save(tmp_path / "model.npz")
+    loaded = HybridModel.load(tmp_path / "model.npz")
+    assert loaded.config.dt == 1 / 60 and loaded.config.guard_dt is None
+    assert loaded.at_time_step(1 / 25).config == at_25.config and loaded.at_time_step(1 / 60).config == fitted.config
