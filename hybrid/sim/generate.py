@@ -35,7 +35,7 @@ from hybrid.sim.config import SimulatorConfig
 from hybrid.sim.drivers import DEFAULT_POPULATION, DriverTraits, stack_drivers
 from hybrid.sim.execution import resolve_per_device_batch
 from hybrid.sim.labelling import MAX_TRANSITIONS
-from hybrid.sim.processes import ProcessGroup, current_processes
+from hybrid.sim.processes import ProcessFailed, ProcessGroup, agree, attempt, current_processes
 from hybrid.sim.scenarios import MAX_NEIGHBOURS, scenario_columns
 from hybrid.sim.simulator import simulate_batch_blocks
 
@@ -263,43 +263,6 @@ def _return_freed_memory() -> None:
     """
     with contextlib.suppress(OSError, AttributeError, TypeError):
         ctypes.CDLL(ctypes.util.find_library("c")).malloc_trim(0)
-
-
-class ProcessFailed(RuntimeError):
-    """Another process of the run failed, so this one stopped too (what it wrote is kept for a resumed run)."""
-
-
-def attempt(function, *args):
-    """``function(*args)``'s exception, or None where it returned."""
-    try:
-        function(*args)
-    except Exception as err:  # any failure: handed to agree, which raises it
-        return err
-    return None
-
-
-def agree(processes: ProcessGroup, error: Exception | None, stage: str, value: int = 0) -> np.ndarray:
-    """Meet the run's other processes after ``stage`` and raise if any failed: ``error`` itself (this process's
-    failure, or None) or ``ProcessFailed`` naming the others. Returns every process's ``value``, ``[N]``.
-
-    The meeting is one all-gather over every device of the run (``multihost_utils.process_allgather``, a program
-    XLA compiles with its collectives), which every process must reach, failed or not. One process: no meeting.
-    """
-    if processes.count == 1:
-        if error is not None:
-            raise error
-        return np.asarray([value])
-    from jax.experimental import multihost_utils
-
-    gathered = np.asarray(multihost_utils.process_allgather(np.asarray([error is not None, value], np.int32)))
-    gathered = gathered.reshape(processes.count, 2)
-    if error is not None:
-        raise error
-    failed = np.flatnonzero(gathered[:, 0]).tolist()
-    if failed:
-        raise ProcessFailed(f"process(es) {failed} of {processes.count} failed while {stage} (see their output); "
-                            f"process {processes.index} stopped too; run again to resume")
-    return gathered[:, 1]
 
 
 def _check_shared(writer: DatasetWriter) -> None:

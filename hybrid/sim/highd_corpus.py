@@ -35,8 +35,8 @@ from hybrid.data.dataset import EGO_CONTROL_COLUMNS, EGO_STATE_COLUMNS, Dataset,
 from hybrid.data.dataset_io import load_dataset, read_manifest
 from hybrid.data.recorded.highd_export import write_highd
 from hybrid.data.recorded.highd_format import HIGHD_FRAME_RATE
-from hybrid.sim.generate import SessionPlan, agree, attempt
-from hybrid.sim.processes import ProcessGroup, current_processes
+from hybrid.sim.generate import SessionPlan
+from hybrid.sim.processes import ProcessGroup, agree, attempt, current_processes
 
 HIGHD_RECORDINGS = 60
 """highD's number of recordings."""

@@ -9,12 +9,17 @@ nothing in the environment leaves JAX as it is.
 
 The three settings come from the arguments or, for each one left out, from the environment:
 ``JAX_COORDINATOR_ADDRESS`` (the variable JAX itself reads), ``JAX_NUM_PROCESSES`` and ``JAX_PROCESS_ID``.
+
+A stage every process runs ends at ``agree``: each says whether its part failed (``attempt`` catches the error),
+and every process raises together, its own error or ``ProcessFailed`` naming the others, so none waits forever.
 """
 
 from __future__ import annotations
 
 import os
 from typing import NamedTuple
+
+import numpy as np
 
 ENVIRONMENT = {
     "coordinator": "JAX_COORDINATOR_ADDRESS",
@@ -118,3 +123,40 @@ def current_processes() -> ProcessGroup:
     if not jax.distributed.is_initialized():
         return SINGLE_PROCESS
     return ProcessGroup(jax.process_index(), jax.process_count())
+
+
+class ProcessFailed(RuntimeError):
+    """Another process of the run failed, so this one stopped too (what it wrote is kept for a resumed run)."""
+
+
+def attempt(function, *args):
+    """``function(*args)``'s exception, or None where it returned."""
+    try:
+        function(*args)
+    except Exception as err:  # any failure: handed to agree, which raises it
+        return err
+    return None
+
+
+def agree(processes: ProcessGroup, error: Exception | None, stage: str, value: int = 0) -> np.ndarray:
+    """Meet the run's other processes after ``stage`` and raise if any failed: ``error`` itself (this process's
+    failure, or None) or ``ProcessFailed`` naming the others. Returns every process's ``value``, ``[N]``.
+
+    The meeting is one all-gather over every device of the run (``multihost_utils.process_allgather``, a program
+    XLA compiles with its collectives), which every process must reach, failed or not. One process: no meeting.
+    """
+    if processes.count == 1:
+        if error is not None:
+            raise error
+        return np.asarray([value])
+    from jax.experimental import multihost_utils
+
+    gathered = np.asarray(multihost_utils.process_allgather(np.asarray([error is not None, value], np.int32)))
+    gathered = gathered.reshape(processes.count, 2)
+    if error is not None:
+        raise error
+    failed = np.flatnonzero(gathered[:, 0]).tolist()
+    if failed:
+        raise ProcessFailed(f"process(es) {failed} of {processes.count} failed while {stage} (see their output); "
+                            f"process {processes.index} stopped too; run again to resume")
+    return gathered[:, 1]
