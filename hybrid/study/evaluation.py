@@ -53,6 +53,8 @@ class Evaluation:
         fits: one row per fitted model and driver: ``model, driver, n_train_frames, fit_seconds, ...``.
         tempered: ``{(model, temperature): [N, 3]}`` the hybrid posteriors (filtered and smoothed) at each of
             ``TEMPERATURES``, and at each driver's fitted temperature under ``(model, FITTED)``.
+        switching_models: ``{driver: HybridModel}`` the fitted switching-emission models (for
+            ``hybrid.study.cross_rate``).
     """
 
     frames: pd.DataFrame
@@ -63,6 +65,7 @@ class Evaluation:
     features: np.ndarray | None = None
     all_features: np.ndarray | None = None
     tempered: dict = field(default_factory=dict)
+    switching_models: dict = field(default_factory=dict)
 
 
 class Step(str):
@@ -96,7 +99,7 @@ def evaluate_population(dataset: Dataset, scale: StudyScale, seed: int = 0, vehi
     """
     vehicle = VehicleParams() if vehicle is None else vehicle
     features = dataset_features(dataset, FeatureSpec(), source="tracks")
-    is_test = dataset.frames["session"] != np.min(dataset.frames["session"])
+    is_test = _is_test(dataset)
     train_set, test_set = dataset.split_by_session(np.unique(dataset.frames["session"][is_test]))
     sessions = _Sessions(train_set, test_set, features[~is_test], features[is_test])
     ev = Evaluation(_test_frames(test_set))
@@ -125,6 +128,16 @@ def evaluate_population(dataset: Dataset, scale: StudyScale, seed: int = 0, vehi
                             episode=f["episode"])
     ev.features, ev.all_features = sessions.test_features, features
     return ev
+
+
+def _is_test(dataset: Dataset) -> np.ndarray:
+    """``[N]`` True for the frames of the test sessions: every session but the first."""
+    return dataset.frames["session"] != np.min(dataset.frames["session"])
+
+
+def test_sessions(dataset: Dataset) -> Dataset:
+    """The frames ``evaluate_population`` predicts: every session of ``dataset`` but the first."""
+    return dataset.split_by_session(np.unique(dataset.frames["session"][_is_test(dataset)]))[1]
 
 
 def _announcer(on_stage, count: int):
@@ -193,6 +206,7 @@ def _fit_driver_hybrid(ev: Evaluation, sessions: _Sessions, driver: int, scale: 
         step(f"driver {driver}: Hybrid SSM")
         tr, te = sessions.train.frames["driver"] == driver, sessions.test.frames["driver"] == driver
         model, seconds = fit_hybrid(sessions.train.for_driver(driver), scale, seed, SWITCHING)
+        ev.switching_models[driver] = model
         [(filtered, smoothed)] = hybrid_probabilities(model, sessions.test.for_driver(driver))
         for name, p in zip(HYBRID_POSTERIORS[SWITCHING], (filtered, smoothed), strict=True):
             ev.probabilities[name][te] = p

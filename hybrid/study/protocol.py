@@ -68,6 +68,8 @@ class StudyScale:
         emissions: the hybrid model's emissions to fit and report (``"one_step"``, ``"switching"``).
         switching_fit_steps: Adam steps of the switching emission's fit (its continuous-time parameters need
             more than the one-step emission's ``fit_steps``); ``polish_steps`` and ``batch_size`` as above.
+        cross_rate_hours: how much of each driver's test session (its first episodes) the cross-rate stage
+            exports at 60 and 25 Hz and scores (``hybrid.study.cross_rate``) [h]; the whole session when shorter.
     """
 
     name: str = "paper"
@@ -83,6 +85,7 @@ class StudyScale:
     global_models: bool = True
     emissions: tuple = EMISSIONS
     switching_fit_steps: int = 150
+    cross_rate_hours: float = 0.25
 
     def check(self) -> StudyScale:
         """``self`` when every size is in range; a ``ValueError`` naming the field otherwise."""
@@ -103,6 +106,10 @@ class StudyScale:
             value = getattr(self, name)
             if not (isinstance(value, int) and value >= 0) or (name == "batch_size" and value < 1):
                 raise ValueError(f"{name} must be a non-negative int (batch_size >= 1), got {value!r}")
+        if not (isinstance(self.cross_rate_hours, int | float) and self.cross_rate_hours * 3600.0
+                >= self.episode_seconds):
+            raise ValueError(f"cross_rate_hours must hold at least one episode (cross_rate_hours * 3600 >= "
+                             f"episode_seconds), got {self.cross_rate_hours!r} h")
         self.baselines.check()
         return self
 
@@ -120,9 +127,11 @@ with other work sharing the cores. Measured with the persistent compilation cach
 scale 6 min quiet and 26 min and more when busy; quick scale 8 min when busy (others' load about 2 on its 2
 cores), the quiet figure estimated from the paper scale's ratio. An estimate, not a bound."""
 STAGE_SHARES = {"simulate": 0.12, "behaviour": 0.005, "default drivers": 0.69, "out-of-family drivers": 0.14,
-                "scores": 0.04, "operating curves": 0.003, "SVM subsampling": 0.002}
-"""The share of a run's time each stage takes (measured at quick scale: 59, 2, 334, 67, 20, 1 and 0.3 s of 483 s);
-the progress bar and the expected duration of a resumed run weigh the stages by it."""
+                "scores": 0.04, "operating curves": 0.003, "cross-rate": 0.07, "SVM subsampling": 0.002}
+"""The share of a run's time each stage takes (measured at quick scale: 59, 2, 334, 67, 20, 1 and 0.3 s of 483 s,
+before the cross-rate stage, whose share is estimated from a run with the compiled programs cached: 32 s beside
+85 s for the default drivers); the progress bar and the expected duration of a resumed run weigh the stages by
+their share of the sum."""
 
 
 def expected_minutes(scale: StudyScale, stages=None) -> tuple[float, float] | None:
@@ -133,7 +142,7 @@ def expected_minutes(scale: StudyScale, stages=None) -> tuple[float, float] | No
     if scale not in known:
         return None
     quiet, busy = EXPECTED_MINUTES[known[scale]]
-    share = 1.0 if stages is None else sum(STAGE_SHARES.get(s, 0.0) for s in stages)
+    share = 1.0 if stages is None else sum(STAGE_SHARES.get(s, 0.0) for s in stages) / sum(STAGE_SHARES.values())
     return quiet * share, busy * share
 
 

@@ -35,6 +35,7 @@ from hybrid.core.modes import three_mode_graph
 from hybrid.data.files import atomic_text, json_safe
 from hybrid.metrics import KSResult, scenario_accuracy_table
 from hybrid.study.baselines import BASELINES, LOGISTIC_REGRESSION
+from hybrid.study.cross_rate import CROSS_RATE_TOLERANCE
 from hybrid.study.figures import (
     plot_confusion_matrices,
     plot_driver_accuracy,
@@ -69,13 +70,14 @@ best baseline's."""
 FIGURES = (
     "mode_diagram", "feature_grid", "lateral_offset_pdfs", "timing_distributions", "driver_accuracy",
     "scenario_accuracy", "confusion_matrices", "logistic_trace", "hybrid_trace", "horizon_curves", "reliability",
-    "out_of_family_driver_accuracy", "operating_curves",
+    "out_of_family_driver_accuracy", "operating_curves", "cross_rate_operating_curves",
 )
 TABLES = (
     "headline", "targets", "table_one", "per_driver_means", "scenario_accuracy", "scenario_accuracy_driver_0",
     "frame_scores", "manoeuvres", "per_manoeuvre", "calibration", "horizon", "reliability", "confusion_vs_label",
     "confusion_vs_mode", "lateral_offset_ks", "individual_vs_global", "svm_subsampling", "fits", "tempering",
-    "low_speed", "operating_curves", "operating_points",
+    "low_speed", "operating_curves", "operating_points", "cross_rate", "cross_rate_drivers",
+    "cross_rate_curves",
     "out_of_family_headline", "out_of_family_targets", "out_of_family_frame_scores", "out_of_family_manoeuvres",
     "out_of_family_tempering",
 )
@@ -120,14 +122,17 @@ def _markdown(table: pd.DataFrame, digits: int = TARGET_DIGITS) -> str:
 
 
 def targets_table(headline: pd.DataFrame, operating_points: pd.DataFrame | None = None,
-                  low_speed: pd.DataFrame | None = None) -> pd.DataFrame:
+                  low_speed: pd.DataFrame | None = None, cross_rate: pd.DataFrame | None = None) -> pd.DataFrame:
     """The issue's targets against the run's figures: ``target, model, value, goal, met, by``, for the hybrid
     posteriors of each emission the run fitted.
 
     The per-manoeuvre rows of ``headline`` are its default operating point (the most probable mode, alerts of at
     least the run's minimum duration); with ``operating_points`` (``operating_points_table``) also the
     anticipation at ``FALSE_ALARM_BUDGET`` false alarms per 10 min against the best baseline's; with
-    ``low_speed`` (``low_speed_table``) the share of frames below 5 m/s the causal posteriors alert on.
+    ``low_speed`` (``low_speed_table``) the share of frames below 5 m/s the causal posteriors alert on; with
+    ``cross_rate`` (``hybrid.study.cross_rate.cross_rate_table``) how far each per-manoeuvre figure of the
+    switching model applied to the 25 Hz exports is from its 60 Hz value (relative, within
+    ``CROSS_RATE_TOLERANCE``).
 
     ``met`` and ``by`` judge each ``value`` rounded to the ``TARGET_DIGITS`` decimals the report prints it with:
     a value printed at its bound is met, with ``by`` 0."""
@@ -171,6 +176,12 @@ def targets_table(headline: pd.DataFrame, operating_points: pd.DataFrame | None 
             value = 100.0 * float(slow.loc[m, "alerting_share"])
             rows.append(_target("frames below 5 m/s inside an alert (stop-and-go) [%]", m, value,
                                 f"<= {100 * TARGET_LOW_SPEED_ALERTS:g}", high=100 * TARGET_LOW_SPEED_ALERTS))
+    if cross_rate is not None and len(cross_rate):
+        for _, r in cross_rate.iterrows():
+            # NaN (a figure undefined at a rate) is not met
+            rows.append(_target(f"cross-rate: {r['figure']} at {r['cross_rate']:g} Hz against {r['fitted_rate']:g} Hz "
+                                "(relative difference)", HYBRID_SSM_FILTERED, float(r["relative_difference"]),
+                                f"within +/-{CROSS_RATE_TOLERANCE:g}", -CROSS_RATE_TOLERANCE, CROSS_RATE_TOLERANCE))
     return pd.DataFrame(rows)
 
 
@@ -262,6 +273,14 @@ def _figure_makers(result: StudyResult, d: Path) -> dict:
             d / "operating_curves.png", false_alarm_budget=FALSE_ALARM_BUDGET,
             title=f"Operating curves: alert while P(not KEEP) >= threshold for >= {result.min_alert_duration:g} s")
 
+    def cross_rate():
+        curves = t["cross_rate_curves"]
+        shown = {f"{posterior}, {rate:g} Hz": c for (posterior, rate), c in curves.groupby(["posterior", "frame_rate"],
+                                                                                          sort=False)}
+        return plot_operating_curves(
+            shown, None, d / "cross_rate_operating_curves.png", false_alarm_budget=FALSE_ALARM_BUDGET,
+            title="Switching model fitted at 60 Hz: operating curves on the test sessions exported at each rate")
+
     def out_of_family_accuracy():
         s = t["out_of_family_frame_scores"]
         return plot_driver_accuracy(s[s["reference"] == "label"], d / "out_of_family_driver_accuracy.png",
@@ -289,6 +308,8 @@ def _figure_makers(result: StudyResult, d: Path) -> dict:
         makers["reliability"] = reliability
     if {"operating_curves", "operating_points"} <= t.keys():
         makers["operating_curves"] = operating
+    if "cross_rate_curves" in t and len(t["cross_rate_curves"]):
+        makers["cross_rate_operating_curves"] = cross_rate
     if "out_of_family_frame_scores" in t:
         makers["out_of_family_driver_accuracy"] = out_of_family_accuracy
     return makers
@@ -369,7 +390,7 @@ def write_study(result: StudyResult, out) -> dict:
     own = result.out is not None and _same_folder(result.out, out)
     already = dict(result.written) if own else {}
     result.tables["targets"] = targets_table(result.tables["headline"], result.tables.get("operating_points"),
-                                             result.tables.get("low_speed"))
+                                             result.tables.get("low_speed"), result.tables.get("cross_rate"))
     if "out_of_family_headline" in result.tables:
         result.tables["out_of_family_targets"] = targets_table(result.tables["out_of_family_headline"])
     written = {}
@@ -486,6 +507,13 @@ def report_markdown(result: StudyResult, tables: dict, figure_paths: dict, out: 
         ("Stop-and-go: alerts below 5 m/s", "low_speed",
          "Test frames slower than 5 m/s (the synthetic drivers keep their lane below it, so every alert there is "
          "false) and the share of them inside an alert of the most probable mode."),
+        ("Cross-rate: the switching model fitted at 60 Hz, applied at 25 Hz", "cross_rate",
+         "Each driver's switching-emission model (fitted on its 60 Hz training session) applied to its test session "
+         "exported as a highD recording at 60 Hz and at 25 Hz (`write_highd`, read back, the ego tracks), the "
+         "motion discretised for each rate and the guard's per-step probabilities carried to it with each mode's "
+         "hazards held; drivers pooled (lane changes, detections, false alarms and hours summed; the operating "
+         "curve's two numbers averaged over the drivers where they are defined). Per driver: table "
+         "`cross_rate_drivers`."),
         ("Lateral offset, KEEP vs PREPARE (two-sample KS)", "lateral_offset_ks", ""),
         ("Individual vs global (pooled) models: per-driver accuracy vs labels", "individual_vs_global", ""),
         ("What subsampling costs the RBF SVM (driver 0)", "svm_subsampling", ""),

@@ -44,6 +44,7 @@ from pathlib import Path
 
 import numpy as np
 
+from hybrid.core.joint import SWITCHING
 from hybrid.data.dataset import Dataset
 from hybrid.data.files import atomic_text, atomic_write, file_sha256, json_safe
 from hybrid.metrics import DEFAULT_MIN_ALERT_DURATION
@@ -51,7 +52,8 @@ from hybrid.sim.config import SimulatorConfig
 from hybrid.sim.drivers import DEFAULT_POPULATION, OUT_OF_FAMILY_POPULATION
 from hybrid.sim.generate import session_plan, simulate_dataset
 from hybrid.sim.scenarios import ScenarioConfig
-from hybrid.study.evaluation import Evaluation, Step, evaluate_population
+from hybrid.study.cross_rate import cross_rate_tables
+from hybrid.study.evaluation import Evaluation, Step, evaluate_population, test_sessions
 from hybrid.study.protocol import PAPER_SCALE, STAGE_SHARES, StudyScale, check_sessions, expected_minutes
 from hybrid.study.tables import (
     OPERATING_THRESHOLDS,
@@ -74,8 +76,9 @@ short session holds few lane changes). ``run_study`` collects them into ``StudyR
 
 
 STAGES = ("simulate", "behaviour", "default drivers", "out-of-family drivers", "scores", "operating curves",
-          "SVM subsampling")
-"""The stages of a run, in order (``out-of-family drivers`` only with out-of-family drivers)."""
+          "cross-rate", "SVM subsampling")
+"""The stages of a run, in order (``out-of-family drivers`` only with out-of-family drivers, ``cross-rate`` only
+with the switching emission)."""
 MARKERS = ("results.json", "report.md")
 """The files of an output folder that mark a complete run, in the order ``write_study`` writes them, after
 everything else; ``run_study(out=...)`` removes them before its first stage."""
@@ -155,8 +158,9 @@ def run_study(scale: StudyScale = PAPER_SCALE, seed: int = 0, data: Dataset | No
     scale = scale.check()
     if not min_alert_duration >= 0.0:
         raise ValueError(f"min_alert_duration must be >= 0 s, got {min_alert_duration!r}")
-    names = [n for n in STAGES if n != "out-of-family drivers"
-             or scale.out_of_family_drivers or out_of_family_data is not None]
+    names = [n for n in STAGES if (n != "out-of-family drivers" or scale.out_of_family_drivers
+                                   or out_of_family_data is not None)
+             and (n != "cross-rate" or SWITCHING in scale.emissions)]
     run = _Run(scale, seed, data, out_of_family_data, min_alert_duration, operating_thresholds)
     said = []
 
@@ -229,7 +233,7 @@ class _Run:
 
     def params(self, name: str) -> dict:
         """The options of ``run_study`` a stage depends on beyond the run's identity."""
-        if name == "scores":
+        if name in ("scores", "cross-rate"):
             return {"min_alert_duration": float(self.min_alert_duration)}
         if name == "operating curves":
             return {"min_alert_duration": float(self.min_alert_duration),
@@ -240,7 +244,8 @@ class _Run:
         """Compute stage ``name`` (``show(text)`` says what it does), keep its products, return them."""
         compute = {"simulate": self._simulate, "behaviour": self._behaviour, "default drivers": self._default_drivers,
                    "out-of-family drivers": self._out_of_family_drivers, "scores": self._scores,
-                   "operating curves": self._operating_curves, "SVM subsampling": self._svm_subsampling}[name]
+                   "operating curves": self._operating_curves, "cross-rate": self._cross_rate,
+                   "SVM subsampling": self._svm_subsampling}[name]
         products = compute(show)
         self.restore(products)
         return products
@@ -298,6 +303,11 @@ class _Run:
         points = operating_points_table(self.default, curves, self.min_alert_duration)
         return {"tables": {"operating_curves": curves, "operating_points": points}}
 
+    def _cross_rate(self, show) -> dict:
+        show("cross-rate")
+        return {"tables": cross_rate_tables(test_sessions(self.data), self.default, self.min_alert_duration, show,
+                                            hours=self.scale.cross_rate_hours)}
+
     def _svm_subsampling(self, show) -> dict:
         show("SVM subsampling")
         return {"tables": {"svm_subsampling": svm_cost_table(self.data, self.default, self.scale)}}
@@ -336,12 +346,12 @@ def _say_plan(note, scale: StudyScale, names: list, reused: list, store) -> None
         return
     quiet, busy = minutes
     what = "" if not reused else f" for the {len(left)} stage(s) left"
-    note(f"expected duration{what}: about {_minutes(quiet)} on a quiet 2-core machine, {_minutes(busy)} or more "
+    note(f"expected duration{what}: {_minutes(quiet)} on a quiet 2-core machine, {_minutes(busy)} or more "
          "on a busy one (an estimate; another run's compiled programs in the cache make it shorter)")
 
 
 def _minutes(value: float) -> str:
-    return "under a minute" if value < 1.0 else f"{value:.0f} min"
+    return "under a minute" if value < 1.0 else f"about {value:.0f} min"
 
 
 def _write_outputs(run: _Run, seconds: dict, out: Path, written: dict) -> dict:

@@ -61,6 +61,10 @@ def fake(monkeypatch):
         stage("operating curves")
         return pd.DataFrame({"threshold": np.asarray(thresholds, float)})
 
+    def cross_rate(test, ev, min_alert_duration, show, hours):
+        stage("cross-rate")
+        return {"cross_rate": pd.DataFrame({"min_alert_duration": [min_alert_duration]})}
+
     def svm(data, ev, scale):
         stage("SVM subsampling")
         return pd.DataFrame({"n": list(scale.svm_sizes)})
@@ -75,6 +79,8 @@ def fake(monkeypatch):
     monkeypatch.setattr(run, "operating_curves_table", curves)
     monkeypatch.setattr(run, "operating_points_table", lambda ev, c, m: pd.DataFrame({"n": [len(c)]}))
     monkeypatch.setattr(run, "svm_cost_table", svm)
+    monkeypatch.setattr(run, "test_sessions", lambda data: data)
+    monkeypatch.setattr(run, "cross_rate_tables", cross_rate)
     monkeypatch.setattr(run, "_write_outputs",
                         lambda r, seconds, out, written: state.written.append(sorted(r.tables)) or {})
     return state
@@ -103,11 +109,11 @@ def test_a_stopped_run_resumes_from_the_stages_that_ended(tmp_path, fake):
     fake.stop_in = None
     said = []
     resumed = run_study(QUICK_SCALE, out=out, notes=said.append)
-    assert set(fake.calls) == {"scores", "operating curves", "SVM subsampling"}
+    assert set(fake.calls) == {"scores", "operating curves", "cross-rate", "SVM subsampling"}
     assert resumed.reused_stages == ended
     assert said[0].startswith(f"resuming the stopped run in {out}: reusing its stages " + ", ".join(ended))
     assert "--restart" in said[0] and "resume=False" in said[0]
-    assert said[1].startswith("expected duration for the 3 stage(s) left: about ")
+    assert said[1].startswith("expected duration for the 4 stage(s) left: ")
     _tables_equal(resumed.tables, whole.tables)
     assert (resumed.default, resumed.out_of_family) == (whole.default, whole.out_of_family)
     assert resumed.datasets == whole.datasets
@@ -117,7 +123,7 @@ def test_a_stopped_run_resumes_from_the_stages_that_ended(tmp_path, fake):
 def test_the_expected_duration_is_said_up_front(tmp_path, fake):
     said = []
     run_study(QUICK_SCALE, out=tmp_path, notes=said.append)
-    assert said == ["expected duration: about 3 min on a quiet 2-core machine, 8 min or more on a busy one (an "
+    assert said == ["expected duration: about 3 min on a quiet 2-core machine, about 8 min or more on a busy one (an "
                     "estimate; another run's compiled programs in the cache make it shorter)"]
     said.clear()
     run_study(StudyScale(name="custom", n_drivers=2), notes=said.append)
@@ -207,13 +213,14 @@ def test_other_scoring_options_compute_again_from_the_stage_they_change(tmp_path
     said = []
     result = run_study(QUICK_SCALE, out=tmp_path, min_alert_duration=0.5, notes=said.append)
     assert result.reused_stages == ["simulate", "behaviour", "default drivers", "out-of-family drivers"]
-    assert set(fake.calls) == {"scores", "operating curves", "SVM subsampling"}
+    assert set(fake.calls) == {"scores", "operating curves", "cross-rate", "SVM subsampling"}
     assert said[0] == ("stage scores: its checkpoint was computed with min_alert_duration 0.2, this run asks "
                        "min_alert_duration 0.5; computing it and the stages after it again")
     assert result.tables["frame_scores"]["score"].tolist() == [0.5]
+    assert result.tables["cross_rate"]["min_alert_duration"].tolist() == [0.5]
     fake.calls.clear()
     result = run_study(QUICK_SCALE, out=tmp_path, min_alert_duration=0.5, operating_thresholds=[0.5, 0.9])
-    assert set(fake.calls) == {"operating curves", "SVM subsampling"}
+    assert set(fake.calls) == {"operating curves", "cross-rate", "SVM subsampling"}
     assert result.tables["operating_curves"]["threshold"].tolist() == [0.5, 0.9]
 
 

@@ -99,8 +99,9 @@ def _fake_stages(monkeypatch, raise_warnings):
     monkeypatch.setattr(run, "population_tables", lambda *a, **k: {"frame_scores": None})
     monkeypatch.setattr(run, "headline_table", lambda *a: pd.DataFrame({"model": ["LR"]}))
     for name in ("individual_vs_global_table", "operating_curves_table", "operating_points_table",
-                 "svm_cost_table"):
+                 "svm_cost_table", "test_sessions"):
         monkeypatch.setattr(run, name, lambda *a: None)
+    monkeypatch.setattr(run, "cross_rate_tables", lambda *a, **k: {})
 
 
 def _raise_all():
