@@ -244,7 +244,7 @@ def _figure_makers(result: StudyResult, d: Path) -> dict:
         return plot_driver_accuracy(individual, d / "driver_accuracy.png")
 
     def confusion():
-        shown = [m for m in (*BASELINES, HYBRID_FILTERED) if m in t["confusion_vs_label"]]
+        shown = [m for m in (*BASELINES, HYBRID_FILTERED, HYBRID_SSM_FILTERED) if m in t["confusion_vs_label"]]
         return plot_confusion_matrices(
             {m: t["confusion_vs_label"][m] for m in shown}, d / "confusion_matrices.png", reference="label"
         )
