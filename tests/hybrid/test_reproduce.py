@@ -236,8 +236,12 @@ def test_reproduce_quick_writes_every_file(tmp_path):
     anticipation = targets[targets["target"].str.startswith("anticipation at 1 false alarm per 10 min")]
     assert anticipation["model"].tolist() == [HYBRID_FILTERED, HYBRID_SMOOTHED, HYBRID_SSM_FILTERED,
                                               HYBRID_SSM_SMOOTHED]
-    slow = targets[targets["target"].str.startswith("share of frames below 5 m/s")]
+    slow = targets[targets["target"].str.startswith("frames below 5 m/s inside an alert")]
     assert slow["model"].tolist() == [HYBRID_FILTERED, HYBRID_SSM_FILTERED]
+    cross = targets[targets["target"].str.startswith("cross-rate:")]
+    assert len(cross) == 5 and set(cross["model"]) == {HYBRID_SSM_FILTERED}
+    cross_rate = pd.read_csv(out / "tables" / "cross_rate.csv")
+    assert cross_rate["fitted_rate"].eq(60.0).all() and cross_rate["cross_rate"].eq(25.0).all()
     low_speed = pd.read_csv(out / "tables" / "low_speed.csv").set_index("model")
     assert low_speed.index.tolist() == points.index.tolist()
     assert low_speed["slow_frames"].nunique() == 1 and low_speed["share_of_frames"].between(0, 1).all()
