@@ -219,8 +219,10 @@ def test_zero_weight_padding_changes_neither_the_loss_nor_its_gradient():
 
     value, grad = loss_and_grad(model.params, train)
     padded_value, padded_grad = loss_and_grad(model.params, padded)
-    assert np.isfinite(float(value)) and float(padded_value) == float(value)
-    # the gradient sums the episodes' contributions over a longer axis, which may round differently in the last bit
+    # the loss and the gradient sum the episodes' contributions over a longer axis, which may round differently in
+    # the last bit (the padded episodes add exact zeros)
+    assert np.isfinite(float(value))
+    np.testing.assert_allclose(float(padded_value), float(value), rtol=2e-7)
     for a, b in zip(jax.tree_util.tree_leaves(padded_grad), jax.tree_util.tree_leaves(grad), strict=True):
         np.testing.assert_allclose(a, b, rtol=1e-6, atol=1e-9)
     assert pad_episodes(train, 5) is train

@@ -368,7 +368,8 @@ def test_a_run_stopped_after_its_first_stage_ends_with_the_tables_of_an_uninterr
     ours, theirs = _written(out), _written(whole)
     assert ours.keys() == theirs.keys()
     tables = [name for name in ours if name.endswith(".csv")]
-    assert len(tables) == len(report.TABLES)
+    # the one-step emission only: no cross-rate stage and none of its tables
+    assert len(tables) == len([t for t in report.TABLES if not t.startswith("cross_rate")])
     for name in tables:
         a, b = pd.read_csv(ours[name]), pd.read_csv(theirs[name])
         a, b = a.drop(columns=[c for c in TIMINGS if c in a]), b.drop(columns=[c for c in TIMINGS if c in b])
