@@ -341,7 +341,8 @@ def _fit_recorded(args) -> int:
         print(f"read {dataset!r}")
     try:
         model, report = fit_recorded(dataset, args.objective, args.window, args.max_windows, args.steps,
-                                     args.batch_size, args.polish_steps, args.seed, args.emission, devices=devices)
+                                     args.batch_size, args.polish_steps, args.seed, args.emission, devices=devices,
+                                     min_change_speed=args.min_change_speed)
     except ValueError as err:
         return _fail(err)
     if not group.is_first:
@@ -677,6 +678,10 @@ def _add_fit_recorded(sub) -> None:
                           help="how the motion is scored: one_step (each step's residual, with a fitted likelihood "
                           "temperature) or switching (lateral motion as a latent state seen through noise: IMM "
                           "filter, Kim's smoother, no temperature)")
+    recorded.add_argument("--min-change-speed", type=_non_negative, default=5.0,
+                          help="ego speed [m/s] below which the model knows no lateral intent: a parked, crawling "
+                               "or stop-and-go car keeps its lane (no PREPARE or CHANGE starts, a PREPARE gives up); "
+                               "0: no such gate (default 5, i.e. 18 km/h)")
     recorded.add_argument("--window", type=_positive(float), default=8.0, help="fitting window [s]")
     recorded.add_argument("--max-windows", type=_positive(int), default=None,
                           help="fit on a balanced sample of this many windows (default: windows tiling every frame)")

@@ -14,6 +14,8 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from dynamics.controllers import CHANGE, KEEP, PREPARE
+
 
 class GuardParams(NamedTuple):
     """Transition guard parameters (a pytree).
@@ -85,6 +87,57 @@ def rescaled_log_transitions(log_p, ratio):
     moved = jnp.where(stays, log_p, log_p + leave_gain)
     new = jnp.where(eye, jnp.where(stays, 0.0, new_stay), moved)
     return jnp.where(ratio == 1.0, log_p, new)
+
+
+LOW_SPEED_GATE_WIDTH = 0.25
+"""Width [m/s] of the low-speed gate's logistic ramp (``low_speed_gated``): half open at its speed, within 2 % of
+shut 1 m/s below it and of open 1 m/s above it. A ramp rather than a step, so that a labelled PREPARE below the
+speed (a late button) costs a fit a finite log-likelihood."""
+
+
+def slow_traffic_log_transitions(allowed, base_modes) -> np.ndarray:
+    """``[K, K]`` log transition matrix of a car too slow for lateral intent: a lane-keeping mode stays, a
+    preparing mode goes back to the first lane-keeping mode it may move to (stays where it may move to none), a
+    changing mode's row is NaN (its change goes on as the guard says: ``low_speed_gated`` keeps that row)."""
+    allowed = np.asarray(allowed, dtype=bool)
+    k = allowed.shape[0]
+    out = np.full((k, k), -np.inf)
+    for i, base in enumerate(base_modes):
+        if base == CHANGE:
+            out[i] = np.nan
+            continue
+        target = i
+        if base == PREPARE:
+            keepers = [j for j in range(k) if allowed[i, j] and base_modes[j] == KEEP]
+            target = keepers[0] if keepers else i
+        out[i, target] = 0.0
+    return out
+
+
+def low_speed_gated(log_p, speed, allowed, base_modes, min_speed: float, width: float = LOW_SPEED_GATE_WIDTH):
+    """Log transition matrices ``[..., K, K]`` with lateral intent switched off below ``min_speed`` [m/s]:
+
+        ``P' = g P + (1 - g) S``,  ``g = sigmoid((speed - min_speed) / width)``,
+
+    ``S`` the slow car's matrix (``slow_traffic_log_transitions``: KEEP stays, PREPARE gives up, a CHANGE under
+    way goes on as ``P`` says). A parked, crawling or stop-and-go car is then a lane keeper whatever its features
+    say, as the synthetic drivers are (``hybrid.sim.drivers``); above about ``min_speed + 4 width`` the guard
+    is as it was. ``speed``: ``[...]`` the ego's longitudinal speed at the matrices' frames. Rows still sum to
+    one, forbidden moves stay ``-inf`` and gradients are finite.
+    """
+    log_p = jnp.asarray(log_p)
+    slow = slow_traffic_log_transitions(allowed, base_modes)
+    allowed = jnp.asarray(allowed, dtype=bool)
+    changing = jnp.asarray(np.isnan(slow[:, 0]))[:, None]
+    s = jnp.asarray(np.where(np.isnan(slow), -np.inf, slow), log_p.dtype)
+    ramp = (jnp.asarray(speed, log_p.dtype) - min_speed) / width
+    log_open = jax.nn.log_sigmoid(ramp)[..., None, None]
+    log_shut = jax.nn.log_sigmoid(-ramp)[..., None, None]
+    # finite stand-ins for -inf, so that neither branch of logaddexp is -inf on both sides (a NaN gradient)
+    floor = jnp.asarray(-1e30, log_p.dtype)
+    mixed = jnp.logaddexp(log_open + jnp.maximum(log_p, floor), log_shut + jnp.maximum(s, floor))
+    gated = jnp.where(allowed, mixed, -jnp.inf)
+    return jnp.where(changing, log_p, gated)
 
 
 def _log1mexp(x):

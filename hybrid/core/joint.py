@@ -27,9 +27,16 @@ import numpy as np
 from dynamics.controllers import ControllerParams, DrivingContext
 from dynamics.params import VehicleParams
 from dynamics.road import Road
+from dynamics.state import VX
 from estimation import hmm_filter
 from hybrid.core.features import FeatureSpec, Normaliser
-from hybrid.core.guards import GuardParams, init_guard, rescaled_log_transitions, transition_log_matrices
+from hybrid.core.guards import (
+    GuardParams,
+    init_guard,
+    low_speed_gated,
+    rescaled_log_transitions,
+    transition_log_matrices,
+)
 from hybrid.core.lateral_motion import LateralMotionParams
 from hybrid.core.mode_dynamics import ModeDynamicsParams, default_mode_dynamics, transition_log_likelihoods
 from hybrid.core.modes import ModeGraph
@@ -78,6 +85,8 @@ class HybridConfig(NamedTuple):
         guard_dt: the time step [s] the guard's per-step transition probabilities are of, where it differs from
             ``dt`` (a switching model fitted at one rate and applied at another); None: ``dt``. The guard's
             matrices are then carried to ``dt`` by ``guard_step_log_probs``.
+        min_change_speed: ego speed [m/s] below which the model knows no lateral intent (``guard_transitions``:
+            no PREPARE or CHANGE starts, a PREPARE gives up); None: no such gate (models fitted before it).
     """
 
     graph: ModeGraph
@@ -87,6 +96,7 @@ class HybridConfig(NamedTuple):
     observed: tuple
     emission: str = ONE_STEP
     guard_dt: float | None = None
+    min_change_speed: float | None = None
 
     def __hash__(self):
         return hash(
@@ -100,6 +110,7 @@ class HybridConfig(NamedTuple):
                 self.observed,
                 self.emission,
                 self.guard_dt,
+                self.min_change_speed,
             )
         )
 
@@ -155,8 +166,7 @@ def episode_terms(
     episode: Episode,
 ):
     """``(log_initial [K], log_transitions [T-2, K, K], log_likelihoods [T-1, K])`` of one episode."""
-    z = normaliser(episode.features)
-    log_trans = transition_log_matrices(params.guard, z[:-2], config.graph.allowed)
+    log_trans = guard_transitions(params.guard, config, normaliser(episode.features[:-2]), episode.states[:-2])
     log_lik = transition_log_likelihoods(
         episode.states,
         episode.contexts,
@@ -180,11 +190,26 @@ def guard_step_log_probs(config: HybridConfig, log_p):
     return rescaled_log_transitions(log_p, config.dt / config.guard_dt)
 
 
+def guard_transitions(guard: GuardParams, config: HybridConfig, z, states):
+    """The model's log transition matrices ``[..., K, K]`` at normalised features ``z [..., F]`` and ego states
+    ``states [..., 8]`` of the same frames: the guard's (``transition_log_matrices``), carried to ``config.dt``
+    (``guard_step_log_probs``), and shut below ``config.min_change_speed`` of the ego's longitudinal speed
+    (``hybrid.core.guards.low_speed_gated``). Every path from features to transitions (fits, posteriors,
+    streams, sampling) goes through here."""
+    allowed = config.graph.allowed
+    z = jnp.asarray(z)
+    log_p = transition_log_matrices(guard, z.reshape(-1, z.shape[-1]), allowed)
+    log_p = guard_step_log_probs(config, log_p.reshape(z.shape[:-1] + log_p.shape[-2:]))
+    if config.min_change_speed is None:
+        return log_p
+    return low_speed_gated(log_p, jnp.asarray(states)[..., VX], allowed, config.graph.base_modes,
+                           config.min_change_speed)
+
+
 def episode_switching_inputs(params: HybridParams, config: HybridConfig, normaliser,
                              episode: Episode) -> SwitchingInputs:
     """The switching emission's filter inputs of one episode (`hybrid.core.switching_emission`)."""
-    z = normaliser(episode.features)
-    log_guard = guard_step_log_probs(config, transition_log_matrices(params.guard, z[:-2], config.graph.allowed))
+    log_guard = guard_transitions(params.guard, config, normaliser(episode.features[:-2]), episode.states[:-2])
     return switching_inputs(jax.nn.log_softmax(params.initial_logits), log_guard, params.log_motion,
                             params.dynamics, episode.states, episode.contexts, episode.weights, config.road,
                             config.graph.base_modes, config.dt)

@@ -24,8 +24,15 @@ import numpy as np
 from estimation import hmm_online_start, hmm_online_step, hmm_smoother, hmm_viterbi
 from hybrid.core.environment import environment
 from hybrid.core.features import features
-from hybrid.core.guards import guard_log_probs
-from hybrid.core.joint import SWITCHING, Episode, HybridConfig, HybridParams, episode_switching_inputs, episode_terms
+from hybrid.core.joint import (
+    SWITCHING,
+    Episode,
+    HybridConfig,
+    HybridParams,
+    episode_switching_inputs,
+    episode_terms,
+    guard_transitions,
+)
 from hybrid.core.mode_dynamics import transition_log_likelihoods
 from hybrid.core.switching_emission import switching_posterior
 
@@ -94,11 +101,11 @@ class StreamingPosterior:
         self.params, self.config, self.vehicle, self.normaliser = params, config, vehicle, normaliser
         self.likelihood_temperature = check_likelihood_temperature(likelihood_temperature)
         self._previous = None  # (state, context, z) of the last frame
-        self._before = None  # z of the frame before it
+        self._before = None  # (z, state) of the frame before it
         self._state = None
         self._step = jax.jit(self._frame_terms)
 
-    def _frame_terms(self, x_prev, ctx_prev, z_before, x, positions, velocities, present):
+    def _frame_terms(self, x_prev, ctx_prev, before, x, positions, velocities, present):
         cfg = self.config
         states = jnp.stack([x_prev, x])
         ctx = jax.tree_util.tree_map(lambda a: jnp.stack([a, a]), ctx_prev)
@@ -112,7 +119,8 @@ class StreamingPosterior:
             cfg.observed,
             cfg.dt,
         )[0] / self.likelihood_temperature
-        log_trans = guard_log_probs(self.params.guard, self.normaliser(z_before), cfg.graph.allowed)
+        z_before, x_before = before
+        log_trans = guard_transitions(self.params.guard, cfg, self.normaliser(z_before), x_before)
         raw = features(x, positions, velocities, present, cfg.road, cfg.spec)
         context = environment(x, positions, velocities, present, cfg.road, cfg.spec)
         return log_lik, log_trans, raw, context
@@ -130,13 +138,13 @@ class StreamingPosterior:
             self._previous = (x, context, raw)
             return None
         x_prev, ctx_prev, z_prev = self._previous
-        z_before = self._before if self._before is not None else z_prev
-        log_lik, log_trans, raw, context = self._step(x_prev, ctx_prev, z_before, x, positions, velocities, present)
+        before = self._before if self._before is not None else (z_prev, x_prev)
+        log_lik, log_trans, raw, context = self._step(x_prev, ctx_prev, before, x, positions, velocities, present)
         if self._state is None:
             self._state = hmm_online_start(jax.nn.log_softmax(self.params.initial_logits), log_lik)
         else:
             self._state = hmm_online_step(self._state, log_trans, log_lik)
-        self._before, self._previous = z_prev, (x, context, raw)
+        self._before, self._previous = (z_prev, x_prev), (x, context, raw)
         return self._state.filtered_probs
 
     @property

@@ -17,8 +17,7 @@ import jax.numpy as jnp
 from dynamics.params import VehicleParams
 from hybrid.core.environment import environment
 from hybrid.core.features import Normaliser, features
-from hybrid.core.guards import guard_log_probs
-from hybrid.core.joint import HybridConfig, HybridParams
+from hybrid.core.joint import HybridConfig, HybridParams, guard_transitions
 from hybrid.core.mode_dynamics import mode_step
 
 
@@ -51,7 +50,7 @@ def model_step(key, params: HybridParams, config: HybridConfig, vehicle: Vehicle
     std = jnp.exp(params.dynamics.log_noise_std[mode])
     noise = std * jax.random.normal(k_noise, std.shape, dtype=x.dtype)
     x_next = mean.at[obs].add(noise)
-    log_probs = guard_log_probs(params.guard, normaliser(raw), config.graph.allowed)[mode]
+    log_probs = guard_transitions(params.guard, config, normaliser(raw), x)[mode]
     next_mode = jax.random.categorical(k_mode, log_probs)
     return key, x_next, next_mode.astype(jnp.int32), raw
 

@@ -8,8 +8,7 @@ import jax.numpy as jnp
 from estimation import imm_start, imm_update
 from hybrid.core.environment import environment
 from hybrid.core.features import features
-from hybrid.core.guards import guard_log_probs
-from hybrid.core.joint import HybridConfig, HybridParams, guard_step_log_probs
+from hybrid.core.joint import HybridConfig, HybridParams, guard_transitions
 from hybrid.core.switching_emission import lateral_measurements, switching_inputs
 
 
@@ -24,7 +23,7 @@ class StreamingSwitchingPosterior:
     def __init__(self, params: HybridParams, config: HybridConfig, normaliser):
         self.params, self.config, self.normaliser = params, config, normaliser
         self._previous = None  # (state, context, raw features) of the last frame
-        self._before = None  # raw features of the frame before it
+        self._before = None  # (raw features, state) of the frame before it
         self._state = None
         self._frame = jax.jit(self._frame_inputs)
         self._start = jax.jit(self._first)
@@ -52,11 +51,11 @@ class StreamingSwitchingPosterior:
         state = imm_start(inputs.params, lateral_measurements(x_prev[None])[0])
         return imm_update(state, inputs.params, log_init, inputs.measurements[1], offset=inputs.offsets[0])
 
-    def _next(self, state, x_prev, ctx_prev, z_before, x):
+    def _next(self, state, x_prev, ctx_prev, before, x):
         cfg = self.config
         inputs = self._model(x_prev, ctx_prev, x)
-        log_trans = guard_step_log_probs(
-            cfg, guard_log_probs(self.params.guard, self.normaliser(z_before), cfg.graph.allowed))
+        z_before, x_before = before
+        log_trans = guard_transitions(self.params.guard, cfg, self.normaliser(z_before), x_before)
         return imm_update(state, inputs.params, log_trans, inputs.measurements[1], offset=inputs.offsets[0])
 
     def update(self, ego_state, positions, velocities, present):
@@ -74,7 +73,7 @@ class StreamingSwitchingPosterior:
             self._state = self._start(x_prev, ctx_prev, x)
         else:
             self._state = self._advance(self._state, x_prev, ctx_prev, self._before, x)
-        self._before, self._previous = z_prev, (x, context, raw)
+        self._before, self._previous = (z_prev, x_prev), (x, context, raw)
         return jnp.exp(self._state.log_mode_probs)
 
     @property

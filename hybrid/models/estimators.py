@@ -225,7 +225,7 @@ class TemporalIntentClassifier(ClassifierMixin, BaseEstimator):
         import jax
         import jax.numpy as jnp
 
-        from hybrid.core.guards import guard_log_probs
+        from hybrid.core.joint import guard_transitions
 
         check_is_fitted(self, "model_")
         parts, batch = self._episodes(X)
@@ -236,7 +236,8 @@ class TemporalIntentClassifier(ClassifierMixin, BaseEstimator):
         for e, (rows, *_rest) in enumerate(parts):
             n = rows.stop - rows.start
             out[rows.start : rows.stop - 1] = probs[e, : n - 1]
-            last = guard_log_probs(m.params.guard, m.normaliser(batch.features[e, n - 2]), m.graph.allowed)
+            last = guard_transitions(m.params.guard, m.config, m.normaliser(batch.features[e, n - 2]),
+                                     batch.states[e, n - 2])
             out[rows.stop - 1] = np.asarray(jnp.exp(jax.nn.logsumexp(jnp.log(probs[e, n - 2])[:, None] + last, 0)))
         return out / out.sum(axis=1, keepdims=True)
 

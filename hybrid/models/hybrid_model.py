@@ -219,6 +219,25 @@ def _sample_batch(model: HybridModel, key, initial_state, initial_mode, position
     return key, initial_state, modes, positions, velocities, present, batch
 
 
+DEFAULT_MIN_CHANGE_SPEED = 5.0
+"""Speed [m/s] below which a model knows no lateral intent by default (18 km/h: the synthetic drivers' own
+``min_change_speed``, and the study's stop-and-go threshold)."""
+
+
+def check_min_change_speed(value) -> float | None:
+    """``value`` as a speed [m/s] (finite, > 0) or None (also for 0: no gate); a ``ValueError`` naming
+    ``min_change_speed`` else."""
+    if value is None:
+        return None
+    try:
+        speed = float(value)
+    except (TypeError, ValueError):
+        speed = float("nan")
+    if not (np.isfinite(speed) and speed >= 0):
+        raise ValueError(f"min_change_speed must be a speed >= 0 m/s or None (no low-speed gate), got {value!r}")
+    return speed if speed > 0 else None
+
+
 class HybridModel:
     """A hybrid driver-intent model: guard + mode dynamics + initial mode distribution.
 
@@ -235,6 +254,10 @@ class HybridModel:
             observed state as independent noise; needs a likelihood temperature) or ``"switching"`` (the lateral
             motion as a latent linear-Gaussian state seen through noise, with continuous-time parameters that
             apply at any ``dt``; IMM filter, Kim's smoother).
+        min_change_speed: the ego's longitudinal speed [m/s] below which the model knows no lateral intent (a
+            parked, crawling or stop-and-go car keeps its lane: no PREPARE or CHANGE starts, a PREPARE gives up,
+            a change under way goes on; ``hybrid.core.guards.low_speed_gated``), default
+            ``DEFAULT_MIN_CHANGE_SPEED``; None or 0: no such gate.
 
     Attributes:
         likelihood_temperature: the posterior's default temperature (``hybrid.core.posterior``); 1 until ``fit``
@@ -254,11 +277,12 @@ class HybridModel:
         dt: float = DT,
         observed=OBSERVED,
         emission: str = ONE_STEP,
+        min_change_speed: float | None = DEFAULT_MIN_CHANGE_SPEED,
     ):
         if emission not in EMISSIONS:
             raise ValueError(f"emission must be one of {EMISSIONS}, got {emission!r}")
         self.config = HybridConfig(graph or three_mode_graph(), spec.check(), road, float(dt), tuple(observed),
-                                   emission)
+                                   emission, min_change_speed=check_min_change_speed(min_change_speed))
         self.vehicle = vehicle if vehicle is not None else VehicleParams()
         controls = controls if controls is not None else default_controller_params(self.vehicle, dt=dt)
         self.params = init_hybrid_params(self.config, controls)
@@ -515,7 +539,7 @@ class HybridModel:
         stored = read_model_file(path, expected_spec)
         cfg = stored.config
         model = cls(cfg.graph, cfg.spec, cfg.road, stored.vehicle, stored.params.dynamics.controls, cfg.dt,
-                    cfg.observed, cfg.emission)
+                    cfg.observed, cfg.emission, cfg.min_change_speed)
         model.params, model.normaliser = stored.params, stored.normaliser
         model.likelihood_temperature = stored.likelihood_temperature
         model.innovation_temperature = stored.innovation_temperature

@@ -9,7 +9,8 @@ features gets a ``ValueError``; a truncated, garbled or edited file, or a newer 
 version 1, written before models carried a temperature, load with temperature 1; files of versions 1 and 2,
 written before the switching emission, load as one-step models with the default switching parameters; switching
 models of version 3, written before the lateral motion model had white noise on the velocity, load with that
-noise's density at `_V3_LOG_VELOCITY_DENSITY` (none to speak of: the model they were fitted as).
+noise's density at `_V3_LOG_VELOCITY_DENSITY` (none to speak of: the model they were fitted as); files before
+version 5, written before the low-speed gate (``HybridConfig.min_change_speed``), load without it.
 """
 
 from __future__ import annotations
@@ -37,8 +38,8 @@ from hybrid.data.dataset import BadFileError
 from hybrid.data.files import atomic_write
 
 SCHEMA = "hybrid-intent/model"
-SCHEMA_VERSION = 4
-READABLE_VERSIONS = (1, 2, 3, 4)
+SCHEMA_VERSION = 5
+READABLE_VERSIONS = (1, 2, 3, 4, 5)
 _SWITCHING_LEAVES = "['params'].log_motion"
 """Prefix of the parameter leaves that files before schema version 3 do not hold."""
 _VELOCITY_DENSITY_LEAF = "['params'].log_motion.velocity_density"
@@ -98,6 +99,7 @@ def write_model_file(path, model: ModelFile) -> Path:
         "dt": cfg.dt,
         "observed": list(cfg.observed),
         "emission": cfg.emission,
+        "min_change_speed": cfg.min_change_speed,
         "innovation_temperature": (None if model.innovation_temperature is None
                                    else float(model.innovation_temperature)),
         "vehicle": {k: float(v) for k, v in model.vehicle._asdict().items()},
@@ -152,7 +154,13 @@ def _model_from(path: Path, header: dict, stored: dict) -> ModelFile:
     if emission not in EMISSIONS:
         raise BadFileError(f"{str(path)!r}: the header's emission must be one of {EMISSIONS}, got {emission!r}",
                            path)
-    config = HybridConfig(graph, spec.check(), road, float(header["dt"]), tuple(header["observed"]), emission)
+    min_speed = header.get("min_change_speed") if version >= 5 else None
+    if min_speed is not None and not (isinstance(min_speed, int | float) and np.isfinite(min_speed)
+                                      and min_speed >= 0):
+        raise BadFileError(f"{str(path)!r}: the header's min_change_speed must be a speed >= 0 m/s or null, got "
+                           f"{min_speed!r}", path)
+    config = HybridConfig(graph, spec.check(), road, float(header["dt"]), tuple(header["observed"]), emission,
+                          min_change_speed=None if min_speed is None else float(min_speed))
     template = {"params": init_hybrid_params(config, controls), "normaliser": _unit_normaliser(spec.size)}
     if version == 3 and _VELOCITY_DENSITY_LEAF not in stored:
         like = stored.get("['params'].log_motion.velocity_noise_std", np.zeros((), np.float32))

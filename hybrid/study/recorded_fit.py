@@ -42,7 +42,7 @@ import numpy as np
 from hybrid.core.fitting import LATENT, SUPERVISED
 from hybrid.core.modes import three_mode_graph
 from hybrid.data.inputs import dataset_lane_changes, feature_inputs
-from hybrid.models.hybrid_model import HybridModel
+from hybrid.models.hybrid_model import DEFAULT_MIN_CHANGE_SPEED, HybridModel
 
 OBJECTIVES = (SUPERVISED, LATENT)
 
@@ -78,13 +78,15 @@ class FitReport(NamedTuple):
     n_lane_changes_total: int = 0
 
 
-def recorded_model(dataset, objective: str = SUPERVISED, emission: str = "one_step") -> HybridModel:
-    """An unfitted ``HybridModel`` with ``emission`` for ``dataset``'s road and frame rate, with the graph
-    ``objective`` needs."""
+def recorded_model(dataset, objective: str = SUPERVISED, emission: str = "one_step",
+                   min_change_speed: float | None = DEFAULT_MIN_CHANGE_SPEED) -> HybridModel:
+    """An unfitted ``HybridModel`` with ``emission`` and ``min_change_speed`` for ``dataset``'s road and frame rate,
+    with the graph ``objective`` needs."""
     if objective not in OBJECTIVES:
         raise ValueError(f"objective must be one of {OBJECTIVES}, got {objective!r}")
     graph = three_mode_graph(allow_keep_to_change=objective == SUPERVISED)
-    return HybridModel(graph=graph, road=dataset.road, dt=dataset.dt, emission=emission)
+    return HybridModel(graph=graph, road=dataset.road, dt=dataset.dt, emission=emission,
+                       min_change_speed=min_change_speed)
 
 
 def training_windows(dataset, window_frames: int, max_windows: int, seed: int = 0) -> tuple[np.ndarray, int]:
@@ -192,6 +194,7 @@ def fit_recorded(
     seed: int = 0,
     emission: str = "one_step",
     devices=None,
+    min_change_speed: float | None = DEFAULT_MIN_CHANGE_SPEED,
 ) -> tuple[HybridModel, FitReport]:
     """Fit a ``HybridModel`` to windows of ``window`` seconds of ``dataset`` (module docstring).
 
@@ -211,13 +214,14 @@ def fit_recorded(
             same recordings, cuts the same windows and calls this with the same arguments; every window is placed
             once as a global array over the devices, each device computes its share of each minibatch, and every
             process gets the same model back.
+        min_change_speed: the model's low-speed gate [m/s] (``HybridModel``; None or 0: none).
 
     Raises:
         ValueError: bad options, or no episode as long as a window.
     """
     if not (isinstance(window, int | float) and math.isfinite(window) and window > 0):
         raise ValueError(f"window must be a positive number of seconds, got {window!r}")
-    model = recorded_model(dataset, objective, emission)
+    model = recorded_model(dataset, objective, emission, min_change_speed)
     window_frames = max(3, round(window / dataset.dt))
     lengths = dataset.episodes["n_frames"]
     if max_windows is None:

@@ -286,10 +286,19 @@ def _summary(data: dict, import_summary: dict, model, fit_report, evaluation: di
                                         else likelihood_temperature),
         "fitted_likelihood_temperature": float(model.likelihood_temperature),
         "model_frame_rate": 1.0 / float(model.config.dt),
+        "min_change_speed": model.config.min_change_speed,
         "modes": list(model.graph.names),
         "import_summary": {k: v for k, v in import_summary.items() if k != "per_recording"},
         "files": files,
     }
+
+
+def _gate_line(min_change_speed) -> str:
+    if min_change_speed is None:
+        return "No low-speed gate: the model may read intent into cars at any speed."
+    return (f"Low-speed gate at {min_change_speed:g} m/s ({3.6 * min_change_speed:g} km/h): below it the model "
+            "knows no lateral intent (no PREPARE or CHANGE starts, a PREPARE gives up); set when fitting "
+            "(`fit-recorded --min-change-speed`, 0: none).")
 
 
 def _number(value, unit: str = "", digits: int = 2) -> str:
@@ -367,6 +376,7 @@ def _markdown(summary: dict) -> str:
         *_fit_line(fit, summary),
         f"Posterior at likelihood temperature {summary['likelihood_temperature']:.3g} (fitted from the training "
         f"residuals: {summary['fitted_likelihood_temperature']:.3g}).",
+        _gate_line(summary.get("min_change_speed")),
         "",
         *rate_warning,
         "| measure | value |",

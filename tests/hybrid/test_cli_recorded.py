@@ -47,6 +47,9 @@ def test_fit_recorded_writes_every_promised_file(run):
 
     model = HybridModel.load(out / "model.npz")
     assert model.config.dt == pytest.approx(1 / 25) and model.graph.allowed[0, 2]
+    # the default low-speed gate, in the model file and said in the summary
+    assert model.config.min_change_speed == summary["min_change_speed"] == 5.0
+    assert "Low-speed gate at 5 m/s (18 km/h)" in (out / "summary.md").read_text()
 
     posterior = pd.read_parquet(out / "posterior.parquet")
     assert len(posterior) == dataset.n_frames
@@ -133,6 +136,10 @@ def test_bad_input_gets_a_clear_error_and_exit_code_2(tmp_path, capsys, monkeypa
         main(["fit-recorded", "--highd", str(prefix), "--likelihood-temperature", "inf", "--out", str(tmp_path / "o")])
     assert exit_info.value.code == 2
     assert "--likelihood-temperature: expected a finite value > 0" in capsys.readouterr().err
+    with pytest.raises(SystemExit) as exit_info:
+        main(["fit-recorded", "--highd", str(prefix), "--min-change-speed", "-3", "--out", str(tmp_path / "o")])
+    assert exit_info.value.code == 2
+    assert "--min-change-speed: expected a finite value >= 0, got '-3'" in capsys.readouterr().err
     with pytest.raises(SystemExit) as exit_info:
         main(["fit-recorded", "--out", str(tmp_path / "out")])
     assert exit_info.value.code == 2
