@@ -184,6 +184,24 @@ def _record(history: dict, step: int, train_loss: float, val_loss: float) -> Non
     history["val_loss"].append(val_loss)
 
 
+def minibatch_indices(key, n_steps: int, n_episodes: int, batch_size: int) -> np.ndarray:
+    """``[n_steps, batch_size]`` episode indices of every minibatch of a fit, drawn in one device call: step ``s``
+    splits the key (``key, batch_key = jax.random.split(key)``) and draws ``batch_size`` of the ``n_episodes``
+    without replacement with ``batch_key``. Drawn up front (on the host as numpy), no optimizer step waits for
+    its minibatch's draw to come back from the device."""
+    return np.asarray(_draw_indices(key, n_steps=int(n_steps), n_episodes=int(n_episodes),
+                                    batch_size=int(batch_size)))
+
+
+@jax.jit(static_argnames=("n_steps", "n_episodes", "batch_size"))
+def _draw_indices(key, *, n_steps, n_episodes, batch_size):
+    def draw(key, _):
+        key, batch_key = jax.random.split(key)
+        return key, jax.random.choice(batch_key, n_episodes, (batch_size,), replace=False)
+
+    return jax.lax.scan(draw, key, None, length=n_steps)[1]
+
+
 def _minibatch_phase(
     params, optimizer_state, update, evaluate, take, n_episodes, validation, key, objective, n_steps, batch_size,
     eval_every, patience, history,
@@ -197,10 +215,9 @@ def _minibatch_phase(
     """
     best, best_val, best_step, bad = params, np.inf, 0, 0
     step = 0
+    indices = minibatch_indices(key, n_steps, n_episodes, batch_size)
     for step in range(1, n_steps + 1):
-        key, batch_key = jax.random.split(key)
-        idx = jax.random.choice(batch_key, n_episodes, (batch_size,), replace=False)
-        params, optimizer_state, value = update(params, optimizer_state, take(idx))
+        params, optimizer_state, value = update(params, optimizer_state, take(indices[step - 1]))
         if step % eval_every == 0 or step == n_steps:
             val = evaluate(params, validation) if validation is not None else float("nan")
             _record(history, step, float(value), val)

@@ -5,6 +5,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
+from hybrid.core.fitting import minibatch_indices
 from hybrid.core.guards import guard_in_raw_units, transition_log_matrices
 from hybrid.core.joint import episode_terms
 from hybrid.models.hybrid_model import HybridModel
@@ -177,3 +178,16 @@ def test_latent_fit_recovers_the_dynamics_and_the_modes_from_unlabelled_data(dat
     true_modes = modes[N_TRAIN:, :-1]
     accuracy = float(np.mean(np.asarray(post.smoothed).argmax(-1) == true_modes))
     assert accuracy > 0.95
+
+
+@pytest.mark.parametrize("n_episodes, batch_size", [(40, 16), (7, 7), (1, 1)])
+def test_minibatches_drawn_up_front_are_the_step_by_step_draws(n_episodes, batch_size):
+    """The fit draws every minibatch in one device call; they are the draws of splitting the key step by step."""
+    key = jax.random.key(5)
+    drawn = minibatch_indices(key, 25, n_episodes, batch_size)
+    assert drawn.shape == (25, batch_size) and isinstance(drawn, np.ndarray)
+    for step in range(25):
+        key, batch_key = jax.random.split(key)
+        expected = np.asarray(jax.random.choice(batch_key, n_episodes, (batch_size,), replace=False))
+        np.testing.assert_array_equal(drawn[step], expected)
+        assert len(set(drawn[step].tolist())) == batch_size  # without replacement
