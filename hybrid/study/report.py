@@ -129,7 +129,8 @@ def targets_table(headline: pd.DataFrame, operating_points: pd.DataFrame | None 
     The per-manoeuvre rows of ``headline`` are its default operating point (the most probable mode, alerts of at
     least the run's minimum duration); with ``operating_points`` (``operating_points_table``) also the
     anticipation at ``FALSE_ALARM_BUDGET`` false alarms per 10 min against the best baseline's; with
-    ``low_speed`` (``low_speed_table``) the share of frames below 5 m/s the causal posteriors alert on; with
+    ``low_speed`` (``low_speed_table``) the share of lane-keeping frames below 5 m/s the causal posteriors alert
+    on; with
     ``cross_rate`` (``hybrid.study.cross_rate.cross_rate_table``) how far each per-manoeuvre figure of the
     switching model applied to the 25 Hz exports is from its 60 Hz value (relative, within
     ``CROSS_RATE_TOLERANCE``).
@@ -174,7 +175,7 @@ def targets_table(headline: pd.DataFrame, operating_points: pd.DataFrame | None 
             # in percent, so that the printed decimals resolve a share near its bound of 0.005 (NaN when no test
             # frame is that slow: not met)
             value = 100.0 * float(slow.loc[m, "alerting_share"])
-            rows.append(_target("frames below 5 m/s inside an alert (stop-and-go) [%]", m, value,
+            rows.append(_target("lane-keeping frames below 5 m/s inside an alert (stop-and-go) [%]", m, value,
                                 f"<= {100 * TARGET_LOW_SPEED_ALERTS:g}", high=100 * TARGET_LOW_SPEED_ALERTS))
     if cross_rate is not None and len(cross_rate):
         for _, r in cross_rate.iterrows():
@@ -505,8 +506,11 @@ def report_markdown(result: StudyResult, tables: dict, figure_paths: dict, out: 
          "over. The tables above use each driver's temperature fitted from its training residuals (the `fitted` "
          "rows; column `likelihood_temperature` of the fits table)."),
         ("Stop-and-go: alerts below 5 m/s", "low_speed",
-         "Test frames slower than 5 m/s (the synthetic drivers keep their lane below it, so every alert there is "
-         "false) and the share of them inside an alert of the most probable mode."),
+         "Test frames slower than 5 m/s: the synthetic drivers start no PREPARE or CHANGE below it, but finish a "
+         "change under way, so some slow frames are rightly alerted on. `alerting_share`: the slow lane-keeping "
+         "frames (true mode KEEP) inside an alert of the most probable mode, every one a false alert; "
+         "`alerting_share_all`: every slow frame inside an alert; `change_share`: of the falsely alerting slow "
+         "frames, those read as CHANGE (a change the posterior holds on to)."),
         ("Cross-rate: the switching model fitted at 60 Hz, applied at 25 Hz", "cross_rate",
          "Each driver's switching-emission model (fitted on its 60 Hz training session) applied to its test session "
          "exported as a highD recording at 60 Hz and at 25 Hz (`write_highd`, read back, the ego tracks), the "

@@ -16,7 +16,7 @@ from __future__ import annotations
 import numpy as np
 import pandas as pd
 
-from hybrid.core.modes import KEEP
+from hybrid.core.modes import CHANGE, KEEP
 from hybrid.data.dataset import Dataset
 from hybrid.metrics import (
     DEFAULT_MIN_ALERT_DURATION,
@@ -261,20 +261,33 @@ LOW_SPEED = 5.0
 
 
 def low_speed_table(ev: Evaluation, min_alert_duration: float = DEFAULT_MIN_ALERT_DURATION) -> pd.DataFrame:
-    """Per model: the test frames slower than ``LOW_SPEED`` (stop-and-go traffic) and the share of them inside an
-    alert (the most probable mode not KEEP, in a run of at least ``min_alert_duration`` [s]); columns ``model,
-    slow_frames, share_of_frames, alerting_share``; empty when the frames carry no ``speed``."""
+    """Per model: the test frames slower than ``LOW_SPEED`` (stop-and-go traffic) and how many of those a car
+    spends lane keeping (true mode KEEP, the labels where the frames carry no modes) lie inside an alert (the most
+    probable mode not KEEP, in a run of at least ``min_alert_duration`` [s]): the false alerts of slow traffic. A
+    change under way when the car slows goes on (``hybrid.sim.drivers``), so some slow frames are rightly alerted
+    on; they are counted apart. Columns ``model, slow_frames, share_of_frames, slow_keep_frames, alerting_share``
+    (of the slow lane-keeping frames), ``alerting_share_all`` (of every slow frame), ``change_share`` (of the
+    alerting slow lane-keeping frames, those read as a CHANGE); empty when the frames carry no ``speed``."""
     f = ev.frames
+    columns = ["model", "slow_frames", "share_of_frames", "slow_keep_frames", "alerting_share",
+               "alerting_share_all", "change_share"]
     if "speed" not in f:
-        return pd.DataFrame(columns=["model", "slow_frames", "share_of_frames", "alerting_share"])
+        return pd.DataFrame(columns=columns)
     slow = f["speed"].to_numpy() < LOW_SPEED
+    truth = f["mode"].to_numpy() if "mode" in f else f["label"].to_numpy()
+    keeping = slow & (truth == KEEP)
     rows = []
     for name, prediction in ev.predictions.items():
-        alerts = suppress_short_alerts(f["time"].to_numpy(), prediction, min_duration=min_alert_duration,
-                                       episode=f["episode"].to_numpy()) != KEEP
+        kept = suppress_short_alerts(f["time"].to_numpy(), prediction, min_duration=min_alert_duration,
+                                     episode=f["episode"].to_numpy())
+        alerts = kept != KEEP
+        false = alerts & keeping
         rows.append({"model": name, "slow_frames": int(slow.sum()), "share_of_frames": float(slow.mean()),
-                     "alerting_share": float(alerts[slow].mean()) if slow.any() else float("nan")})
-    return pd.DataFrame(rows)
+                     "slow_keep_frames": int(keeping.sum()),
+                     "alerting_share": float(false.sum() / keeping.sum()) if keeping.any() else float("nan"),
+                     "alerting_share_all": float(alerts[slow].mean()) if slow.any() else float("nan"),
+                     "change_share": float(np.mean(kept[false] == CHANGE)) if false.any() else float("nan")})
+    return pd.DataFrame(rows, columns=columns)
 
 
 def population_tables(ev: Evaluation, prefix: str = "", min_alert_duration: float = DEFAULT_MIN_ALERT_DURATION

@@ -236,7 +236,7 @@ def test_reproduce_quick_writes_every_file(tmp_path):
     anticipation = targets[targets["target"].str.startswith("anticipation at 1 false alarm per 10 min")]
     assert anticipation["model"].tolist() == [HYBRID_FILTERED, HYBRID_SMOOTHED, HYBRID_SSM_FILTERED,
                                               HYBRID_SSM_SMOOTHED]
-    slow = targets[targets["target"].str.startswith("frames below 5 m/s inside an alert")]
+    slow = targets[targets["target"].str.startswith("lane-keeping frames below 5 m/s inside an alert")]
     assert slow["model"].tolist() == [HYBRID_FILTERED, HYBRID_SSM_FILTERED]
     cross = targets[targets["target"].str.startswith("cross-rate:")]
     assert len(cross) == 5 and set(cross["model"]) == {HYBRID_SSM_FILTERED}

@@ -95,7 +95,8 @@ def test_the_stop_and_go_share_is_judged_in_percent_so_its_decimals_resolve_the_
     low_speed = pd.DataFrame({"model": [HYBRID_FILTERED], "slow_frames": [1000], "share_of_frames": [0.1],
                               "alerting_share": [0.0054]})
     printed = _printed(report.targets_table(_headline(accuracy), low_speed=low_speed))
-    assert _row(printed, "frames below 5 m/s inside an alert", HYBRID_FILTERED) == ("0.540", "False", "0.040")
+    slow_target = "lane-keeping frames below 5 m/s inside an alert"
+    assert _row(printed, slow_target, HYBRID_FILTERED) == ("0.540", "False", "0.040")
     low_speed["alerting_share"] = 0.00499
     printed = _printed(report.targets_table(_headline(accuracy), low_speed=low_speed))
-    assert _row(printed, "frames below 5 m/s inside an alert", HYBRID_FILTERED) == ("0.499", "True", "-0.001")
+    assert _row(printed, slow_target, HYBRID_FILTERED) == ("0.499", "True", "-0.001")
