@@ -205,19 +205,21 @@ def _fit_driver_hybrid(ev: Evaluation, sessions: _Sessions, driver: int, scale: 
     if SWITCHING in scale.emissions:
         step(f"driver {driver}: Hybrid SSM")
         tr, te = sessions.train.frames["driver"] == driver, sessions.test.frames["driver"] == driver
-        model, seconds = fit_hybrid(sessions.train.for_driver(driver), scale, seed, SWITCHING)
-        ev.switching_models[driver] = model
+        fitted = fit_hybrid(sessions.train.for_driver(driver), scale, seed, SWITCHING)
+        model = ev.switching_models[driver] = fitted.model
         [(filtered, smoothed)] = hybrid_probabilities(model, sessions.test.for_driver(driver))
         for name, p in zip(HYBRID_POSTERIORS[SWITCHING], (filtered, smoothed), strict=True):
             ev.probabilities[name][te] = p
         ev.fits.append({"model": "Hybrid SSM", "driver": driver, "n_train_frames": int(tr.sum()), "stride": 1,
-                        "fit_seconds": seconds, "likelihood_temperature": 1.0,
-                        "innovation_temperature": model.innovation_temperature})
+                        "fit_seconds": fitted.seconds, "likelihood_temperature": 1.0,
+                        "innovation_temperature": model.innovation_temperature, "adam_steps": fitted.n_steps,
+                        "adam_steps_validation": _validation_text(fitted.validation_scores)})
 
 
 def _fit_driver_one_step(ev: Evaluation, sessions: _Sessions, driver: int, scale: StudyScale, seed: int) -> None:
     tr, te = sessions.train.frames["driver"] == driver, sessions.test.frames["driver"] == driver
-    model, seconds = fit_hybrid(sessions.train.for_driver(driver), scale, seed, ONE_STEP)
+    fitted = fit_hybrid(sessions.train.for_driver(driver), scale, seed, ONE_STEP)
+    model = fitted.model
     posteriors = hybrid_probabilities(model, sessions.test.for_driver(driver), (*TEMPERATURES, None))
     for tau, (filtered, smoothed) in zip((*TEMPERATURES, FITTED), posteriors, strict=True):
         for name, p in ((HYBRID_FILTERED, filtered), (HYBRID_SMOOTHED, smoothed)):
@@ -225,7 +227,13 @@ def _fit_driver_one_step(ev: Evaluation, sessions: _Sessions, driver: int, scale
             if tau == FITTED:
                 ev.probabilities[name][te] = p
     ev.fits.append({"model": "Hybrid", "driver": driver, "n_train_frames": int(tr.sum()), "stride": 1,
-                    "fit_seconds": seconds, "likelihood_temperature": model.likelihood_temperature})
+                    "fit_seconds": fitted.seconds, "likelihood_temperature": model.likelihood_temperature,
+                    "adam_steps": fitted.n_steps})
+
+
+def _validation_text(scores: dict) -> str:
+    """``"60: 0.812, 150: 0.701"``: each candidate fit length's held-out balanced accuracy ('' for none)."""
+    return ", ".join(f"{n}: {score:.3f}" for n, score in sorted(scores.items()))
 
 
 def _fit_pooled_classifiers(ev: Evaluation, sessions: _Sessions, scale: StudyScale, seed: int, step) -> None:

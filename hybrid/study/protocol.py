@@ -27,12 +27,15 @@ from __future__ import annotations
 
 import time
 from dataclasses import dataclass
+from typing import NamedTuple
 
+import jax
 import numpy as np
 
 from hybrid.core.joint import EMISSIONS, ONE_STEP, SWITCHING
 from hybrid.core.modes import ModeGraph, three_mode_graph
 from hybrid.data.dataset import Dataset
+from hybrid.metrics.frames import frame_scores
 from hybrid.models.hybrid_model import HybridModel
 from hybrid.sim.drivers import DEFAULT_POPULATION, OUT_OF_FAMILY_POPULATION
 from hybrid.study.baselines import BASELINES, LOGISTIC_REGRESSION, RANDOM_FOREST, BaselineConfig
@@ -66,8 +69,11 @@ class StudyScale:
         svm_sizes: training sizes of the SVM subsampling study (on driver 0).
         global_models: also fit the pooled models.
         emissions: the hybrid model's emissions to fit and report (``"one_step"``, ``"switching"``).
-        switching_fit_steps: Adam steps of the switching emission's fit (its continuous-time parameters need
-            more than the one-step emission's ``fit_steps``); ``polish_steps`` and ``batch_size`` as above.
+        switching_fit_steps: the Adam steps of the switching emission's fit, one or more candidates; with more than
+            one, each is fitted on the training session less its last ``SWITCHING_VALIDATION_SHARE`` of episodes
+            and the one whose filtered posterior scores the best balanced accuracy against the labels of those
+            episodes is kept (``fit_hybrid``): a longer fit raises the likelihood but can turn CHANGE into the mode
+            that explains any motion. ``polish_steps`` and ``batch_size`` as above.
         cross_rate_hours: how much of each driver's test session (its first episodes) the cross-rate stage
             exports at 60 and 25 Hz and scores (``hybrid.study.cross_rate``) [h]; the whole session when shorter.
     """
@@ -84,7 +90,7 @@ class StudyScale:
     svm_sizes: tuple = (500, 1000, 2000, 4000, 8000)
     global_models: bool = True
     emissions: tuple = EMISSIONS
-    switching_fit_steps: int = 150
+    switching_fit_steps: tuple = (60, 150)
     cross_rate_hours: float = 0.25
 
     def check(self) -> StudyScale:
@@ -102,7 +108,12 @@ class StudyScale:
                 and all(e in EMISSIONS for e in self.emissions) and len(set(self.emissions)) == len(self.emissions)):
             raise ValueError(f"emissions must be a non-empty tuple of distinct names from {EMISSIONS}, "
                              f"got {self.emissions!r}")
-        for name in ("fit_steps", "switching_fit_steps", "polish_steps", "batch_size"):
+        steps = self.switching_fit_steps
+        if not (isinstance(steps, tuple) and steps and all(isinstance(n, int) and n >= 0 for n in steps)
+                and len(set(steps)) == len(steps)):
+            raise ValueError(f"switching_fit_steps must be a non-empty tuple of distinct non-negative ints, got "
+                             f"{steps!r}")
+        for name in ("fit_steps", "polish_steps", "batch_size"):
             value = getattr(self, name)
             if not (isinstance(value, int) and value >= 0) or (name == "batch_size" and value < 1):
                 raise ValueError(f"{name} must be a non-negative int (batch_size >= 1), got {value!r}")
@@ -118,8 +129,12 @@ PAPER_SCALE = StudyScale()
 QUICK_SCALE = StudyScale(
     name="quick", session_hours=0.05, episode_seconds=60.0, fit_steps=20, polish_steps=0, batch_size=3,
     baselines=BaselineConfig(svm_max_frames=1500, rf_trees=40), svm_sizes=(500, 1000), global_models=False,
-    switching_fit_steps=60,
+    switching_fit_steps=(60,),
 )
+
+SWITCHING_VALIDATION_SHARE = 0.2
+"""The share of a training session's episodes (its last) on which the switching emission's candidate fit lengths
+are compared (``fit_hybrid``)."""
 
 EXPECTED_MINUTES = {"paper": (6.0, 26.0), "quick": (3.0, 8.0)}
 """Minutes a whole run of each scale takes on a 2-core machine, ``(quiet, busy)``: with nothing else running and
@@ -189,19 +204,55 @@ def label_graph(labels) -> ModeGraph:
     return graph._replace(allowed=graph.allowed | seen)
 
 
-def fit_hybrid(train: Dataset, scale: StudyScale, seed: int = 0,
-               emission: str = ONE_STEP) -> tuple[HybridModel, float]:
+class HybridFit(NamedTuple):
+    """A fitted hybrid model of the study: ``model``, the ``seconds`` its fit took (every candidate's), the Adam
+    steps of the fit kept (``n_steps``) and, where several were tried (``StudyScale.switching_fit_steps``),
+    ``validation_scores``: ``{Adam steps: balanced accuracy}`` of each candidate's filtered posterior against the
+    labels of the held-out training episodes (empty otherwise)."""
+
+    model: HybridModel
+    seconds: float
+    n_steps: int
+    validation_scores: dict
+
+
+def fit_hybrid(train: Dataset, scale: StudyScale, seed: int = 0, emission: str = ONE_STEP) -> HybridFit:
     """The hybrid model with ``emission`` fitted on ``train``'s button labels (the one-step emission's
-    ``likelihood_temperature`` estimated from the training residuals by ``HybridModel.fit``); returns
-    ``(model, fit seconds)``."""
+    ``likelihood_temperature`` estimated from the training residuals by ``HybridModel.fit``).
+
+    The switching emission with several candidate lengths (``scale.switching_fit_steps``) fits each on all but the
+    last ``SWITCHING_VALIDATION_SHARE`` of ``train``'s episodes (at least one held out) and keeps the candidate
+    whose filtered posterior has the best balanced accuracy against the held-out episodes' labels (the shorter on
+    a tie); that model, fitted on the rest, is returned."""
     states, positions, velocities, present, labels = episode_arrays(train)
-    model = HybridModel(graph=label_graph(labels), dt=train.dt, emission=emission)
+    graph = label_graph(labels)
     start = time.perf_counter()
-    episodes = model.episodes(states, positions, velocities, present, labels=labels)
-    n_steps = scale.switching_fit_steps if emission == SWITCHING else scale.fit_steps
-    model.fit(episodes, objective="supervised", n_steps=n_steps, polish_steps=scale.polish_steps,
-              batch_size=scale.batch_size, seed=seed)
-    return model, time.perf_counter() - start
+
+    def fitted(n_steps, episodes):
+        model = HybridModel(graph=graph, dt=train.dt, emission=emission)
+        model.fit(episodes, objective="supervised", n_steps=n_steps, polish_steps=scale.polish_steps,
+                  batch_size=scale.batch_size, seed=seed)
+        return model
+
+    episodes = HybridModel(graph=graph, dt=train.dt, emission=emission).episodes(
+        states, positions, velocities, present, labels=labels)
+    candidates = scale.switching_fit_steps if emission == SWITCHING else (scale.fit_steps,)
+    if len(candidates) == 1:
+        return HybridFit(fitted(candidates[0], episodes), time.perf_counter() - start, candidates[0], {})
+    if labels.shape[0] < 2:
+        raise ValueError(f"train holds {labels.shape[0]} episode(s); comparing the switching fit's candidate lengths "
+                         f"{candidates} needs at least two (one held out)")
+    n_held = max(1, round(SWITCHING_VALIDATION_SHARE * labels.shape[0]))
+    fit_part = jax.tree_util.tree_map(lambda a: a[:-n_held], episodes)
+    held = jax.tree_util.tree_map(lambda a: a[-n_held:], episodes)
+    held_labels = labels[-n_held:, :-1].ravel()
+    models, scores = {}, {}
+    for n_steps in sorted(candidates):
+        models[n_steps] = fitted(n_steps, fit_part)
+        predicted = np.asarray(models[n_steps].posterior(held).filtered).argmax(-1).ravel()
+        scores[n_steps] = frame_scores(held_labels, predicted)["balanced_accuracy"]
+    best = max(scores, key=lambda n: (scores[n], -n))
+    return HybridFit(models[best], time.perf_counter() - start, best, scores)
 
 
 def hybrid_probabilities(model: HybridModel, test: Dataset, likelihood_temperatures=(None,)) -> list:

@@ -521,7 +521,10 @@ def report_markdown(result: StudyResult, tables: dict, figure_paths: dict, out: 
         ("Lateral offset, KEEP vs PREPARE (two-sample KS)", "lateral_offset_ks", ""),
         ("Individual vs global (pooled) models: per-driver accuracy vs labels", "individual_vs_global", ""),
         ("What subsampling costs the RBF SVM (driver 0)", "svm_subsampling", ""),
-        ("Fits: training frames, stride and time", "fits", ""),
+        ("Fits: training frames, stride and time", "fits",
+         "Hybrid rows: `adam_steps`, the Adam steps of the fit kept; for the switching emission with several "
+         "candidate lengths, `adam_steps_validation` gives each candidate's filtered balanced accuracy against the "
+         "labels of the training session's last episodes, held out of its fit (the best is kept)."),
         ("Out-of-family drivers (rules with hysteresis and a reaction time)", "out_of_family_headline", ""),
         ("Out-of-family targets", "out_of_family_targets", ""),
         ("Out-of-family drivers: the hybrid posterior at other likelihood temperatures", "out_of_family_tempering",
