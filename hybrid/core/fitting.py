@@ -235,12 +235,27 @@ def _minibatch_phase(
     return _Phase(best, best_step, step, False)
 
 
-def _polish_phase(phase: _Phase, polish, evaluate, train: Episode, validation, polish_steps, history) -> _Phase:
+def polish_validation_slack(params: HybridParams, mask: HybridParams, n_validation_steps: float) -> float:
+    """How much worse [nats per step] the validation loss may get in the polish and the polish still be kept:
+    half a nat per trainable parameter over the ``n_validation_steps`` validation steps.
+
+    Two estimates a few standard errors apart differ in their validation log-likelihood, summed over the steps,
+    by a few tenths of a nat per parameter that moves, whichever is closer to the truth (the difference of two
+    ``O(1/sqrt(n))`` steps along a gradient of ``O(sqrt(n))`` noise); a polish that loses more than that has left
+    the minibatch phase's optimum for a worse one."""
+    leaves = jax.tree_util.tree_leaves(params)
+    flags = jax.tree_util.tree_leaves(mask)
+    n_trainable = sum(int(np.size(leaf)) for leaf, flag in zip(leaves, flags, strict=True) if bool(flag))
+    return 0.5 * n_trainable / max(float(n_validation_steps), 1.0)
+
+
+def _polish_phase(phase: _Phase, polish, evaluate, train: Episode, validation, polish_steps, history,
+                  slack: float = 0.0) -> _Phase:
     """Full-batch L-BFGS from the minibatch phase's parameters, kept when its last loss is finite and (with
-    ``validation``) the validation loss is no worse by more than 1e-7; then recorded at ``last_step +
-    polish_steps``."""
+    ``validation``) the validation loss is no worse by more than ``slack`` [nats per step,
+    ``polish_validation_slack``]; then recorded at ``last_step + polish_steps``."""
     polished, values = polish(phase.params)
-    better = validation is None or evaluate(polished, validation) <= evaluate(phase.params, validation) + 1e-7
+    better = validation is None or evaluate(polished, validation) <= evaluate(phase.params, validation) + slack
     if not (bool(jnp.isfinite(values[-1])) and better):
         return phase
     val = evaluate(polished, validation) if validation is not None else float("nan")
@@ -275,7 +290,8 @@ def fit(
     clipped) for up to ``n_steps`` steps of ``batch_size`` episodes. With ``validation`` episodes the parameters
     of the best validation loss are kept and the phase stops after ``patience`` evaluations without improvement.
     Polish phase: up to ``polish_steps`` full-batch L-BFGS iterations from there, which take the estimate to the
-    optimum that minibatch noise leaves a little way off; kept unless the validation loss gets worse.
+    optimum that minibatch noise leaves a little way off; kept unless the validation loss gets worse by more than
+    sampling noise allows (``polish_validation_slack``).
 
     Args:
         seed: seed of the key (``jax.random.key(seed)``) that draws the minibatches; the same seed gives the
@@ -311,6 +327,7 @@ def fit(
     mask = mask if mask is not None else trainable_mask(params, learn_label_noise=label_noise)
     static = dict(config=config, objective=objective, label_noise=label_noise, l2=float(l2), l1=float(l1))
     n_total = jnp.float32(np.asarray(train.weights).sum())
+    slack = 0.0 if validation is None else polish_validation_slack(params, mask, np.asarray(validation.weights).sum())
     optimizer_state = optimizer.init(params)
     if mesh is None:
         full_train = train
@@ -335,7 +352,7 @@ def fit(
     phase = _minibatch_phase(params, optimizer_state, update, evaluate, take, n_episodes, validation,
                              jax.random.key(seed), objective, n_steps, batch_size, eval_every, patience, history)
     if polish_steps > 0:
-        phase = _polish_phase(phase, polish, evaluate, full_train, validation, polish_steps, history)
+        phase = _polish_phase(phase, polish, evaluate, full_train, validation, polish_steps, history, slack)
     fitted = phase.params if mesh is None else to_local(phase.params)
     return fitted, FitHistory(
         history["step"],

@@ -5,7 +5,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from hybrid.core.fitting import minibatch_indices
+from hybrid.core.fitting import _Phase, _polish_phase, minibatch_indices, polish_validation_slack, trainable_mask
 from hybrid.core.guards import guard_in_raw_units, transition_log_matrices
 from hybrid.core.joint import episode_terms
 from hybrid.models.hybrid_model import HybridModel
@@ -191,3 +191,36 @@ def test_minibatches_drawn_up_front_are_the_step_by_step_draws(n_episodes, batch
         expected = np.asarray(jax.random.choice(batch_key, n_episodes, (batch_size,), replace=False))
         np.testing.assert_array_equal(drawn[step], expected)
         assert len(set(drawn[step].tolist())) == batch_size  # without replacement
+
+
+def test_polish_validation_slack_is_half_a_nat_per_trainable_parameter():
+    model = HybridModel()
+    mask = trainable_mask(model.params)
+    leaves = jax.tree_util.tree_leaves(model.params)
+    n_trainable = sum(np.size(a) for a, m in zip(leaves, jax.tree_util.tree_leaves(mask), strict=True) if m)
+    # the LQR gains and IDM are fixed, the label confusion too: fewer than all the leaves' entries
+    assert 0 < n_trainable < sum(np.size(a) for a in leaves)
+    assert polish_validation_slack(model.params, mask, 2000.0) == pytest.approx(0.5 * n_trainable / 2000.0)
+
+
+@pytest.mark.parametrize("val_change, last_loss, kept", [
+    (-1e-3, -1.0, True),  # better on validation
+    (2e-5, -1.0, True),  # worse by less than the slack: sampling noise, kept
+    (2e-3, -1.0, False),  # worse by more than the slack
+    (-1e-3, np.nan, False),  # the line search failed
+])
+def test_the_polish_is_kept_unless_validation_gets_worse_than_noise_allows_or_it_fails(val_change, last_loss, kept):
+    before, after = {"p": 0.0}, {"p": 1.0}
+    val_loss = {0.0: -5.0, 1.0: -5.0 + val_change}
+
+    def polish(params):
+        return after, jnp.asarray([-0.5, last_loss])
+
+    def evaluate(params, episodes):
+        return val_loss[params["p"]] if episodes == "validation" else -1.0
+
+    history = {"step": [], "train_loss": [], "val_loss": []}
+    phase = _Phase(before, 40, 40, False)
+    out = _polish_phase(phase, polish, evaluate, "train", "validation", 8, history, slack=1e-4)
+    assert (out.params is after) == kept and (out.params is before) == (not kept)
+    assert history["step"] == ([48] if kept else [])
