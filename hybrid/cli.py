@@ -680,7 +680,7 @@ def _add_fit_recorded(sub) -> None:
                           "filter, Kim's smoother, no temperature)")
     recorded.add_argument("--min-change-speed", type=_non_negative, default=5.0,
                           help="ego speed [m/s] below which the model knows no lateral intent: a parked, crawling "
-                               "or stop-and-go car keeps its lane (no PREPARE or CHANGE starts, a PREPARE gives up); "
+                               "or stop-and-go car keeps its lane (no PREPARE or CHANGE starts, one under way ends); "
                                "0: no such gate (default 5, i.e. 18 km/h)")
     recorded.add_argument("--window", type=_positive(float), default=8.0, help="fitting window [s]")
     recorded.add_argument("--max-windows", type=_positive(int), default=None,

@@ -14,7 +14,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from dynamics.controllers import CHANGE, KEEP, PREPARE
+from dynamics.controllers import KEEP
 
 
 class GuardParams(NamedTuple):
@@ -97,20 +97,14 @@ speed (a late button) costs a fit a finite log-likelihood."""
 
 def slow_traffic_log_transitions(allowed, base_modes) -> np.ndarray:
     """``[K, K]`` log transition matrix of a car too slow for lateral intent: a lane-keeping mode stays, a
-    preparing mode goes back to the first lane-keeping mode it may move to (stays where it may move to none), a
-    changing mode's row is NaN (its change goes on as the guard says: ``low_speed_gated`` keeps that row)."""
+    preparing or changing mode goes to the first lane-keeping mode it may move to (stays where it may move to
+    none: a graph without that edge)."""
     allowed = np.asarray(allowed, dtype=bool)
     k = allowed.shape[0]
     out = np.full((k, k), -np.inf)
     for i, base in enumerate(base_modes):
-        if base == CHANGE:
-            out[i] = np.nan
-            continue
-        target = i
-        if base == PREPARE:
-            keepers = [j for j in range(k) if allowed[i, j] and base_modes[j] == KEEP]
-            target = keepers[0] if keepers else i
-        out[i, target] = 0.0
+        keepers = [j for j in range(k) if allowed[i, j] and base_modes[j] == KEEP]
+        out[i, i if base == KEEP or not keepers else keepers[0]] = 0.0
     return out
 
 
@@ -119,25 +113,25 @@ def low_speed_gated(log_p, speed, allowed, base_modes, min_speed: float, width: 
 
         ``P' = g P + (1 - g) S``,  ``g = sigmoid((speed - min_speed) / width)``,
 
-    ``S`` the slow car's matrix (``slow_traffic_log_transitions``: KEEP stays, PREPARE gives up, a CHANGE under
-    way goes on as ``P`` says). A parked, crawling or stop-and-go car is then a lane keeper whatever its features
-    say, as the synthetic drivers are (``hybrid.sim.drivers``); above about ``min_speed + 4 width`` the guard
-    is as it was. ``speed``: ``[...]`` the ego's longitudinal speed at the matrices' frames. Rows still sum to
-    one, forbidden moves stay ``-inf`` and gradients are finite.
+    ``S`` the slow car's matrix (``slow_traffic_log_transitions``: KEEP stays, PREPARE and CHANGE end in KEEP). A
+    parked, crawling or stop-and-go car is then a lane keeper whatever its features say; above about
+    ``min_speed + 4 width`` the guard is as it was. (The synthetic drivers finish a change under way when they
+    slow, ``hybrid.sim.drivers``; a model that held on to CHANGE below the speed held on to the CHANGEs it had
+    wrongly entered too, before a stop, and those were nearly all its slow-traffic alerts.) ``speed``: ``[...]``
+    the ego's longitudinal speed at the matrices' frames. Rows still sum to one, forbidden moves stay ``-inf``
+    and gradients are finite; the gate learns nothing (``log P' = log g + log P`` on the moves ``S`` does not
+    make), so below the speed a fit's gradients are those of the guard alone.
     """
     log_p = jnp.asarray(log_p)
-    slow = slow_traffic_log_transitions(allowed, base_modes)
+    s = jnp.asarray(slow_traffic_log_transitions(allowed, base_modes), log_p.dtype)
     allowed = jnp.asarray(allowed, dtype=bool)
-    changing = jnp.asarray(np.isnan(slow[:, 0]))[:, None]
-    s = jnp.asarray(np.where(np.isnan(slow), -np.inf, slow), log_p.dtype)
     ramp = (jnp.asarray(speed, log_p.dtype) - min_speed) / width
     log_open = jax.nn.log_sigmoid(ramp)[..., None, None]
     log_shut = jax.nn.log_sigmoid(-ramp)[..., None, None]
     # finite stand-ins for -inf, so that neither branch of logaddexp is -inf on both sides (a NaN gradient)
     floor = jnp.asarray(-1e30, log_p.dtype)
     mixed = jnp.logaddexp(log_open + jnp.maximum(log_p, floor), log_shut + jnp.maximum(s, floor))
-    gated = jnp.where(allowed, mixed, -jnp.inf)
-    return jnp.where(changing, log_p, gated)
+    return jnp.where(allowed, mixed, -jnp.inf)
 
 
 def _log1mexp(x):

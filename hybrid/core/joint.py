@@ -86,7 +86,7 @@ class HybridConfig(NamedTuple):
             ``dt`` (a switching model fitted at one rate and applied at another); None: ``dt``. The guard's
             matrices are then carried to ``dt`` by ``guard_step_log_probs``.
         min_change_speed: ego speed [m/s] below which the model knows no lateral intent (``guard_transitions``:
-            no PREPARE or CHANGE starts, a PREPARE gives up); None: no such gate (models fitted before it).
+            no PREPARE or CHANGE starts, one under way ends); None: no such gate (models fitted before it).
     """
 
     graph: ModeGraph

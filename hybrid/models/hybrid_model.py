@@ -255,8 +255,8 @@ class HybridModel:
             motion as a latent linear-Gaussian state seen through noise, with continuous-time parameters that
             apply at any ``dt``; IMM filter, Kim's smoother).
         min_change_speed: the ego's longitudinal speed [m/s] below which the model knows no lateral intent (a
-            parked, crawling or stop-and-go car keeps its lane: no PREPARE or CHANGE starts, a PREPARE gives up,
-            a change under way goes on; ``hybrid.core.guards.low_speed_gated``), default
+            parked, crawling or stop-and-go car keeps its lane: no PREPARE or CHANGE starts, one under way ends;
+            ``hybrid.core.guards.low_speed_gated``), default
             ``DEFAULT_MIN_CHANGE_SPEED``; None or 0: no such gate.
 
     Attributes:

@@ -297,7 +297,7 @@ def _gate_line(min_change_speed) -> str:
     if min_change_speed is None:
         return "No low-speed gate: the model may read intent into cars at any speed."
     return (f"Low-speed gate at {min_change_speed:g} m/s ({3.6 * min_change_speed:g} km/h): below it the model "
-            "knows no lateral intent (no PREPARE or CHANGE starts, a PREPARE gives up); set when fitting "
+            "knows no lateral intent (no PREPARE or CHANGE starts, one under way ends); set when fitting "
             "(`fit-recorded --min-change-speed`, 0: none).")
 
 

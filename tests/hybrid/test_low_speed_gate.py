@@ -40,25 +40,25 @@ def test_gate_is_the_guard_mixed_with_a_slow_cars_chain(speed):
     gated = np.asarray(low_speed_gated(log_p, speed, GRAPH.allowed, GRAPH.base_modes, 5.0))
     p = np.exp(np.asarray(log_p, np.float64))
     g = _sigmoid((speed - 5.0) / LOW_SPEED_GATE_WIDTH)
-    slow = np.array([[1.0, 0, 0], [1.0, 0, 0], p[2]])  # KEEP stays, PREPARE gives up, CHANGE goes on
+    slow = np.array([[1.0, 0, 0], [1.0, 0, 0], [1.0, 0, 0]])  # KEEP stays, PREPARE and CHANGE end in KEEP
     expected = g * p + (1 - g) * slow
     np.testing.assert_allclose(np.exp(gated), expected, rtol=1e-5, atol=1e-7)
     assert np.all(np.isneginf(gated[~GRAPH.allowed]))
     np.testing.assert_allclose(np.exp(gated).sum(axis=1), 1.0, rtol=1e-6)
-    if speed == 0.0:  # shut: nothing starts, nothing is prepared
-        assert np.exp(gated[0, 1:]).max() < 1e-8 and np.exp(gated[1, 1:]).max() < 1e-8
+    if speed == 0.0:  # shut: nothing starts, nothing goes on
+        assert np.exp(gated[:, 1:]).max() < 1e-8
 
 
-def test_gate_on_the_six_mode_graph_sends_each_side_back_to_its_own_keeper():
+def test_gate_on_the_six_mode_graph_ends_in_the_keeper_each_mode_may_move_to():
     graph = six_mode_graph()
     log_p = guard_log_probs(_guard(jax.random.key(1), 6), jnp.ones(4), graph.allowed)
     shut = np.exp(np.asarray(low_speed_gated(log_p, 0.0, graph.allowed, graph.base_modes, 5.0)))
+    side = {"RIGHT": "LEFT", "LEFT": "RIGHT"}
     for i, name in enumerate(graph.names):
-        if name.startswith("CHANGE"):
-            np.testing.assert_allclose(shut[i], np.exp(np.asarray(log_p[i])), rtol=1e-5)
-        else:
-            keeper = graph.names.index("KEEP" + name[name.index("_"):])
-            assert shut[i, keeper] == pytest.approx(1.0, abs=1e-6), name
+        kind, lane = name.split("_")
+        # a change from the right lane ends in KEEP_LEFT (the graph's only way out of it)
+        keeper = graph.names.index(f"KEEP_{side[lane] if kind == 'CHANGE' else lane}")
+        assert shut[i, keeper] == pytest.approx(1.0, abs=1e-6), name
 
 
 def test_gate_gradients_are_finite_where_moves_are_forbidden_or_certain():
@@ -123,8 +123,7 @@ def test_every_path_to_transitions_is_gated_alike(slow_rollouts):
     _, held_trans, _ = episode_terms(gated.params, gated.config, gated.vehicle, gated.normaliser, ep)
     p = np.exp(np.asarray(free_trans, np.float64))
     g = _sigmoid((states[0, :-2, 3] - 5.0) / LOW_SPEED_GATE_WIDTH)[:, None, None]
-    slow = np.broadcast_to(np.array([[1.0, 0, 0], [1.0, 0, 0], [0, 0, 0]]), p.shape).copy()
-    slow[:, 2] = p[:, 2]
+    slow = np.broadcast_to(np.array([[1.0, 0, 0], [1.0, 0, 0], [1.0, 0, 0]]), p.shape)
     np.testing.assert_allclose(np.exp(np.asarray(held_trans)), g * p + (1 - g) * slow, atol=1e-6)
 
     switching = copy.copy(gated)
@@ -135,7 +134,7 @@ def test_every_path_to_transitions_is_gated_alike(slow_rollouts):
 
 def test_streams_give_the_batch_filters_answers_at_low_speed(slow_rollouts, x64):
     """In 64-bit floats: this driver changes lanes at 1 m/s (the ungated one), where the gated posterior swings
-    from 0.99 to 0.43 within two frames and float32 rounding alone moves it by 1e-2."""
+    within a few frames and float32 rounding alone moves it by up to 1e-2."""
     gated, _, states, _, _, _, (pos, vel, present) = slow_rollouts
     gated = copy.copy(gated)
     as64 = lambda tree: jax.tree_util.tree_map(lambda a: jnp.asarray(a, jnp.float64), tree)  # noqa: E731
