@@ -73,6 +73,10 @@ def _project(params: HybridParams) -> HybridParams:
     c = d.controls
     return params._replace(
         log_motion=jax.tree_util.tree_map(lambda a: jnp.clip(a, -12.0, 4.0), params.log_motion),
+        durations=params.durations._replace(
+            log_advance_rate=jnp.clip(params.durations.log_advance_rate, np.log(0.05), np.log(200.0)),
+            early_exit_logit=jnp.clip(params.durations.early_exit_logit, -12.0, 12.0),
+        ),
         dynamics=d._replace(
             lateral_speed=jnp.maximum(d.lateral_speed, 1e-2),
             lateral_gain=jnp.maximum(d.lateral_gain, 1e-2),

@@ -83,7 +83,7 @@ def rescaled_log_transitions(log_p, ratio):
     stays = log_stay >= 0.0
     safe = jnp.where(stays, -1.0, log_stay)
     new_stay = ratio * safe
-    leave_gain = _log1mexp(new_stay) - _log1mexp(safe)
+    leave_gain = log1mexp(new_stay) - log1mexp(safe)
     moved = jnp.where(stays, log_p, log_p + leave_gain)
     new = jnp.where(eye, jnp.where(stays, 0.0, new_stay), moved)
     return jnp.where(ratio == 1.0, log_p, new)
@@ -134,9 +134,12 @@ def low_speed_gated(log_p, speed, allowed, base_modes, min_speed: float, width: 
     return jnp.where(allowed, mixed, -jnp.inf)
 
 
-def _log1mexp(x):
-    """``log(1 - e^x)`` for ``x < 0``, accurate near 0 and far from it."""
-    return jnp.where(x > -0.6931471805599453, jnp.log(-jnp.expm1(x)), jnp.log1p(-jnp.exp(x)))
+def log1mexp(x):
+    """``log(1 - e^x)`` for ``x < 0``, accurate near 0 and far from it; each branch sees only the inputs it is
+    chosen for, so neither gives the other's infinite gradient (``0 * inf``) where ``x`` is tiny or large."""
+    near = x > -0.6931471805599453
+    return jnp.where(near, jnp.log(-jnp.expm1(jnp.where(near, x, -1.0))),
+                     jnp.log1p(-jnp.exp(jnp.where(near, -1.0, x))))
 
 
 def weight_penalty(weights, allowed=None, l2: float = 0.0, l1: float = 0.0):

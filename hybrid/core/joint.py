@@ -29,6 +29,14 @@ from dynamics.params import VehicleParams
 from dynamics.road import Road
 from dynamics.state import VX
 from estimation import hmm_filter
+from hybrid.core.durations import (
+    DurationParams,
+    expanded_log_initial,
+    expanded_log_likelihoods,
+    expanded_log_transitions,
+    init_duration_params,
+    label_log_mask,
+)
 from hybrid.core.features import FeatureSpec, Normaliser
 from hybrid.core.guards import (
     GuardParams,
@@ -63,6 +71,8 @@ class HybridParams(NamedTuple):
         label_logits: ``[K, K]`` unnormalised log confusion ``p(label | mode)`` (used by the label-noise model).
         log_motion: logarithms of the ``K`` modes' continuous-time `LateralMotionParams` (the switching
             emission's; ``dynamics.controls.prepare_offset`` places PREPARE's target for both emissions).
+        durations: the phase chain's advance rates and early-exit factors (``hybrid.core.durations``; used with
+            ``HybridConfig.duration_phases > 1``).
     """
 
     guard: GuardParams
@@ -70,6 +80,7 @@ class HybridParams(NamedTuple):
     initial_logits: jnp.ndarray
     label_logits: jnp.ndarray
     log_motion: LateralMotionParams
+    durations: DurationParams
 
 
 class HybridConfig(NamedTuple):
@@ -97,6 +108,7 @@ class HybridConfig(NamedTuple):
     emission: str = ONE_STEP
     guard_dt: float | None = None
     min_change_speed: float | None = None
+    duration_phases: int = 1
 
     def __hash__(self):
         return hash(
@@ -111,6 +123,7 @@ class HybridConfig(NamedTuple):
                 self.emission,
                 self.guard_dt,
                 self.min_change_speed,
+                self.duration_phases,
             )
         )
 
@@ -136,6 +149,7 @@ def init_hybrid_params(config: HybridConfig, controls: ControllerParams) -> Hybr
         initial_logits=jnp.zeros(k),
         label_logits=jnp.asarray(np.where(np.eye(k, dtype=bool), 3.0, 0.0), dtype=jnp.float32),
         log_motion=default_log_motion(config.graph.base_modes),
+        durations=init_duration_params(k),
     )
     return jax.tree_util.tree_map(lambda a: jnp.asarray(a, dtype=jnp.result_type(float)), params)
 
@@ -179,6 +193,17 @@ def episode_terms(
     )
     log_lik = log_lik * episode.weights[:, None]
     return jax.nn.log_softmax(params.initial_logits), log_trans, log_lik
+
+
+def phase_terms(params: HybridParams, config: HybridConfig, log_init, log_trans, log_lik):
+    """An episode's ``(log_initial, log_transitions, log_likelihoods)`` over the expanded states of
+    ``config.duration_phases`` phases per mode (``hybrid.core.durations``: ``[K m]``, ``[T-2, K m, K m]``,
+    ``[T-1, K m]``); the terms themselves at one phase."""
+    m = config.duration_phases
+    if m == 1:
+        return log_init, log_trans, log_lik
+    return (expanded_log_initial(log_init, m), expanded_log_transitions(log_trans, params.durations, config.dt, m),
+            expanded_log_likelihoods(log_lik, m))
 
 
 def guard_step_log_probs(config: HybridConfig, log_p):
@@ -232,11 +257,24 @@ def supervised_log_likelihood(params: HybridParams, config: HybridConfig, vehicl
         emission = path_kalman(inputs, step_modes_as_frames(labels)).log_likelihood
     else:
         log_init, log_trans, log_lik = episode_terms(params, config, vehicle, normaliser, episode)
+        if config.duration_phases > 1:
+            return _labelled_phase_log_likelihood(params, config, episode, log_init, log_trans, log_lik)
         emission = jnp.sum(log_lik[steps, labels])
     w = episode.weights
     trans = log_trans[steps[:-1], labels[:-1], labels[1:]]
     trans = jnp.sum(jnp.where(w[1:] > 0, trans, 0.0))
     return log_init[labels[0]] + trans + emission, jnp.sum(w)
+
+
+def _labelled_phase_log_likelihood(params, config, episode, log_init, log_trans, log_lik):
+    """``(total, n_steps)``: the labelled log-likelihood with phases, every phase path that agrees with the labels
+    summed out (a forward pass over the expanded states, the other modes' states shut at every weighted step; a
+    step of weight 0 constrains nothing)."""
+    k = config.graph.n_modes
+    mask = label_log_mask(episode.labels[:-1], k, config.duration_phases, log_lik.dtype)
+    mask = jnp.where(episode.weights[:, None] > 0, mask, 0.0)
+    log_init, log_trans, log_lik = phase_terms(params, config, log_init, log_trans, log_lik)
+    return hmm_filter(log_init, log_trans, log_lik + mask).marginal_log_likelihood, jnp.sum(episode.weights)
 
 
 def label_log_likelihoods(params: HybridParams, labels):
@@ -264,4 +302,5 @@ def marginal_log_likelihood(
     log_init, log_trans, log_lik = episode_terms(params, config, vehicle, normaliser, episode)
     if label_noise:
         log_lik = log_lik + label_log_likelihoods(params, episode.labels[:-1]) * episode.weights[:, None]
+    log_init, log_trans, log_lik = phase_terms(params, config, log_init, log_trans, log_lik)
     return hmm_filter(log_init, log_trans, log_lik).marginal_log_likelihood, jnp.sum(episode.weights)

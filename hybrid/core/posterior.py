@@ -22,6 +22,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from estimation import hmm_online_start, hmm_online_step, hmm_smoother, hmm_viterbi
+from hybrid.core.durations import mode_path, mode_probabilities
 from hybrid.core.environment import environment
 from hybrid.core.features import features
 from hybrid.core.joint import (
@@ -32,6 +33,7 @@ from hybrid.core.joint import (
     episode_switching_inputs,
     episode_terms,
     guard_transitions,
+    phase_terms,
 )
 from hybrid.core.mode_dynamics import transition_log_likelihoods
 from hybrid.core.switching_emission import switching_posterior
@@ -72,18 +74,21 @@ def episode_posterior(params: HybridParams, config: HybridConfig, vehicle, norma
 
     With the switching emission (``config.emission``) these are the IMM filter, Kim's smoother and Viterbi over the
     IMM's per-mode likelihoods (`hybrid.core.switching_emission`), and ``likelihood_temperature`` is not used: that
-    model's evidence is not counted twice, so it needs none.
+    model's evidence is not counted twice, so it needs none. With ``config.duration_phases > 1`` the routines run
+    over the expanded states (``hybrid.core.durations``) and the results are summed over each mode's phases; the
+    Viterbi path is then the modes of the most probable expanded path.
     """
     if config.emission == SWITCHING:
         return Posterior(*switching_posterior(episode_switching_inputs(params, config, normaliser, episode)))
     log_init, log_trans, log_lik = episode_terms(params, config, vehicle, normaliser, episode)
-    log_lik = log_lik / likelihood_temperature
+    log_init, log_trans, log_lik = phase_terms(params, config, log_init, log_trans, log_lik / likelihood_temperature)
     smooth = hmm_smoother(log_init, log_trans, log_lik)
     path = hmm_viterbi(log_init, log_trans, log_lik).path
+    m = config.duration_phases
     return Posterior(
-        jnp.exp(smooth.log_filtered_probs),
-        jnp.exp(smooth.log_smoothed_probs),
-        path,
+        mode_probabilities(jnp.exp(smooth.log_filtered_probs), m),
+        mode_probabilities(jnp.exp(smooth.log_smoothed_probs), m),
+        mode_path(path, m),
         smooth.marginal_log_likelihood,
     )
 
@@ -121,9 +126,11 @@ class StreamingPosterior:
         )[0] / self.likelihood_temperature
         z_before, x_before = before
         log_trans = guard_transitions(self.params.guard, cfg, self.normaliser(z_before), x_before)
+        log_init = jax.nn.log_softmax(self.params.initial_logits)
+        log_init, log_trans, log_lik = phase_terms(self.params, cfg, log_init, log_trans, log_lik)
         raw = features(x, positions, velocities, present, cfg.road, cfg.spec)
         context = environment(x, positions, velocities, present, cfg.road, cfg.spec)
-        return log_lik, log_trans, raw, context
+        return log_init, log_lik, log_trans, raw, context
 
     def update(self, ego_state, positions, velocities, present):
         """Add one frame (``[8]``, ``[M, 2]``, ``[M, 2]``, ``[M]``); returns ``[K]`` probabilities or ``None``."""
@@ -139,13 +146,14 @@ class StreamingPosterior:
             return None
         x_prev, ctx_prev, z_prev = self._previous
         before = self._before if self._before is not None else (z_prev, x_prev)
-        log_lik, log_trans, raw, context = self._step(x_prev, ctx_prev, before, x, positions, velocities, present)
+        log_init, log_lik, log_trans, raw, context = self._step(x_prev, ctx_prev, before, x, positions, velocities,
+                                                                present)
         if self._state is None:
-            self._state = hmm_online_start(jax.nn.log_softmax(self.params.initial_logits), log_lik)
+            self._state = hmm_online_start(log_init, log_lik)
         else:
             self._state = hmm_online_step(self._state, log_trans, log_lik)
         self._before, self._previous = (z_prev, x_prev), (x, context, raw)
-        return self._state.filtered_probs
+        return mode_probabilities(self._state.filtered_probs, cfg.duration_phases)
 
     @property
     def marginal_log_likelihood(self):

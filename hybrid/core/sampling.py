@@ -3,8 +3,10 @@
 ``model_step`` is the model's one step, for ONE ego car: from the current ego state and the neighbours it
 computes the features and the traffic context, moves the ego car with the current mode's closed loop plus
 Gaussian noise ``Sigma_q`` on the observed components, and draws the next mode from the guard with
-``jax.random.categorical``. ``sample_rollout`` runs it along given neighbour trajectories; the simulator
-(``hybrid.sim.simulator.simulate_model_batch``) runs it on the ego's tracks of simulated scenes.
+``jax.random.categorical``. With ``duration_phases > 1`` the step carries the expanded state (mode times phases
+plus phase, ``hybrid.core.durations``) and draws the next one from the phase chain. ``sample_rollout`` runs it
+along given neighbour trajectories; the simulator (``hybrid.sim.simulator.simulate_model_batch``) runs it on the
+ego's tracks of simulated scenes.
 """
 
 from __future__ import annotations
@@ -15,6 +17,7 @@ import jax
 import jax.numpy as jnp
 
 from dynamics.params import VehicleParams
+from hybrid.core.durations import expanded_log_transitions
 from hybrid.core.environment import environment
 from hybrid.core.features import Normaliser, features
 from hybrid.core.joint import HybridConfig, HybridParams, guard_transitions
@@ -35,7 +38,8 @@ def model_step(key, params: HybridParams, config: HybridConfig, vehicle: Vehicle
 
     Args:
         key: PRNG key of this step; split here into the next step's key, the noise's and the mode draw's.
-        x: ``[8]`` ego state at frame k; mode: int, its mode.
+        x: ``[8]`` ego state at frame k; mode: int, its mode (with ``config.duration_phases = m > 1`` its
+            expanded state ``mode * m + phase``, and the next one is returned).
         positions, velocities: ``[M, 2]`` neighbours in the road frame at frame k; present: ``[M]``.
 
     Returns:
@@ -43,6 +47,8 @@ def model_step(key, params: HybridParams, config: HybridConfig, vehicle: Vehicle
     """
     obs = jnp.asarray(config.observed)
     base = jnp.asarray(config.graph.base_modes, dtype=jnp.int32)
+    m = config.duration_phases
+    state, mode = mode, mode // m
     key, k_noise, k_mode = jax.random.split(key, 3)
     raw = features(x, positions, velocities, present, config.road, config.spec)
     ctx = environment(x, positions, velocities, present, config.road, config.spec)
@@ -50,8 +56,10 @@ def model_step(key, params: HybridParams, config: HybridConfig, vehicle: Vehicle
     std = jnp.exp(params.dynamics.log_noise_std[mode])
     noise = std * jax.random.normal(k_noise, std.shape, dtype=x.dtype)
     x_next = mean.at[obs].add(noise)
-    log_probs = guard_transitions(params.guard, config, normaliser(raw), x)[mode]
-    next_mode = jax.random.categorical(k_mode, log_probs)
+    log_p = guard_transitions(params.guard, config, normaliser(raw), x)
+    if m > 1:
+        log_p = expanded_log_transitions(log_p, params.durations, config.dt, m)
+    next_mode = jax.random.categorical(k_mode, log_p[state])
     return key, x_next, next_mode.astype(jnp.int32), raw
 
 
@@ -71,7 +79,7 @@ def sample_rollout(
 
     Args:
         key: PRNG key.
-        initial_state: ``[8]``; initial_mode: int.
+        initial_state: ``[8]``; initial_mode: int (with phases, the stay starts in the mode's first phase).
         positions, velocities: ``[T, M, 2]`` neighbour trajectories in the road frame; present: ``[T, M]``.
     """
     positions = jnp.where(present[..., None], positions, 0.0)
@@ -83,6 +91,7 @@ def sample_rollout(
         key, x_next, q_next, raw = model_step(key, params, config, vehicle, normaliser, x, q, pos, vel, pres)
         return (x_next, q_next, key), (x, q, raw)
 
-    init = (jnp.asarray(initial_state), jnp.asarray(initial_mode, dtype=jnp.int32), key)
-    _, (states, modes, raw) = jax.lax.scan(body, init, (positions, velocities, present))
-    return Rollout(states, modes, raw)
+    m = config.duration_phases
+    init = (jnp.asarray(initial_state), jnp.asarray(initial_mode, dtype=jnp.int32) * m, key)
+    _, (states, expanded, raw) = jax.lax.scan(body, init, (positions, velocities, present))
+    return Rollout(states, expanded // m, raw)

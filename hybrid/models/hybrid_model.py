@@ -11,6 +11,7 @@ from dynamics.discretisation import DT
 from dynamics.params import VehicleParams
 from dynamics.road import Road
 from hybrid.core._checks import check_finite_at, is_traced, mask_array, numeric_array, shape_text
+from hybrid.core.durations import check_duration_phases
 from hybrid.core.environment import episode_environment
 from hybrid.core.features import (
     FeatureSpec,
@@ -258,6 +259,11 @@ class HybridModel:
             parked, crawling or stop-and-go car keeps its lane: no PREPARE or CHANGE starts, one under way ends;
             ``hybrid.core.guards.low_speed_gated``), default
             ``DEFAULT_MIN_CHANGE_SPEED``; None or 0: no such gate.
+        duration_phases: phases per mode (``hybrid.core.durations``; the one-step emission only). 1 (default):
+            a stay in a mode is geometric, as the guard's chain makes it; ``m > 1``: each mode a chain of ``m``
+            phases that share its dynamics, move on at a fitted rate and leave early only by a fitted fraction of
+            the guard's exit (``params.durations``), the guard acting in full from the last: durations with a
+            mode and a soft minimum.
 
     Attributes:
         likelihood_temperature: the posterior's default temperature (``hybrid.core.posterior``); 1 until ``fit``
@@ -278,11 +284,17 @@ class HybridModel:
         observed=OBSERVED,
         emission: str = ONE_STEP,
         min_change_speed: float | None = DEFAULT_MIN_CHANGE_SPEED,
+        duration_phases: int = 1,
     ):
         if emission not in EMISSIONS:
             raise ValueError(f"emission must be one of {EMISSIONS}, got {emission!r}")
+        phases = check_duration_phases(duration_phases)
+        if phases > 1 and emission != ONE_STEP:
+            raise ValueError(f"duration_phases: phase-type durations are built for the {ONE_STEP!r} emission only, "
+                             f"got {phases} phases with emission={emission!r}")
         self.config = HybridConfig(graph or three_mode_graph(), spec.check(), road, float(dt), tuple(observed),
-                                   emission, min_change_speed=check_min_change_speed(min_change_speed))
+                                   emission, min_change_speed=check_min_change_speed(min_change_speed),
+                                   duration_phases=phases)
         self.vehicle = vehicle if vehicle is not None else VehicleParams()
         controls = controls if controls is not None else default_controller_params(self.vehicle, dt=dt)
         self.params = init_hybrid_params(self.config, controls)
@@ -539,7 +551,7 @@ class HybridModel:
         stored = read_model_file(path, expected_spec)
         cfg = stored.config
         model = cls(cfg.graph, cfg.spec, cfg.road, stored.vehicle, stored.params.dynamics.controls, cfg.dt,
-                    cfg.observed, cfg.emission, cfg.min_change_speed)
+                    cfg.observed, cfg.emission, cfg.min_change_speed, cfg.duration_phases)
         model.params, model.normaliser = stored.params, stored.normaliser
         model.likelihood_temperature = stored.likelihood_temperature
         model.innovation_temperature = stored.innovation_temperature

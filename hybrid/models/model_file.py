@@ -10,7 +10,8 @@ version 1, written before models carried a temperature, load with temperature 1;
 written before the switching emission, load as one-step models with the default switching parameters; switching
 models of version 3, written before the lateral motion model had white noise on the velocity, load with that
 noise's density at `_V3_LOG_VELOCITY_DENSITY` (none to speak of: the model they were fitted as); files before
-version 5, written before the low-speed gate (``HybridConfig.min_change_speed``), load without it.
+version 5, written before the low-speed gate (``HybridConfig.min_change_speed``), load without it; files before
+version 6, written before phase-type durations (``HybridConfig.duration_phases``), load with one phase per mode.
 """
 
 from __future__ import annotations
@@ -38,10 +39,12 @@ from hybrid.data.dataset import BadFileError
 from hybrid.data.files import atomic_write
 
 SCHEMA = "hybrid-intent/model"
-SCHEMA_VERSION = 5
-READABLE_VERSIONS = (1, 2, 3, 4, 5)
+SCHEMA_VERSION = 6
+READABLE_VERSIONS = (1, 2, 3, 4, 5, 6)
 _SWITCHING_LEAVES = "['params'].log_motion"
 """Prefix of the parameter leaves that files before schema version 3 do not hold."""
+_PHASE_LEAVES = "['params'].durations"
+"""Prefix of the parameter leaves that files before schema version 6 do not hold."""
 _VELOCITY_DENSITY_LEAF = "['params'].log_motion.velocity_density"
 """The parameter leaf that files of schema version 3 do not hold."""
 _V3_LOG_VELOCITY_DENSITY = -30.0
@@ -100,6 +103,7 @@ def write_model_file(path, model: ModelFile) -> Path:
         "observed": list(cfg.observed),
         "emission": cfg.emission,
         "min_change_speed": cfg.min_change_speed,
+        "duration_phases": int(cfg.duration_phases),
         "innovation_temperature": (None if model.innovation_temperature is None
                                    else float(model.innovation_temperature)),
         "vehicle": {k: float(v) for k, v in model.vehicle._asdict().items()},
@@ -159,13 +163,18 @@ def _model_from(path: Path, header: dict, stored: dict) -> ModelFile:
                                       and min_speed >= 0):
         raise BadFileError(f"{str(path)!r}: the header's min_change_speed must be a speed >= 0 m/s or null, got "
                            f"{min_speed!r}", path)
+    phases = header.get("duration_phases") if version >= 6 else 1
+    if isinstance(phases, bool) or not isinstance(phases, int) or phases < 1 or (phases > 1 and emission != ONE_STEP):
+        raise BadFileError(f"{str(path)!r}: the header's duration_phases must be an integer >= 1 (1 for a "
+                           f"{emission} model unless one_step), got {phases!r}", path)
     config = HybridConfig(graph, spec.check(), road, float(header["dt"]), tuple(header["observed"]), emission,
-                          min_change_speed=None if min_speed is None else float(min_speed))
+                          min_change_speed=None if min_speed is None else float(min_speed), duration_phases=phases)
     template = {"params": init_hybrid_params(config, controls), "normaliser": _unit_normaliser(spec.size)}
     if version == 3 and _VELOCITY_DENSITY_LEAF not in stored:
         like = stored.get("['params'].log_motion.velocity_noise_std", np.zeros((), np.float32))
         stored = {**stored, _VELOCITY_DENSITY_LEAF: np.asarray(_V3_LOG_VELOCITY_DENSITY, like.dtype)}
-    tree = _stored_like(path, template, stored, defaults_for=_SWITCHING_LEAVES if version < 3 else None)
+    defaults = (_SWITCHING_LEAVES, _PHASE_LEAVES) if version < 3 else (_PHASE_LEAVES,) if version < 6 else ()
+    tree = _stored_like(path, template, stored, defaults_for=defaults)
     innovation = header.get("innovation_temperature")
     if innovation is not None and not (isinstance(innovation, int | float) and np.isfinite(innovation)
                                        and innovation > 0):
@@ -215,14 +224,14 @@ def _check_header(path: Path, header: dict, stored: dict) -> None:
             raise BadFileError(f"{str(path)!r} is corrupt: array {name} does not match its checksum", path)
 
 
-def _stored_like(path: Path, template, stored: dict, defaults_for: str | None = None):
+def _stored_like(path: Path, template, stored: dict, defaults_for: tuple = ()):
     """``template`` (a pytree) with every leaf replaced by the stored array of its name and shape; leaves whose
-    name starts with ``defaults_for`` keep the template's value when the file lacks them."""
+    name starts with one of ``defaults_for`` keep the template's value when the file lacks them."""
     flat, treedef = jax.tree_util.tree_flatten_with_path(template)
     leaves = []
     for key_path, leaf in flat:
         name = jax.tree_util.keystr(key_path)
-        if name not in stored and defaults_for is not None and name.startswith(defaults_for):
+        if name not in stored and name.startswith(tuple(defaults_for)):
             leaves.append(jnp.asarray(leaf))
             continue
         if name not in stored:

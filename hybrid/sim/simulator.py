@@ -195,12 +195,13 @@ def _simulate_model(keys, scenarios: Scenario, params, hybrid_config, normaliser
     def initial_carry(key):
         initial_key, step_key = jax.random.split(jax.random.fold_in(key, MODEL_STREAM))
         mode = jax.random.categorical(initial_key, params.initial_logits).astype(jnp.int32)
-        return _ModelCarry(step_key, mode)
+        return _ModelCarry(step_key, mode * hybrid_config.duration_phases)  # a stay starts in its first phase
 
     out = rollout(keys, scenarios, x0, config, vehicle, sensing, update, jax.vmap(initial_carry)(keys), None, 0, 0)
     batch = out.mode.shape[0]
     events = LabelEvents(*(jnp.zeros((batch, 0), jnp.int32) for _ in range(4)), jnp.zeros(batch, jnp.int32))
-    return episode_record(scenarios, out, out.mode, events)
+    modes = out.mode // hybrid_config.duration_phases
+    return episode_record(scenarios, out._replace(mode=modes), modes, events)
 
 
 def _model_episodes(key, episode_indices, params, normaliser, vehicle, sensing, *, hybrid_config, config):
