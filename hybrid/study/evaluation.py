@@ -29,6 +29,8 @@ from hybrid.study.protocol import (
     GLOBAL_BASELINES,
     GUARD,
     HYBRID_FILTERED,
+    HYBRID_PHASES_FILTERED,
+    HYBRID_PHASES_SMOOTHED,
     HYBRID_POSTERIORS,
     HYBRID_SMOOTHED,
     MODELS,
@@ -105,12 +107,15 @@ def evaluate_population(dataset: Dataset, scale: StudyScale, seed: int = 0, vehi
     ev = Evaluation(_test_frames(test_set))
     unfitted = {name for emission, names in HYBRID_POSTERIORS.items() if emission not in scale.emissions
                 for name in names}
+    with_phases = scale.duration_phases > 1 and ONE_STEP in scale.emissions
+    if not with_phases:
+        unfitted |= {HYBRID_PHASES_FILTERED, HYBRID_PHASES_SMOOTHED}
     for name in (*MODELS, *(f"{m} (global)" for m in (*GLOBAL_BASELINES, GUARD))):
         if name not in unfitted:
             ev.probabilities[name] = np.zeros((len(ev.frames), 3))
     drivers = np.unique(test_set.frames["driver"])
     emissions = [e for e in HYBRID_POSTERIORS if e in scale.emissions]
-    count = len(drivers) * (len(BASELINES) + 1 + len(emissions)) + (
+    count = len(drivers) * (len(BASELINES) + 1 + len(emissions) + int(with_phases)) + (
         len(GLOBAL_BASELINES) + 1 if scale.global_models else 0)
     step = _announcer(on_stage, count)
     for d in drivers:
@@ -202,6 +207,9 @@ def _fit_driver_hybrid(ev: Evaluation, sessions: _Sessions, driver: int, scale: 
     if ONE_STEP in scale.emissions:
         step(f"driver {driver}: Hybrid")
         _fit_driver_one_step(ev, sessions, driver, scale, seed)
+        if scale.duration_phases > 1:
+            step(f"driver {driver}: Hybrid phases")
+            _fit_driver_phases(ev, sessions, driver, scale, seed)
     if SWITCHING in scale.emissions:
         step(f"driver {driver}: Hybrid SSM")
         tr, te = sessions.train.frames["driver"] == driver, sessions.test.frames["driver"] == driver
@@ -229,6 +237,26 @@ def _fit_driver_one_step(ev: Evaluation, sessions: _Sessions, driver: int, scale
     ev.fits.append({"model": "Hybrid", "driver": driver, "n_train_frames": int(tr.sum()), "stride": 1,
                     "fit_seconds": fitted.seconds, "likelihood_temperature": model.likelihood_temperature,
                     "adam_steps": fitted.n_steps})
+
+
+def _fit_driver_phases(ev: Evaluation, sessions: _Sessions, driver: int, scale: StudyScale, seed: int) -> None:
+    """The one-step emission with ``scale.duration_phases`` phases per mode: its posteriors at its fitted
+    temperature, its fitted phase advance rates [1/s] and early-exit factors in the fits table."""
+    tr, te = sessions.train.frames["driver"] == driver, sessions.test.frames["driver"] == driver
+    fitted = fit_hybrid(sessions.train.for_driver(driver), scale, seed, ONE_STEP, scale.duration_phases)
+    model = fitted.model
+    [(filtered, smoothed)] = hybrid_probabilities(model, sessions.test.for_driver(driver))
+    ev.probabilities[HYBRID_PHASES_FILTERED][te] = filtered
+    ev.probabilities[HYBRID_PHASES_SMOOTHED][te] = smoothed
+    d = model.params.durations
+    rates = np.exp(np.asarray(d.log_advance_rate, np.float64))
+    early = 1.0 / (1.0 + np.exp(-np.asarray(d.early_exit_logit, np.float64)))
+    names = model.graph.names
+    ev.fits.append({"model": "Hybrid phases", "driver": driver, "n_train_frames": int(tr.sum()), "stride": 1,
+                    "fit_seconds": fitted.seconds, "likelihood_temperature": model.likelihood_temperature,
+                    "adam_steps": fitted.n_steps,
+                    "phase_rates_per_s": ", ".join(f"{n}: {r:.2f}" for n, r in zip(names, rates, strict=True)),
+                    "early_exit": ", ".join(f"{n}: {e:.3f}" for n, e in zip(names, early, strict=True))})
 
 
 def _validation_text(scores: dict) -> str:

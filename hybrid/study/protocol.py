@@ -42,10 +42,13 @@ from hybrid.study.baselines import BASELINES, LOGISTIC_REGRESSION, RANDOM_FOREST
 
 GUARD, HYBRID_FILTERED, HYBRID_SMOOTHED = "Guard", "Hybrid (filtered)", "Hybrid (smoothed)"
 HYBRID_SSM_FILTERED, HYBRID_SSM_SMOOTHED = "Hybrid SSM (filtered)", "Hybrid SSM (smoothed)"
+HYBRID_PHASES_FILTERED, HYBRID_PHASES_SMOOTHED = "Hybrid phases (filtered)", "Hybrid phases (smoothed)"
+"""The one-step emission with phase-type mode durations (``StudyScale.duration_phases``)."""
 HYBRID_POSTERIORS = {ONE_STEP: (HYBRID_FILTERED, HYBRID_SMOOTHED),
                      SWITCHING: (HYBRID_SSM_FILTERED, HYBRID_SSM_SMOOTHED)}
 """The (filtered, smoothed) model names of each emission."""
-MODELS = (*BASELINES, GUARD, HYBRID_FILTERED, HYBRID_SMOOTHED, HYBRID_SSM_FILTERED, HYBRID_SSM_SMOOTHED)
+MODELS = (*BASELINES, GUARD, HYBRID_FILTERED, HYBRID_SMOOTHED, HYBRID_SSM_FILTERED, HYBRID_SSM_SMOOTHED,
+          HYBRID_PHASES_FILTERED, HYBRID_PHASES_SMOOTHED)
 GLOBAL_BASELINES = (RANDOM_FOREST, LOGISTIC_REGRESSION)  # pooled SVM: its prediction on every test frame costs most
 DETECTION_RADIUS = 50.0
 TEMPERATURES = (1.0, 4.0, 16.0, 64.0)
@@ -74,6 +77,9 @@ class StudyScale:
             and the one whose filtered posterior scores the best balanced accuracy against the labels of those
             episodes is kept (``fit_hybrid``): a longer fit raises the likelihood but can turn CHANGE into the mode
             that explains any motion. ``polish_steps`` and ``batch_size`` as above.
+        duration_phases: phases per mode of a second one-step model, reported beside the first as ``Hybrid phases``
+            (``hybrid.core.durations``: durations with a mode and a soft minimum instead of geometric ones); 1 for
+            none.
         cross_rate_hours: how much of each driver's test session (its first episodes) the cross-rate stage
             exports at 60 and 25 Hz and scores (``hybrid.study.cross_rate``) [h]; the whole session when shorter.
     """
@@ -92,6 +98,7 @@ class StudyScale:
     emissions: tuple = EMISSIONS
     switching_fit_steps: tuple = (60, 150)
     cross_rate_hours: float = 0.25
+    duration_phases: int = 3
 
     def check(self) -> StudyScale:
         """``self`` when every size is in range; a ``ValueError`` naming the field otherwise."""
@@ -113,6 +120,10 @@ class StudyScale:
                 and len(set(steps)) == len(steps)):
             raise ValueError(f"switching_fit_steps must be a non-empty tuple of distinct non-negative ints, got "
                              f"{steps!r}")
+        if not (isinstance(self.duration_phases, int) and not isinstance(self.duration_phases, bool)
+                and self.duration_phases >= 1):
+            raise ValueError(f"duration_phases must be an int >= 1 (1: no phase-type model), got "
+                             f"{self.duration_phases!r}")
         for name in ("fit_steps", "polish_steps", "batch_size"):
             value = getattr(self, name)
             if not (isinstance(value, int) and value >= 0) or (name == "batch_size" and value < 1):
@@ -216,9 +227,11 @@ class HybridFit(NamedTuple):
     validation_scores: dict
 
 
-def fit_hybrid(train: Dataset, scale: StudyScale, seed: int = 0, emission: str = ONE_STEP) -> HybridFit:
-    """The hybrid model with ``emission`` fitted on ``train``'s button labels (the one-step emission's
-    ``likelihood_temperature`` estimated from the training residuals by ``HybridModel.fit``).
+def fit_hybrid(train: Dataset, scale: StudyScale, seed: int = 0, emission: str = ONE_STEP,
+               duration_phases: int = 1) -> HybridFit:
+    """The hybrid model with ``emission`` (and ``duration_phases`` phases per mode) fitted on ``train``'s button
+    labels (the one-step emission's ``likelihood_temperature`` estimated from the training residuals by
+    ``HybridModel.fit``).
 
     The switching emission with several candidate lengths (``scale.switching_fit_steps``) fits each on all but the
     last ``SWITCHING_VALIDATION_SHARE`` of ``train``'s episodes (at least one held out) and keeps the candidate
@@ -229,7 +242,7 @@ def fit_hybrid(train: Dataset, scale: StudyScale, seed: int = 0, emission: str =
     start = time.perf_counter()
 
     def fitted(n_steps, episodes):
-        model = HybridModel(graph=graph, dt=train.dt, emission=emission)
+        model = HybridModel(graph=graph, dt=train.dt, emission=emission, duration_phases=duration_phases)
         model.fit(episodes, objective="supervised", n_steps=n_steps, polish_steps=scale.polish_steps,
                   batch_size=scale.batch_size, seed=seed)
         return model

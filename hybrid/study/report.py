@@ -49,7 +49,14 @@ from hybrid.study.figures import (
     plot_scenario_accuracy,
     plot_timing_distributions,
 )
-from hybrid.study.protocol import HYBRID_FILTERED, HYBRID_SMOOTHED, HYBRID_SSM_FILTERED, HYBRID_SSM_SMOOTHED
+from hybrid.study.protocol import (
+    HYBRID_FILTERED,
+    HYBRID_PHASES_FILTERED,
+    HYBRID_PHASES_SMOOTHED,
+    HYBRID_SMOOTHED,
+    HYBRID_SSM_FILTERED,
+    HYBRID_SSM_SMOOTHED,
+)
 from hybrid.study.run import MARKERS, STAGES_FOLDER, StudyResult
 from hybrid.study.tables import DETECTION_GOAL, FALSE_ALARM_BUDGET
 
@@ -138,8 +145,9 @@ def targets_table(headline: pd.DataFrame, operating_points: pd.DataFrame | None 
     ``met`` and ``by`` judge each ``value`` rounded to the ``TARGET_DIGITS`` decimals the report prints it with:
     a value printed at its bound is met, with ``by`` 0."""
     h = headline.set_index("model")
-    hybrids = [m for m in (HYBRID_FILTERED, HYBRID_SMOOTHED, HYBRID_SSM_FILTERED, HYBRID_SSM_SMOOTHED) if m in h.index]
-    causal = [m for m in (HYBRID_FILTERED, HYBRID_SSM_FILTERED) if m in h.index]
+    hybrids = [m for m in (HYBRID_FILTERED, HYBRID_SMOOTHED, HYBRID_SSM_FILTERED, HYBRID_SSM_SMOOTHED,
+                           HYBRID_PHASES_FILTERED, HYBRID_PHASES_SMOOTHED) if m in h.index]
+    causal = [m for m in (HYBRID_FILTERED, HYBRID_SSM_FILTERED, HYBRID_PHASES_FILTERED) if m in h.index]
     baselines = [m for m in BASELINES if m in h.index]
     rows = []
     for m in baselines:
@@ -524,7 +532,10 @@ def report_markdown(result: StudyResult, tables: dict, figure_paths: dict, out: 
         ("Fits: training frames, stride and time", "fits",
          "Hybrid rows: `adam_steps`, the Adam steps of the fit kept; for the switching emission with several "
          "candidate lengths, `adam_steps_validation` gives each candidate's filtered balanced accuracy against the "
-         "labels of the training session's last episodes, held out of its fit (the best is kept)."),
+         "labels of the training session's last episodes, held out of its fit (the best is kept). `Hybrid phases` "
+         "rows (the one-step emission with phase-type mode durations): each mode's fitted phase advance rate "
+         "`phase_rates_per_s` [1/s] and early-exit factor `early_exit` (the share of the guard's exit probability "
+         "a mode's inner phases keep)."),
         ("Out-of-family drivers (rules with hysteresis and a reaction time)", "out_of_family_headline", ""),
         ("Out-of-family targets", "out_of_family_targets", ""),
         ("Out-of-family drivers: the hybrid posterior at other likelihood temperatures", "out_of_family_tempering",
