@@ -3,6 +3,7 @@ likelihood against enumeration of the phase paths, and the chain with full early
 phases."""
 
 import itertools
+import json
 
 import jax
 import jax.numpy as jnp
@@ -211,3 +212,35 @@ def test_duration_phases_must_be_a_positive_integer(bad):
 def test_phases_are_for_the_one_step_emission():
     with pytest.raises(ValueError, match="duration_phases: phase-type durations are built for the 'one_step'"):
         HybridModel(emission="switching", duration_phases=2)
+
+
+def rewritten(path, out, edit):
+    """A copy of model file ``path`` at ``out`` with its header and arrays passed through ``edit(header, arrays)``."""
+    with np.load(path) as f:
+        arrays = {k: f[k] for k in f.files}
+    header = json.loads(str(arrays.pop("__header__")))
+    edit(header, arrays)
+    np.savez(out, __header__=np.array(json.dumps(header)), **arrays)
+    return out
+
+
+def test_files_written_before_phases_load_with_one_phase_and_bad_counts_are_named(tmp_path):
+    path = HybridModel().save(tmp_path / "m.npz")
+
+    def as_version_5(header, arrays):
+        header["schema_version"] = 5
+        del header["duration_phases"]
+        for name in [n for n in header["arrays"] if n.startswith("['params'].durations")]:
+            del arrays[header["array_keys"].pop(name)]
+            del header["arrays"][name]
+
+    old = HybridModel.load(rewritten(path, tmp_path / "v5.npz", as_version_5))
+    assert old.config.duration_phases == 1
+    np.testing.assert_array_equal(old.params.durations.log_advance_rate,
+                                  HybridModel().params.durations.log_advance_rate)
+    for bad in (0, 2.5, "3"):
+        def edit(header, arrays, bad=bad):
+            header["duration_phases"] = bad
+
+        with pytest.raises(ValueError, match=r"the header's duration_phases must be an integer >= 1"):
+            HybridModel.load(rewritten(path, tmp_path / "bad.npz", edit))
