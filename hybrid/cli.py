@@ -342,7 +342,7 @@ def _fit_recorded(args) -> int:
     try:
         model, report = fit_recorded(dataset, args.objective, args.window, args.max_windows, args.steps,
                                      args.batch_size, args.polish_steps, args.seed, args.emission, devices=devices,
-                                     min_change_speed=args.min_change_speed)
+                                     min_change_speed=args.min_change_speed, duration_phases=args.duration_phases)
     except ValueError as err:
         return _fail(err)
     if not group.is_first:
@@ -682,6 +682,9 @@ def _add_fit_recorded(sub) -> None:
                           help="ego speed [m/s] below which the model knows no lateral intent: a parked, crawling "
                                "or stop-and-go car keeps its lane (no PREPARE or CHANGE starts, one under way ends); "
                                "0: no such gate (default 5, i.e. 18 km/h)")
+    recorded.add_argument("--duration-phases", type=_positive(int), default=1,
+                          help="phases per mode (one_step emission): 1 (default), geometric mode durations; 3, each "
+                               "mode a chain of phases, so that stays have a typical length and rarely end at once")
     recorded.add_argument("--window", type=_positive(float), default=8.0, help="fitting window [s]")
     recorded.add_argument("--max-windows", type=_positive(int), default=None,
                           help="fit on a balanced sample of this many windows (default: windows tiling every frame)")

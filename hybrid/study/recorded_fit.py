@@ -79,14 +79,14 @@ class FitReport(NamedTuple):
 
 
 def recorded_model(dataset, objective: str = SUPERVISED, emission: str = "one_step",
-                   min_change_speed: float | None = DEFAULT_MIN_CHANGE_SPEED) -> HybridModel:
-    """An unfitted ``HybridModel`` with ``emission`` and ``min_change_speed`` for ``dataset``'s road and frame rate,
-    with the graph ``objective`` needs."""
+                   min_change_speed: float | None = DEFAULT_MIN_CHANGE_SPEED, duration_phases: int = 1) -> HybridModel:
+    """An unfitted ``HybridModel`` with ``emission``, ``min_change_speed`` and ``duration_phases`` for ``dataset``'s
+    road and frame rate, with the graph ``objective`` needs."""
     if objective not in OBJECTIVES:
         raise ValueError(f"objective must be one of {OBJECTIVES}, got {objective!r}")
     graph = three_mode_graph(allow_keep_to_change=objective == SUPERVISED)
     return HybridModel(graph=graph, road=dataset.road, dt=dataset.dt, emission=emission,
-                       min_change_speed=min_change_speed)
+                       min_change_speed=min_change_speed, duration_phases=duration_phases)
 
 
 def training_windows(dataset, window_frames: int, max_windows: int, seed: int = 0) -> tuple[np.ndarray, int]:
@@ -195,6 +195,7 @@ def fit_recorded(
     emission: str = "one_step",
     devices=None,
     min_change_speed: float | None = DEFAULT_MIN_CHANGE_SPEED,
+    duration_phases: int = 1,
 ) -> tuple[HybridModel, FitReport]:
     """Fit a ``HybridModel`` to windows of ``window`` seconds of ``dataset`` (module docstring).
 
@@ -215,13 +216,14 @@ def fit_recorded(
             once as a global array over the devices, each device computes its share of each minibatch, and every
             process gets the same model back.
         min_change_speed: the model's low-speed gate [m/s] (``HybridModel``; None or 0: none).
+        duration_phases: phases per mode (``HybridModel``; 1: geometric mode durations; the one-step emission).
 
     Raises:
         ValueError: bad options, or no episode as long as a window.
     """
     if not (isinstance(window, int | float) and math.isfinite(window) and window > 0):
         raise ValueError(f"window must be a positive number of seconds, got {window!r}")
-    model = recorded_model(dataset, objective, emission, min_change_speed)
+    model = recorded_model(dataset, objective, emission, min_change_speed, duration_phases)
     window_frames = max(3, round(window / dataset.dt))
     lengths = dataset.episodes["n_frames"]
     if max_windows is None:

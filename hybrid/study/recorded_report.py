@@ -287,10 +287,18 @@ def _summary(data: dict, import_summary: dict, model, fit_report, evaluation: di
         "fitted_likelihood_temperature": float(model.likelihood_temperature),
         "model_frame_rate": 1.0 / float(model.config.dt),
         "min_change_speed": model.config.min_change_speed,
+        "duration_phases": int(model.config.duration_phases),
         "modes": list(model.graph.names),
         "import_summary": {k: v for k, v in import_summary.items() if k != "per_recording"},
         "files": files,
     }
+
+
+def _phases_line(phases: int) -> str:
+    if phases == 1:
+        return "Mode durations: geometric (one phase per mode; `fit-recorded --duration-phases` for more)."
+    return (f"Mode durations: {phases} phases per mode (a stay lasts its phases and then the guard's wait; "
+            "`fit-recorded --duration-phases`).")
 
 
 def _gate_line(min_change_speed) -> str:
@@ -377,6 +385,7 @@ def _markdown(summary: dict) -> str:
         f"Posterior at likelihood temperature {summary['likelihood_temperature']:.3g} (fitted from the training "
         f"residuals: {summary['fitted_likelihood_temperature']:.3g}).",
         _gate_line(summary.get("min_change_speed")),
+        _phases_line(summary.get("duration_phases", 1)),
         "",
         *rate_warning,
         "| measure | value |",

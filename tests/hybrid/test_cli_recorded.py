@@ -299,3 +299,20 @@ def test_fit_recorded_reports_on_test_recordings(run, tmp_path):
     assert set(posterior["recording_id"]) == {2}  # the test recording's frames, not the training ones
     assert HybridModel.load(out / "model.npz").config.dt == pytest.approx(0.04)
     assert "**Numbers of the test recordings**" in (out / "summary.md").read_text()
+
+
+def test_fit_recorded_fits_phase_type_durations_when_asked(run, tmp_path, capsys):
+    _, prefix, default = run
+    assert "Mode durations: geometric" in (default / "summary.md").read_text()
+    out = tmp_path / "out"
+    with pytest.MonkeyPatch.context() as patch:
+        patch.setenv("HYBRID_INTENT_JAX_CACHE", "off")
+        assert main(["fit-recorded", "--highd", str(prefix), "--duration-phases", "2", "--max-figures", "0",
+                     "--out", str(out), *FAST]) == 0
+        capsys.readouterr()
+        assert main(["fit-recorded", "--highd", str(prefix), "--duration-phases", "2", "--emission", "switching",
+                     "--max-figures", "0", "--out", str(tmp_path / "switching"), *FAST]) == 2
+    assert "duration_phases: phase-type durations are built for the 'one_step' emission only" in capsys.readouterr().err
+    assert json.loads((out / "summary.json").read_text())["duration_phases"] == 2
+    assert HybridModel.load(out / "model.npz").config.duration_phases == 2
+    assert "Mode durations: 2 phases per mode" in (out / "summary.md").read_text()

@@ -22,6 +22,8 @@ from hybrid.study.baselines import (
 )
 from hybrid.study.protocol import (
     HYBRID_FILTERED,
+    HYBRID_PHASES_FILTERED,
+    HYBRID_PHASES_SMOOTHED,
     HYBRID_SMOOTHED,
     HYBRID_SSM_FILTERED,
     HYBRID_SSM_SMOOTHED,
@@ -218,7 +220,8 @@ def test_reproduce_quick_writes_every_file(tmp_path):
     curves = pd.read_csv(out / "tables" / "operating_curves.csv")
     points = pd.read_csv(out / "tables" / "operating_points.csv").set_index("model")
     assert points.index.tolist() == ["SVM", "RF", "LR", "Guard", HYBRID_FILTERED, HYBRID_SMOOTHED,
-                                     HYBRID_SSM_FILTERED, HYBRID_SSM_SMOOTHED]
+                                     HYBRID_SSM_FILTERED, HYBRID_SSM_SMOOTHED, HYBRID_PHASES_FILTERED,
+                                     HYBRID_PHASES_SMOOTHED]
     assert curves["model"].unique().tolist() == points.index.tolist()
     for model, curve in curves.groupby("model"):
         assert curve["threshold"].is_monotonic_increasing and len(curve) > 10
@@ -235,9 +238,9 @@ def test_reproduce_quick_writes_every_file(tmp_path):
     targets = pd.read_csv(out / "tables" / "targets.csv")
     anticipation = targets[targets["target"].str.startswith("anticipation at 1 false alarm per 10 min")]
     assert anticipation["model"].tolist() == [HYBRID_FILTERED, HYBRID_SMOOTHED, HYBRID_SSM_FILTERED,
-                                              HYBRID_SSM_SMOOTHED]
+                                              HYBRID_SSM_SMOOTHED, HYBRID_PHASES_FILTERED, HYBRID_PHASES_SMOOTHED]
     slow = targets[targets["target"].str.startswith("lane-keeping frames below 5 m/s inside an alert")]
-    assert slow["model"].tolist() == [HYBRID_FILTERED, HYBRID_SSM_FILTERED]
+    assert slow["model"].tolist() == [HYBRID_FILTERED, HYBRID_SSM_FILTERED, HYBRID_PHASES_FILTERED]
     cross = targets[targets["target"].str.startswith("cross-rate:")]
     assert len(cross) == 5 and set(cross["model"]) == {HYBRID_SSM_FILTERED}
     cross_rate = pd.read_csv(out / "tables" / "cross_rate.csv")
