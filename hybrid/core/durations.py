@@ -96,6 +96,22 @@ def expanded_log_transitions(log_p, durations: DurationParams, dt: float, n_phas
     return out.reshape(*lead, k * m, k * m)
 
 
+def expanded_graph(allowed, base_modes, n_phases: int) -> tuple[np.ndarray, tuple]:
+    """``(allowed [K m, K m], base modes [K m])`` of the phase chain: the moves ``expanded_log_transitions`` can
+    make (within a mode to the same or the next phase, its last phase to itself where the graph lets the mode stay;
+    from any phase to the first phase of every mode the graph lets it move to) and each expanded state's base mode."""
+    allowed = np.asarray(allowed, dtype=bool)
+    k, m = allowed.shape[0], n_phases
+    out = np.zeros((k, m, k, m), dtype=bool)
+    for q in range(k):
+        for j in range(m):
+            out[q, j, :, 0] = allowed[q] & (np.arange(k) != q)
+            if j < m - 1:
+                out[q, j, q, j] = out[q, j, q, j + 1] = True
+        out[q, m - 1, q, m - 1] = allowed[q, q]
+    return out.reshape(k * m, k * m), tuple(b for b in base_modes for _ in range(m))
+
+
 def expanded_log_likelihoods(log_lik, n_phases: int):
     """``[..., K m]``: each mode's log likelihoods ``[..., K]`` repeated for its phases (they share its dynamics)."""
     return jnp.repeat(log_lik, n_phases, axis=-1)

@@ -31,6 +31,7 @@ from dynamics.state import VX
 from estimation import hmm_filter
 from hybrid.core.durations import (
     DurationParams,
+    expanded_graph,
     expanded_log_initial,
     expanded_log_likelihoods,
     expanded_log_transitions,
@@ -179,8 +180,9 @@ def episode_terms(
     normaliser: Normaliser,
     episode: Episode,
 ):
-    """``(log_initial [K], log_transitions [T-2, K, K], log_likelihoods [T-1, K])`` of one episode."""
-    log_trans = guard_transitions(params.guard, config, normaliser(episode.features[:-2]), episode.states[:-2])
+    """``(log_initial [K], log_transitions [T-2, S, S], log_likelihoods [T-1, K])`` of one episode: ``S = K`` modes,
+    or with ``config.duration_phases = m > 1`` the ``K m`` expanded states (``model_transitions``)."""
+    log_trans = model_transitions(params, config, normaliser(episode.features[:-2]), episode.states[:-2])
     log_lik = transition_log_likelihoods(
         episode.states,
         episode.contexts,
@@ -195,15 +197,31 @@ def episode_terms(
     return jax.nn.log_softmax(params.initial_logits), log_trans, log_lik
 
 
-def phase_terms(params: HybridParams, config: HybridConfig, log_init, log_trans, log_lik):
-    """An episode's ``(log_initial, log_transitions, log_likelihoods)`` over the expanded states of
-    ``config.duration_phases`` phases per mode (``hybrid.core.durations``: ``[K m]``, ``[T-2, K m, K m]``,
-    ``[T-1, K m]``); the terms themselves at one phase."""
+def phase_terms(config: HybridConfig, log_init, log_lik):
+    """``(log_initial [K m], log_likelihoods [..., K m])`` over the expanded states of ``config.duration_phases``
+    phases per mode (``hybrid.core.durations``) from the modes' ``[K]`` and ``[..., K]``; as they are at one
+    phase. (The transitions come expanded from ``model_transitions``.)"""
     m = config.duration_phases
     if m == 1:
-        return log_init, log_trans, log_lik
-    return (expanded_log_initial(log_init, m), expanded_log_transitions(log_trans, params.durations, config.dt, m),
-            expanded_log_likelihoods(log_lik, m))
+        return log_init, log_lik
+    return expanded_log_initial(log_init, m), expanded_log_likelihoods(log_lik, m)
+
+
+def model_transitions(params: HybridParams, config: HybridConfig, z, states):
+    """Log transition matrices ``[..., S, S]`` over the model's states at normalised features ``z [..., F]`` and
+    ego states ``states [..., 8]``: the modes' (``guard_transitions``, ``S = K``), or with ``m =
+    config.duration_phases > 1`` the phase chain's over ``S = K m`` expanded states, built from the ungated guard
+    and then gated below ``config.min_change_speed`` on the expanded states, so that a slow car leaves every phase
+    of PREPARE and CHANGE for KEEP's first phase (the chain's inner phases would otherwise hold it)."""
+    m = config.duration_phases
+    if m == 1:
+        return guard_transitions(params.guard, config, z, states)
+    log_p = guard_transitions(params.guard, config._replace(min_change_speed=None), z, states)
+    expanded = expanded_log_transitions(log_p, params.durations, config.dt, m)
+    if config.min_change_speed is None:
+        return expanded
+    allowed, base_modes = expanded_graph(config.graph.allowed, config.graph.base_modes, m)
+    return low_speed_gated(expanded, jnp.asarray(states)[..., VX], allowed, base_modes, config.min_change_speed)
 
 
 def guard_step_log_probs(config: HybridConfig, log_p):
@@ -273,7 +291,7 @@ def _labelled_phase_log_likelihood(params, config, episode, log_init, log_trans,
     k = config.graph.n_modes
     mask = label_log_mask(episode.labels[:-1], k, config.duration_phases, log_lik.dtype)
     mask = jnp.where(episode.weights[:, None] > 0, mask, 0.0)
-    log_init, log_trans, log_lik = phase_terms(params, config, log_init, log_trans, log_lik)
+    log_init, log_lik = phase_terms(config, log_init, log_lik)
     return hmm_filter(log_init, log_trans, log_lik + mask).marginal_log_likelihood, jnp.sum(episode.weights)
 
 
@@ -302,5 +320,5 @@ def marginal_log_likelihood(
     log_init, log_trans, log_lik = episode_terms(params, config, vehicle, normaliser, episode)
     if label_noise:
         log_lik = log_lik + label_log_likelihoods(params, episode.labels[:-1]) * episode.weights[:, None]
-    log_init, log_trans, log_lik = phase_terms(params, config, log_init, log_trans, log_lik)
+    log_init, log_lik = phase_terms(config, log_init, log_lik)
     return hmm_filter(log_init, log_trans, log_lik).marginal_log_likelihood, jnp.sum(episode.weights)

@@ -32,7 +32,7 @@ from hybrid.core.joint import (
     HybridParams,
     episode_switching_inputs,
     episode_terms,
-    guard_transitions,
+    model_transitions,
     phase_terms,
 )
 from hybrid.core.mode_dynamics import transition_log_likelihoods
@@ -81,7 +81,7 @@ def episode_posterior(params: HybridParams, config: HybridConfig, vehicle, norma
     if config.emission == SWITCHING:
         return Posterior(*switching_posterior(episode_switching_inputs(params, config, normaliser, episode)))
     log_init, log_trans, log_lik = episode_terms(params, config, vehicle, normaliser, episode)
-    log_init, log_trans, log_lik = phase_terms(params, config, log_init, log_trans, log_lik / likelihood_temperature)
+    log_init, log_lik = phase_terms(config, log_init, log_lik / likelihood_temperature)
     smooth = hmm_smoother(log_init, log_trans, log_lik)
     path = hmm_viterbi(log_init, log_trans, log_lik).path
     m = config.duration_phases
@@ -125,9 +125,8 @@ class StreamingPosterior:
             cfg.dt,
         )[0] / self.likelihood_temperature
         z_before, x_before = before
-        log_trans = guard_transitions(self.params.guard, cfg, self.normaliser(z_before), x_before)
-        log_init = jax.nn.log_softmax(self.params.initial_logits)
-        log_init, log_trans, log_lik = phase_terms(self.params, cfg, log_init, log_trans, log_lik)
+        log_trans = model_transitions(self.params, cfg, self.normaliser(z_before), x_before)
+        log_init, log_lik = phase_terms(cfg, jax.nn.log_softmax(self.params.initial_logits), log_lik)
         raw = features(x, positions, velocities, present, cfg.road, cfg.spec)
         context = environment(x, positions, velocities, present, cfg.road, cfg.spec)
         return log_init, log_lik, log_trans, raw, context

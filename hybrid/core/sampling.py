@@ -17,10 +17,9 @@ import jax
 import jax.numpy as jnp
 
 from dynamics.params import VehicleParams
-from hybrid.core.durations import expanded_log_transitions
 from hybrid.core.environment import environment
 from hybrid.core.features import Normaliser, features
-from hybrid.core.joint import HybridConfig, HybridParams, guard_transitions
+from hybrid.core.joint import HybridConfig, HybridParams, model_transitions
 from hybrid.core.mode_dynamics import mode_step
 
 
@@ -56,9 +55,7 @@ def model_step(key, params: HybridParams, config: HybridConfig, vehicle: Vehicle
     std = jnp.exp(params.dynamics.log_noise_std[mode])
     noise = std * jax.random.normal(k_noise, std.shape, dtype=x.dtype)
     x_next = mean.at[obs].add(noise)
-    log_p = guard_transitions(params.guard, config, normaliser(raw), x)
-    if m > 1:
-        log_p = expanded_log_transitions(log_p, params.durations, config.dt, m)
+    log_p = model_transitions(params, config, normaliser(raw), x)
     next_mode = jax.random.categorical(k_mode, log_p[state])
     return key, x_next, next_mode.astype(jnp.int32), raw
 

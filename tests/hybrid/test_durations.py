@@ -18,7 +18,7 @@ from hybrid.core.durations import (
     expanded_log_transitions,
     mode_probabilities,
 )
-from hybrid.core.joint import episode_terms, supervised_log_likelihood
+from hybrid.core.joint import episode_terms, guard_transitions, model_transitions, supervised_log_likelihood
 from hybrid.core.posterior import episode_posterior
 from hybrid.models.hybrid_model import HybridModel
 from tests.hybrid.scenarios import simulate_episodes, true_model
@@ -144,8 +144,10 @@ def test_the_labelled_likelihood_sums_the_phase_paths_that_agree_with_the_labels
     log_init, log_guard, log_lik = (np.asarray(a, np.float64) for a in episode_terms(
         model.params, model.config, model.vehicle, model.normaliser, episode))
     labels = np.asarray(episode.labels[:-1])
-    lt = np.asarray(expanded_log_transitions(jnp.asarray(log_guard), model.params.durations, model.config.dt, 2),
-                    np.float64)
+    # the episode's transitions come over the expanded states; at 16 m/s and more the low-speed gate is open, so
+    # they are the chain of the guard's matrices
+    assert np.asarray(episode.states)[:, 3].min() > 8.0
+    lt = log_guard
     by_hand = -np.inf
     for phases in itertools.product(range(2), repeat=labels.size):
         s = 2 * labels + np.asarray(phases)
@@ -244,3 +246,22 @@ def test_files_written_before_phases_load_with_one_phase_and_bad_counts_are_name
 
         with pytest.raises(ValueError, match=r"the header's duration_phases must be an integer >= 1"):
             HybridModel.load(rewritten(path, tmp_path / "bad.npz", edit))
+
+
+def test_a_slow_car_leaves_every_phase_of_prepare_and_change_for_keep(short_episodes):
+    """Below the low-speed gate the expanded chain is the slow car's: KEEP's phases stay, every phase of PREPARE
+    and CHANGE goes to KEEP's first phase (the chain's inner phases, which leave a mode with only rho of the guard's
+    exit, do not hold a crawling car in CHANGE); at speed it is the chain of the guard's matrices."""
+    states, modes, pos, vel, present = short_episodes
+    model = phased(3, 5.0, 0.05)
+    episode = model.episode(states[0], pos[0], vel[0], present[0])
+    z = model.normaliser(episode.features[:2])
+    x = np.array(episode.states[:2])
+    x[0, 3] = 1.0  # crawling at 1 m/s; frame 1 as recorded
+    log_t = np.exp(np.asarray(model_transitions(model.params, model.config, z, x)))
+    np.testing.assert_allclose(log_t[0, :3, :3], np.eye(3), atol=1e-6)  # KEEP's phases hold
+    np.testing.assert_allclose(log_t[0, 3:, 0], 1.0, atol=1e-6)  # every other phase: to KEEP's first
+    ungated = model.config._replace(min_change_speed=None)
+    guard = guard_transitions(model.params.guard, ungated, z[1:], x[1:])
+    chain = expanded_log_transitions(guard, model.params.durations, model.config.dt, 3)
+    np.testing.assert_allclose(log_t[1], np.exp(np.asarray(chain[0])), atol=1e-6)
