@@ -13,6 +13,7 @@ import numpy as np
 from sklearn.base import BaseEstimator, ClassifierMixin
 from sklearn.utils.validation import check_is_fitted
 
+from dynamics.discretisation import DT
 from hybrid.core.features import fit_normaliser
 from hybrid.core.static_classifier import fit_static, static_log_probs
 
@@ -143,7 +144,10 @@ class TemporalIntentClassifier(ClassifierMixin, BaseEstimator):
         posterior: ``"filtered"`` (causal, one frame of latency) or ``"smoothed"`` (offline).
         likelihood_temperature: ``"fitted"`` (estimated from the training residuals, ``HybridModel.fit``) or a
             number > 0 (``hybrid.core.posterior``; 1 counts every step as independent evidence), e.g. to choose it by
-            cross-validation.
+            cross-validation. The switching emission takes none: ``"fitted"`` or 1.
+        emission: ``"one_step"`` or ``"switching"`` (``HybridModel``'s ``emission``).
+        duration_phases: phases per mode (``HybridModel``'s ``duration_phases``; the one-step emission only).
+        dt: the frame tables' sample time [s] (default 1/60 s).
     """
 
     def __init__(
@@ -154,6 +158,9 @@ class TemporalIntentClassifier(ClassifierMixin, BaseEstimator):
         polish_steps: int = 50,
         posterior: str = "filtered",
         likelihood_temperature="fitted",
+        emission: str = "one_step",
+        duration_phases: int = 1,
+        dt: float = DT,
     ):
         self.n_steps = n_steps
         self.batch_size = batch_size
@@ -161,6 +168,9 @@ class TemporalIntentClassifier(ClassifierMixin, BaseEstimator):
         self.polish_steps = polish_steps
         self.posterior = posterior
         self.likelihood_temperature = likelihood_temperature
+        self.emission = emission
+        self.duration_phases = duration_phases
+        self.dt = dt
 
     def _episodes(self, X, y=None):
         import jax
@@ -192,10 +202,13 @@ class TemporalIntentClassifier(ClassifierMixin, BaseEstimator):
             except ValueError:
                 raise ValueError(f"likelihood_temperature must be 'fitted' or a finite number > 0, got "
                                  f"{self.likelihood_temperature!r}") from None
+            if self.emission == "switching" and tau != 1.0:
+                raise ValueError(f"likelihood_temperature: the switching emission takes none ('fitted' or 1), got "
+                                 f"{self.likelihood_temperature!r}")
         y = np.asarray(y)
         if y.shape != (np.shape(X)[0],):
             raise ValueError(f"y must have shape [{np.shape(X)[0]}] to match X, got {list(y.shape)}")
-        self.model_ = HybridModel()
+        self.model_ = HybridModel(dt=self.dt, emission=self.emission, duration_phases=self.duration_phases)
         names = self.model_.graph.names
         if y.dtype.kind in "US":
             unknown = sorted(set(y.tolist()) - set(names))

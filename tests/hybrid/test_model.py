@@ -218,6 +218,38 @@ def test_temporal_classifier_likelihood_temperature(data):
             TemporalIntentClassifier(likelihood_temperature=bad, **options).fit(X, y)
 
 
+@pytest.mark.parametrize("options", [dict(emission="switching"), dict(duration_phases=3)])
+def test_temporal_classifier_with_other_mode_models(data, options):
+    """The switching emission and phase-type durations through the scikit-learn interface: the estimator builds
+    the model it is told to, classifies held-out episodes as well as the default, and clones with its options."""
+    from sklearn.base import clone
+
+    model, states, modes, pos, vel, present = data
+    X = np.concatenate([frame_table(e, states[e], pos[e], vel[e], present[e]) for e in range(6)])
+    y = np.array(model.graph.names)[modes.ravel()]
+    train = X[:, 0] < 4
+    clf = TemporalIntentClassifier(n_steps=60, batch_size=4, polish_steps=0, **options)
+    assert clone(clf).get_params() == clf.get_params()
+    clf.fit(X[train], y[train])
+    assert clf.model_.emission == options.get("emission", "one_step")
+    assert clf.model_.config.duration_phases == options.get("duration_phases", 1)
+    proba = clf.predict_proba(X[~train])
+    np.testing.assert_allclose(proba.sum(axis=1), 1.0, rtol=1e-9)
+    assert np.mean(clf.predict(X[~train]) == y[~train]) > 0.9
+
+
+def test_temporal_classifier_names_bad_options(data):
+    model, states, modes, pos, vel, present = data
+    X = frame_table(0, states[0], pos[0], vel[0], present[0])
+    y = modes[0]
+    with pytest.raises(ValueError, match="switching emission takes none"):
+        TemporalIntentClassifier(emission="switching", likelihood_temperature=2.0).fit(X, y)
+    with pytest.raises(ValueError, match="emission must be one of"):
+        TemporalIntentClassifier(emission="kalman").fit(X, y)
+    with pytest.raises(ValueError, match="duration_phases"):
+        TemporalIntentClassifier(emission="switching", duration_phases=2).fit(X, y)
+
+
 @pytest.mark.slow
 def test_label_noise_model_learns_how_labels_were_corrupted(data):
     """Human-like labels: 8 % of frames relabelled at random; the latent fit with label noise finds the rate."""
