@@ -67,12 +67,12 @@ TARGET_ANTICIPATION = 1.5
 TARGET_FALSE_ALARMS = 1.0
 TARGET_ECE = 0.02
 TARGET_ANTICIPATION_GAIN = 0.5
+"""Seconds of anticipation at ``FALSE_ALARM_BUDGET`` false alarms per 10 min the hybrid model should add to the
+best baseline's."""
 TARGET_LOW_SPEED_ALERTS = 0.005
 TARGET_DIGITS = 3
 """Decimals the report prints the targets' figures with (``_markdown``'s default); ``met`` and ``by`` judge each
 figure as printed, so a figure printed at its bound is met and its margin prints as 0.000, never -0.000."""
-"""Seconds of anticipation at ``FALSE_ALARM_BUDGET`` false alarms per 10 min the hybrid model should add to the
-best baseline's."""
 
 FIGURES = (
     "mode_diagram", "feature_grid", "lateral_offset_pdfs", "timing_distributions", "driver_accuracy",
