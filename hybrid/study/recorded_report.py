@@ -240,7 +240,7 @@ def write_traces(folder, windows: list, names) -> list:
         path = Path(folder) / f"trace_{w['episode']}_{w['index_in_episode']}.png"
         plot_mode_trace(np.asarray(w["time"], np.float64), np.asarray(w["filtered"], np.float32),
                         np.asarray(w["label"]), names, lane_exit_time=w["lane_exit_time"], title=title, path=path,
-                        secondary=np.asarray(w["smoothed"], np.float32))
+                        secondary=np.asarray(w["smoothed"], np.float32), shade_label="recorded")
         figures.append(str(path))
     return figures
 

@@ -63,3 +63,25 @@ def test_anticipation_figure_marks_detected_and_missed(tmp_path):
         plot_anticipation([np.nan], [True])
     with pytest.raises(ValueError, match=r"detected must have shape \[C=2\]"):
         plot_anticipation([1.0, 2.0], [True])
+
+
+def test_recorded_traces_name_the_shading_recorded(tmp_path, monkeypatch):
+    """A recording's labels come from its lane assignments, not from a known mode: the legend says so."""
+    import hybrid.study.figures as figures
+    from hybrid.study.recorded_report import write_traces
+
+    legends = []
+
+    def keep_legend(*args, **kwargs):
+        fig = plot_mode_trace(*args, **{k: v for k, v in kwargs.items() if k != "path"})
+        legends.append([t.get_text() for t in fig.axes[0].get_legend().get_texts()])
+        plt.close(fig)
+        return kwargs["path"]
+
+    monkeypatch.setattr(figures, "plot_mode_trace", keep_legend)
+    time = np.arange(20) / 25.0
+    window = {"episode": 3, "index_in_episode": 0, "direction": 1, "detected": True, "anticipation_time": 0.4,
+              "time": time, "filtered": np.tile([0.6, 0.4], (20, 1)), "smoothed": np.tile([0.5, 0.5], (20, 1)),
+              "label": np.r_[np.zeros(10, int), np.ones(10, int)], "lane_exit_time": 0.6}
+    assert write_traces(tmp_path, [window], ("KEEP", "CHANGE")) == [str(tmp_path / "trace_3_0.png")]
+    assert legends == [["p(KEEP)", "p(CHANGE)", "smoothed", "lane exit", "recorded KEEP", "recorded CHANGE"]]
