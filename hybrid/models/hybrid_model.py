@@ -271,7 +271,13 @@ class HybridModel:
         innovation_temperature: the switching emission's diagnostic: ``(1 + rho) / (1 - rho)`` of the lag-1
             autocorrelation ``rho`` of the whitened training innovations (1 when the model's noise is right),
             estimated by ``fit``; ``None`` otherwise.
+        measurement_rounding_std: ``(position [m], velocity [m/s])`` standard deviation of the rounding of the
+            lateral measurements that the switching emission's measurement noise already includes: that of the data
+            it was fitted on (0, 0 for exact states; set by whoever fits on rounded recordings), or raised by
+            ``with_measurement_rounding``; saved with the model.
     """
+
+    measurement_rounding_std: tuple = (0.0, 0.0)
 
     def __init__(
         self,
@@ -302,6 +308,7 @@ class HybridModel:
         self.normaliser = Normaliser(jnp.zeros(f), jnp.ones(f))
         self.likelihood_temperature = 1.0
         self.innovation_temperature = None
+        self.measurement_rounding_std = (0.0, 0.0)
         self.history = None
 
     @property
@@ -328,6 +335,45 @@ class HybridModel:
         twin.__dict__.update(self.__dict__)
         twin.config = self.config._replace(dt=step, guard_dt=None if abs(step - guard_dt) <= 1e-9 * guard_dt
                                            else guard_dt)
+        return twin
+
+    def with_measurement_rounding(self, position_std: float, velocity_std: float) -> HybridModel:
+        """A copy of this switching-emission model for data whose lateral position and velocity are rounded with
+        standard deviations ``position_std`` [m] and ``velocity_std`` [m/s] (a file's decimals:
+        ``hybrid.data.recorded.rounding``): each measurement variance gains what the data's rounding adds beyond the
+        ``measurement_rounding_std`` the model already includes, ``max(0, s^2 - s_model^2)``. A model fitted on
+        the simulator's exact states has measurement noise of micrometres, and without this reads every
+        millimetre of a recording's rounding as lateral motion. The rest of the model is shared.
+
+        Raises:
+            ValueError: the one-step emission (it has no measurement noise), or a standard deviation that is not a
+                finite number >= 0 (named).
+        """
+        if self.emission != SWITCHING:
+            raise ValueError(f"with_measurement_rounding: only the {SWITCHING!r} emission has measurement noise, "
+                             f"this model's emission is {self.emission!r}")
+        stds = []
+        for name, value in (("position_std", position_std), ("velocity_std", velocity_std)):
+            if isinstance(value, bool) or not isinstance(value, int | float | np.floating | np.integer) \
+                    or not (np.isfinite(value) and value >= 0):
+                raise ValueError(f"{name} must be a finite number >= 0 (a standard deviation), got {value!r}")
+            stds.append(float(value))
+        own = self.measurement_rounding_std
+        extra = [max(0.0, s**2 - o**2) for s, o in zip(stds, own, strict=True)]
+        twin = HybridModel.__new__(HybridModel)
+        twin.__dict__.update(self.__dict__)
+        twin.measurement_rounding_std = tuple(max(s, o) for s, o in zip(stds, own, strict=True))
+        if not any(extra):
+            return twin
+        motion = self.params.log_motion
+        dtype = motion.position_noise_std.dtype
+
+        def raised(log_std, variance):
+            return jnp.asarray(0.5 * jnp.log(jnp.exp(2.0 * log_std) + variance), dtype)
+
+        twin.params = self.params._replace(log_motion=motion._replace(
+            position_noise_std=raised(motion.position_noise_std, extra[0]),
+            velocity_noise_std=raised(motion.velocity_noise_std, extra[1])))
         return twin
 
     @property
@@ -541,7 +587,7 @@ class HybridModel:
         at (its other parameters are continuous-time): loading it gives the fitted model."""
         model = self if self.config.guard_dt is None else self.at_time_step(self.config.guard_dt)
         stored = ModelFile(model.config, self.vehicle, self.params, self.normaliser, self.likelihood_temperature,
-                           self.innovation_temperature)
+                           self.innovation_temperature, tuple(self.measurement_rounding_std))
         return write_model_file(path, stored)
 
     @classmethod
@@ -555,4 +601,5 @@ class HybridModel:
         model.params, model.normaliser = stored.params, stored.normaliser
         model.likelihood_temperature = stored.likelihood_temperature
         model.innovation_temperature = stored.innovation_temperature
+        model.measurement_rounding_std = stored.measurement_rounding_std
         return model

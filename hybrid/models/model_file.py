@@ -11,7 +11,9 @@ written before the switching emission, load as one-step models with the default 
 models of version 3, written before the lateral motion model had white noise on the velocity, load with that
 noise's density at `_V3_LOG_VELOCITY_DENSITY` (none to speak of: the model they were fitted as); files before
 version 5, written before the low-speed gate (``HybridConfig.min_change_speed``), load without it; files before
-version 6, written before phase-type durations (``HybridConfig.duration_phases``), load with one phase per mode.
+version 6, written before phase-type durations (``HybridConfig.duration_phases``), load with one phase per mode;
+files before version 7, written before models said what rounding of their measurements their noise includes
+(``HybridModel.measurement_rounding_std``), load with none.
 """
 
 from __future__ import annotations
@@ -39,8 +41,8 @@ from hybrid.data.dataset import BadFileError
 from hybrid.data.files import atomic_write
 
 SCHEMA = "hybrid-intent/model"
-SCHEMA_VERSION = 6
-READABLE_VERSIONS = (1, 2, 3, 4, 5, 6)
+SCHEMA_VERSION = 7
+READABLE_VERSIONS = (1, 2, 3, 4, 5, 6, 7)
 _SWITCHING_LEAVES = "['params'].log_motion"
 """Prefix of the parameter leaves that files before schema version 3 do not hold."""
 _PHASE_LEAVES = "['params'].durations"
@@ -75,6 +77,7 @@ class ModelFile(NamedTuple):
         normaliser: the feature normaliser.
         likelihood_temperature: the posterior's default temperature (> 0).
         innovation_temperature: the switching emission's fit diagnostic, or ``None``.
+        measurement_rounding_std: ``(position [m], velocity [m/s])`` rounding the measurement noise includes.
     """
 
     config: HybridConfig
@@ -83,6 +86,7 @@ class ModelFile(NamedTuple):
     normaliser: Normaliser
     likelihood_temperature: float
     innovation_temperature: float | None = None
+    measurement_rounding_std: tuple = (0.0, 0.0)
 
 
 def write_model_file(path, model: ModelFile) -> Path:
@@ -106,6 +110,7 @@ def write_model_file(path, model: ModelFile) -> Path:
         "duration_phases": int(cfg.duration_phases),
         "innovation_temperature": (None if model.innovation_temperature is None
                                    else float(model.innovation_temperature)),
+        "measurement_rounding_std": [float(v) for v in model.measurement_rounding_std],
         "vehicle": {k: float(v) for k, v in model.vehicle._asdict().items()},
         "likelihood_temperature": float(model.likelihood_temperature),
         "gain_speeds": int(np.asarray(model.params.dynamics.controls.gains.speeds).shape[0]),
@@ -180,13 +185,19 @@ def _model_from(path: Path, header: dict, stored: dict) -> ModelFile:
                                        and innovation > 0):
         raise BadFileError(f"{str(path)!r}: the header's innovation_temperature must be a number > 0 or null, "
                            f"got {innovation!r}", path)
+    rounding = header.get("measurement_rounding_std") if version >= 7 else [0.0, 0.0]
+    if not (isinstance(rounding, list) and len(rounding) == 2
+            and all(isinstance(v, int | float) and not isinstance(v, bool) and np.isfinite(v) and v >= 0
+                    for v in rounding)):
+        raise BadFileError(f"{str(path)!r}: the header's measurement_rounding_std must be two numbers >= 0 "
+                           f"[m, m/s], got {rounding!r}", path)
     tau = header.get("likelihood_temperature", 1.0 if header["schema_version"] == 1 else None)
     try:
         tau = check_likelihood_temperature(tau)
     except ValueError as err:
         raise BadFileError(f"{str(path)!r}: the header's {err}", path) from None
     return ModelFile(config, vehicle, tree["params"], Normaliser(*tree["normaliser"]), tau,
-                     None if innovation is None else float(innovation))
+                     None if innovation is None else float(innovation), tuple(float(v) for v in rounding))
 
 
 def _unit_normaliser(n_features: int) -> Normaliser:

@@ -137,10 +137,15 @@ def _model_and_path(model, dataset=None):
 
 def model_for(model: HybridModel, dataset) -> HybridModel:
     """``model`` as applied to ``dataset``: on its road and, for a switching-emission model, at its frame rate
-    (``HybridModel.at_time_step``); a one-step model keeps its own rate."""
+    (``HybridModel.at_time_step``) and with the rounding of its lateral measurements added to the measurement
+    noise (``dataset.meta["lateral_rounding_std"]`` where the reader gives it:
+    ``HybridModel.with_measurement_rounding``); a one-step model keeps its own rate."""
     model = with_road(model, dataset.road)
     if model.emission == "switching":
         model = model.at_time_step(dataset.dt)  # continuous-time parameters: the data's own rate
+        rounding = dataset.meta.get("lateral_rounding_std")
+        if rounding is not None:
+            model = model.with_measurement_rounding(*(float(v) for v in rounding))
     return model
 
 

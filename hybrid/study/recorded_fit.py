@@ -81,12 +81,18 @@ class FitReport(NamedTuple):
 def recorded_model(dataset, objective: str = SUPERVISED, emission: str = "one_step",
                    min_change_speed: float | None = DEFAULT_MIN_CHANGE_SPEED, duration_phases: int = 1) -> HybridModel:
     """An unfitted ``HybridModel`` with ``emission``, ``min_change_speed`` and ``duration_phases`` for ``dataset``'s
-    road and frame rate, with the graph ``objective`` needs."""
+    road and frame rate, with the graph ``objective`` needs, and the rounding of ``dataset``'s lateral measurements
+    (``meta["lateral_rounding_std"]``, where the reader gives it) as the ``measurement_rounding_std`` its fit
+    includes."""
     if objective not in OBJECTIVES:
         raise ValueError(f"objective must be one of {OBJECTIVES}, got {objective!r}")
     graph = three_mode_graph(allow_keep_to_change=objective == SUPERVISED)
-    return HybridModel(graph=graph, road=dataset.road, dt=dataset.dt, emission=emission,
-                       min_change_speed=min_change_speed, duration_phases=duration_phases)
+    model = HybridModel(graph=graph, road=dataset.road, dt=dataset.dt, emission=emission,
+                        min_change_speed=min_change_speed, duration_phases=duration_phases)
+    rounding = dataset.meta.get("lateral_rounding_std")
+    if rounding is not None:  # a fit on these data learns noise that includes their rounding
+        model.measurement_rounding_std = tuple(float(v) for v in rounding)
+    return model
 
 
 def training_windows(dataset, window_frames: int, max_windows: int, seed: int = 0) -> tuple[np.ndarray, int]:

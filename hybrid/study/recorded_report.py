@@ -288,10 +288,23 @@ def _summary(data: dict, import_summary: dict, model, fit_report, evaluation: di
         "model_frame_rate": 1.0 / float(model.config.dt),
         "min_change_speed": model.config.min_change_speed,
         "duration_phases": int(model.config.duration_phases),
+        "emission": model.emission,
+        "measurement_rounding_std": [float(v) for v in model.measurement_rounding_std],
         "modes": list(model.graph.names),
         "import_summary": {k: v for k, v in import_summary.items() if k != "per_recording"},
         "files": files,
     }
+
+
+def _rounding_line(summary: dict) -> list:
+    """The switching emission's measurement noise: what rounding of the lateral measurements it includes."""
+    if summary.get("emission") != "switching":
+        return []
+    position, velocity = summary.get("measurement_rounding_std", (0.0, 0.0))
+    if position == 0 and velocity == 0:
+        return ["Measurement noise: as fitted (the data are taken as unrounded)."]
+    return [f"Measurement noise: includes the rounding of the lateral position ({1000 * position:.2g} mm) and "
+            f"velocity ({1000 * velocity:.2g} mm/s) that the files' decimals make."]
 
 
 def _phases_line(phases: int) -> str:
@@ -386,6 +399,7 @@ def _markdown(summary: dict) -> str:
         f"residuals: {summary['fitted_likelihood_temperature']:.3g}).",
         _gate_line(summary.get("min_change_speed")),
         _phases_line(summary.get("duration_phases", 1)),
+        *_rounding_line(summary),
         "",
         *rate_warning,
         "| measure | value |",

@@ -39,7 +39,12 @@ def test_switching_fit_and_apply_agree(switching_run):
     assert len(columns) == 6
     np.testing.assert_allclose(again[columns].to_numpy(), fitted[columns].to_numpy(), atol=1e-6)
     np.testing.assert_allclose(fitted[columns[:3]].sum(axis=1), 1.0, atol=1e-5)
-    assert json.loads((applied / "summary.json").read_text())["evaluated_on"] == "applied"
+    summary = json.loads((applied / "summary.json").read_text())
+    assert summary["evaluated_on"] == "applied"
+    # fitted on these files' rounding (read from their decimals): applying adds none, and both summaries say so
+    assert model.measurement_rounding_std == tuple(summary["measurement_rounding_std"]) != (0.0, 0.0)
+    for folder in (out, applied):
+        assert "Measurement noise: includes the rounding of the lateral position" in (folder / "summary.md").read_text()
 
 
 def test_a_temperature_for_the_switching_model_is_refused(switching_run, tmp_path, capsys):

@@ -76,6 +76,7 @@ from hybrid.data.recorded.lane_change_labels import (
 )
 from hybrid.data.recorded.lanes import lane_of, road_from_boundaries
 from hybrid.data.recorded.neighbours import NEIGHBOUR_SLOTS, neighbour_columns
+from hybrid.data.recorded.rounding import decimal_step, rounding_std
 from hybrid.data.recorded.tables import MAX_DISTANCE, read_table
 
 EPISODE_ID_FACTOR = 1_000_000
@@ -352,6 +353,7 @@ def _read_recording(files, directions, expected_frame_rate, min_duration, rule, 
         "carriageways": carriageways,
         "files": [os.fspath(f) for f in (tracks_path, meta_path, recording_path)],
         "recording_id": recording_id,
+        "steps": {name: decimal_step(col[name]) for name in ROUNDED_COLUMNS},
     }
 
 
@@ -403,7 +405,9 @@ def read_highd(
         heading_min_speed: below this speed the heading is held [m/s].
 
     Returns:
-        The dataset; ``meta["import_summary"]`` counts what was read and what was left out, and why.
+        The dataset; ``meta["import_summary"]`` counts what was read and what was left out, and why;
+        ``meta["lateral_rounding_std"]`` is the standard deviation [m, m/s] of the rounding in the lateral position
+        and velocity, from the decimals the files are written with (``hybrid.data.recorded.rounding``).
 
     Raises:
         FileNotFoundError: a file is missing.
@@ -458,5 +462,19 @@ def read_highd(
                   "(hybrid.data.recorded.lane_change_labels)",
         "carriageways": carriageways,
         "import_summary": summary,
+        "lateral_rounding_std": lateral_rounding_std([p["steps"] for p in parts]),
     }
     return Dataset(frames, episodes, meta)
+
+
+ROUNDED_COLUMNS = ("y", "yVelocity")
+"""The tracks columns the lateral position and velocity come from whose decimals say how the files round."""
+
+
+def lateral_rounding_std(steps: list) -> list:
+    """``[position [m], velocity [m/s]]`` standard deviation of the rounding in the lateral measurements, from each
+    recording's ``{column: decimal step}`` of ``ROUNDED_COLUMNS`` (the coarsest of the recordings). The position is
+    ``y + height / 2`` and ``height`` is written with ``y``'s decimals (its own, one value per track, cannot tell
+    rounding from a round number)."""
+    coarsest = {name: max(s[name] for s in steps) for name in ROUNDED_COLUMNS}
+    return [rounding_std(coarsest["y"], coarsest["y"], weights=(1.0, 0.5)), rounding_std(coarsest["yVelocity"])]
