@@ -147,11 +147,12 @@ SWITCHING_VALIDATION_SHARE = 0.2
 """The share of a training session's episodes (its last) on which the switching emission's candidate fit lengths
 are compared (``fit_hybrid``)."""
 
-EXPECTED_MINUTES = {"paper": (6.0, 26.0), "quick": (3.0, 8.0)}
+EXPECTED_MINUTES = {"paper": (19.0, 40.0), "quick": (6.0, 11.0)}
 """Minutes a whole run of each scale takes on a 2-core machine, ``(quiet, busy)``: with nothing else running and
-with other work sharing the cores. Measured with the persistent compilation cache empty (a first run): paper
-scale 6 min quiet and 26 min and more when busy; quick scale 8 min when busy (others' load about 2 on its 2
-cores), the quiet figure estimated from the paper scale's ratio. An estimate, not a bound."""
+with other work sharing the cores. Measured with the three hybrid models of each driver (one-step, switching with
+two candidate fit lengths, phase-type): paper scale 19 min quiet (1134 s, compiled programs partly cached) and 21
+to 35 min with tests or a second run beside it; quick scale 6 min quiet and 11 min busy. An estimate, not a
+bound."""
 STAGE_SHARES = {"simulate": 0.12, "behaviour": 0.005, "default drivers": 0.69, "out-of-family drivers": 0.14,
                 "scores": 0.04, "operating curves": 0.003, "cross-rate": 0.07, "SVM subsampling": 0.002}
 """The share of a run's time each stage takes (measured at quick scale: 59, 2, 334, 67, 20, 1 and 0.3 s of 483 s,
