@@ -6,7 +6,8 @@ Each driver's test session goes through what a user's recordings go through: res
 columns), read back with ``read_highd``, and kept to the ego vehicles' tracks (the sidecar maps tracks to
 episodes), so that the two rates differ in nothing but the rate. The model is applied as ``hybrid-intent apply``
 applies it (``hybrid.study.apply.model_for``: its continuous-time motion parameters discretised for the data's
-step, its guard's per-step probabilities carried to it with each mode's hazards held) and scored by
+step, its guard's per-step probabilities carried to it with each mode's hazards held, the two decimals' rounding
+added to its measurement noise) and scored by
 ``hybrid.study.apply.score_posterior``: lane changes detected before the lane exit, anticipation, false alarms per
 10 min of lane keeping, at the most probable mode (alerts of at least the run's minimum duration), and the
 operating curve's two headline numbers.
