@@ -153,7 +153,7 @@ def test_targets_table_flags_each_target():
         "balanced_accuracy_vs_label": [0.80, 0.85, 0.70, 0.89, 0.87],
         "balanced_accuracy_vs_mode": [0.80, 0.84, 0.70, 0.86, 0.88],
         "detection_rate": [1.0] * 5, "mean_anticipation_s": [2.0] * 4 + [1.0],
-        "false_alarms_per_10_min": [0.5] * 3 + [2.0, 0.5], "ece_vs_mode": [0.01] * 3 + [0.04, 0.2],
+        "false_alarms_per_10_min": [0.5] * 3 + [2.0, 0.5], "ece_vs_mode": [0.01] * 3 + [0.015, 0.2],
     })
     t = targets_table(headline)
     regime = t[t["target"].str.startswith("baseline accuracy")].set_index("model")
@@ -167,6 +167,9 @@ def test_targets_table_flags_each_target():
     assert vs_mode["met"].tolist() == [False, True]
     rest = t[t["model"].eq(HYBRID_FILTERED) & ~t["target"].str.contains("best baseline")].set_index("target")
     assert rest["met"].tolist() == [True, True, False, True]
+    assert rest.loc["ECE (vs true modes)", "goal"] == "<= 0.02"  # the switching-state-space issue's bound
+    worse = targets_table(headline.assign(ece_vs_mode=[0.01] * 3 + [0.025, 0.2]))
+    assert not worse.set_index(["target", "model"]).loc[("ECE (vs true modes)", HYBRID_FILTERED), "met"]
 
 
 @pytest.mark.slow

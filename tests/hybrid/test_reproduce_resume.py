@@ -123,7 +123,7 @@ def test_a_stopped_run_resumes_from_the_stages_that_ended(tmp_path, fake):
 def test_the_expected_duration_is_said_up_front(tmp_path, fake):
     said = []
     run_study(QUICK_SCALE, out=tmp_path, notes=said.append)
-    assert said == ["expected duration: about 3 min on a quiet 2-core machine, about 8 min or more on a busy one (an "
+    assert said == ["expected duration: about 6 min on a quiet 2-core machine, about 11 min or more on a busy one (an "
                     "estimate; another run's compiled programs in the cache make it shorter)"]
     said.clear()
     run_study(StudyScale(name="custom", n_drivers=2), notes=said.append)
@@ -293,7 +293,7 @@ def test_the_command_line_resumes_a_stopped_run_and_names_restart(tmp_path, fake
     fake.stop_in = "default drivers"
     assert main(command) == 130
     err = capsys.readouterr().err
-    assert "hybrid-intent: reproduce: expected duration: about 3 min" in err
+    assert "hybrid-intent: reproduce: expected duration: about 6 min" in err
     assert f"the stages that ended are kept in '{out / 'stages'}'; the same command resumes from them" in err
     fake.stop_in = None
     assert main([*command, "--seed", "1"]) == 2
