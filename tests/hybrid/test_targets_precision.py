@@ -21,7 +21,7 @@ def _headline(accuracy: dict) -> pd.DataFrame:
                  # 0.83 - 0.80 is 0.0299999... in floating point: the margin is exactly the 0.03 asked for
                  "balanced_accuracy_vs_label": 0.83, "balanced_accuracy_vs_mode": 0.8294,
                  "detection_rate": 0.95 - 1e-12, "mean_anticipation_s": 1.4994,
-                 "false_alarms_per_10_min": 1.0004, "ece_vs_mode": 0.0506})
+                 "false_alarms_per_10_min": 1.0004, "ece_vs_mode": 0.0206})
     return pd.DataFrame(rows)
 
 
@@ -66,7 +66,7 @@ def test_one_sided_targets_are_judged_as_printed():
     assert _row(printed, "lane changes detected", HYBRID_FILTERED) == ("0.950", "True", "0.000")
     assert _row(printed, "mean anticipation", HYBRID_FILTERED) == ("1.499", "False", "-0.001")
     assert _row(printed, "false alarms per 10 min", HYBRID_FILTERED) == ("1.000", "True", "0.000")
-    assert _row(printed, "ECE", HYBRID_FILTERED) == ("0.051", "False", "0.001")
+    assert _row(printed, "ECE", HYBRID_FILTERED) == ("0.021", "False", "0.001")
     # nothing prints as a negative zero
     assert not any(by == "-0.000" for _v, _m, by in printed.values())
 
