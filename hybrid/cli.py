@@ -332,7 +332,7 @@ def _fit_recorded(args) -> int:
         return _fail(_os_error(err))
     import jax
 
-    from hybrid.study.apply import report_posterior, with_road
+    from hybrid.study.apply import model_for, report_posterior
     from hybrid.study.recorded_fit import fit_recorded
 
     group = args.processes
@@ -365,7 +365,7 @@ def _fit_recorded(args) -> int:
         print(f"test {test!r}")
         out.mkdir(parents=True, exist_ok=True)
         model_path = model.save(out / "model.npz")
-        on_test = with_road(model, test.road)
+        on_test = model_for(model, test)
         training = {"episodes": dataset.n_episodes, "frames": dataset.n_frames, "source": source}
         summary = report_posterior(on_test, test, out, model_path=model_path, evaluated_on="test",
                                    training=training, source=test_source, **options)

@@ -331,10 +331,21 @@ class HybridModel:
             raise ValueError(f"dt: a one-step model applies only at its own time step ({self.config.dt:g} s), got "
                              f"{step:g} s; a switching-emission model applies at any")
         guard_dt = self.config.guard_dt if self.config.guard_dt is not None else self.config.dt
+        return self._copy(config=self.config._replace(dt=step, guard_dt=None if abs(step - guard_dt)
+                                                      <= 1e-9 * guard_dt else guard_dt))
+
+    def with_road(self, road: Road) -> HybridModel:
+        """A copy of this model (sharing its parameters) whose features are measured against ``road``: a
+        recording's own lane width and lane count (a ``TypeError`` unless ``road`` is a ``dynamics.road.Road``)."""
+        if not isinstance(road, Road):
+            raise TypeError(f"road: expected a dynamics.road.Road, got {type(road).__name__}")
+        return self._copy(config=self.config._replace(road=road))
+
+    def _copy(self, **attributes) -> HybridModel:
+        """A shallow copy of this model (sharing its parameters) with ``attributes`` replaced."""
         twin = HybridModel.__new__(HybridModel)
         twin.__dict__.update(self.__dict__)
-        twin.config = self.config._replace(dt=step, guard_dt=None if abs(step - guard_dt) <= 1e-9 * guard_dt
-                                           else guard_dt)
+        twin.__dict__.update(attributes)
         return twin
 
     def with_measurement_rounding(self, position_std: float, velocity_std: float) -> HybridModel:
@@ -360,9 +371,7 @@ class HybridModel:
             stds.append(float(value))
         own = self.measurement_rounding_std
         extra = [max(0.0, s**2 - o**2) for s, o in zip(stds, own, strict=True)]
-        twin = HybridModel.__new__(HybridModel)
-        twin.__dict__.update(self.__dict__)
-        twin.measurement_rounding_std = tuple(max(s, o) for s, o in zip(stds, own, strict=True))
+        twin = self._copy(measurement_rounding_std=tuple(max(s, o) for s, o in zip(stds, own, strict=True)))
         if not any(extra):
             return twin
         motion = self.params.log_motion

@@ -140,7 +140,7 @@ def model_for(model: HybridModel, dataset) -> HybridModel:
     (``HybridModel.at_time_step``) and with the rounding of its lateral measurements added to the measurement
     noise (``dataset.meta["lateral_rounding_std"]`` where the reader gives it:
     ``HybridModel.with_measurement_rounding``); a one-step model keeps its own rate."""
-    model = with_road(model, dataset.road)
+    model = model.with_road(dataset.road)
     if model.emission == "switching":
         model = model.at_time_step(dataset.dt)  # continuous-time parameters: the data's own rate
         rounding = dataset.meta.get("lateral_rounding_std")
@@ -172,14 +172,6 @@ def apply_model(model, dataset, out, *, likelihood_temperature: float | None = N
     return report_posterior(model, dataset, out, model_path=model_path if model_path is not None else "(in memory)",
                             likelihood_temperature=likelihood_temperature, min_alert_duration=min_alert_duration,
                             max_figures=max_figures, posterior_format=posterior_format, source=source)
-
-
-def with_road(model: HybridModel, road) -> HybridModel:
-    """A copy of ``model`` (sharing its parameters) whose features are measured against ``road``."""
-    twin = HybridModel.__new__(HybridModel)
-    twin.__dict__.update(model.__dict__)
-    twin.config = model.config._replace(road=road)
-    return twin
 
 
 # ----------------------------------------------------------------------------------------------------------------

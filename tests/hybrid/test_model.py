@@ -277,17 +277,18 @@ def test_roads_of_one_lane_count_share_compiled_programs_and_differ_only_in_geom
     from dynamics.road import Road
     from dynamics.state import PY
     from hybrid.models import hybrid_model
-    from hybrid.study.apply import with_road
 
     model, states, modes, pos, vel, present = data
     spec = model.config.spec
     offset = spec.names.index("ego_lateral_offset")
 
     def applied(road):
-        twin = with_road(model, road)
+        twin = model.with_road(road)
         episodes = twin.episodes(states[:2], pos[:2], vel[:2], present[:2], modes[:2])
         return episodes, twin.posterior(episodes)
 
+    with pytest.raises(TypeError, match="road"):
+        model.with_road((2, 3.7))
     applied(Road(2, 3.7))
     programs = hybrid_model._posterior._cache_size(), hybrid_model._batch_features._cache_size()
     results = {width: applied(Road(2, width)) for width in (3.5, 3.9)}

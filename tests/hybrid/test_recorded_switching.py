@@ -70,3 +70,24 @@ def test_a_switching_model_applies_at_another_rate_and_a_one_step_model_does_not
     assert fast.params is model.params and model.at_time_step(1 / 25) is model
     with pytest.raises(ValueError, match="one-step"):
         HybridModel(dt=1 / 25).at_time_step(1 / 60)
+
+
+def test_fit_recorded_reports_on_test_recordings_at_their_own_frame_rate(switching_run, tmp_path):
+    """``fit-recorded --test`` with test recordings of another rate (here the same rows declared at 30 Hz)
+    applies the fitted switching model at the test data's step, as ``apply`` does: the two posteriors agree
+    (run at the training step of 1/25 s instead, they do not)."""
+    prefix, _, _ = switching_run
+    test = write_recording(tmp_path / "test", number=2, frame_rate=30.0)
+    out, applied = tmp_path / "fit", tmp_path / "applied"
+    with pytest.MonkeyPatch.context() as patch:
+        patch.setenv("HYBRID_INTENT_JAX_CACHE", "off")
+        assert main(["fit-recorded", "--highd", str(prefix.parent), "--test", str(test.parent), "--any-frame-rate",
+                     "--emission", "switching", "--max-figures", "0", "--out", str(out), *FIT_RECORDED_FAST]) == 0
+        assert main(["apply", "--model", str(out / "model.npz"), "--highd", str(test.parent), "--any-frame-rate",
+                     "--max-figures", "0", "--out", str(applied)]) == 0
+    on_test = pd.read_parquet(out / "posterior.parquet")
+    again = pd.read_parquet(applied / "posterior.parquet")
+    columns = [c for c in on_test.columns if c.startswith("filtered_")]
+    np.testing.assert_allclose(on_test["time"], again["time"])
+    np.testing.assert_allclose(on_test[columns].to_numpy(), again[columns].to_numpy(), atol=1e-6)
+    assert json.loads((out / "summary.json").read_text())["evaluated_on"] == "test"
