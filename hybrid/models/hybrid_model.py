@@ -30,6 +30,7 @@ from hybrid.core.joint import (
     init_hybrid_params,
     road_apart,
 )
+from hybrid.core.label_delay import advance_labels, label_delay_frames
 from hybrid.core.mode_dynamics import OBSERVED
 from hybrid.core.modes import ModeGraph, three_mode_graph
 from hybrid.core.posterior import StreamingPosterior, check_likelihood_temperature, episode_posterior
@@ -494,10 +495,15 @@ class HybridModel:
         fit_temperature: bool = True,
         seed: int = 0,
         devices=None,
+        label_delay: float = 0.0,
         **options,
     ):
         """Fit on batched episodes (leading axis); ``seed`` (default 0) draws the minibatches, options as
         ``hybrid.core.fitting.fit``. Returns ``self``.
+
+        ``label_delay`` [s] (default 0) says the labels lag the modes they name by that long (a button pressed
+        after the manoeuvre begins): the fit, and the temperature estimated after it, take every episode's labels
+        that much earlier (``hybrid.core.label_delay.advance_labels``; a ``ValueError`` unless a number >= 0).
 
         ``devices`` (default None: one device) fits data-parallel over a mesh or a sequence of devices, e.g.
         ``jax.devices()``, every device of every process of a ``jax.distributed`` run; each process then calls
@@ -512,6 +518,10 @@ class HybridModel:
         self.check_episode(train, "train", batched=True)
         if validation is not None:
             self.check_episode(validation, "validation", batched=True)
+        lead = label_delay_frames(label_delay, self.config.dt)
+        train = train._replace(labels=advance_labels(train.labels, train.weights, lead))
+        if validation is not None:
+            validation = validation._replace(labels=advance_labels(validation.labels, validation.weights, lead))
         if refit_normaliser:
             self.normaliser = fit_normaliser(np.asarray(train.features))
         if objective == SUPERVISED:

@@ -221,6 +221,7 @@ def _fit_driver_hybrid(ev: Evaluation, sessions: _Sessions, driver: int, scale: 
         ev.fits.append({"model": "Hybrid SSM", "driver": driver, "n_train_frames": int(tr.sum()), "stride": 1,
                         "fit_seconds": fitted.seconds, "likelihood_temperature": 1.0,
                         "innovation_temperature": model.innovation_temperature, "adam_steps": fitted.n_steps,
+                        "label_delay_s": fitted.label_delay,
                         "adam_steps_validation": _validation_text(fitted.validation_scores)})
 
 
@@ -260,8 +261,9 @@ def _fit_driver_phases(ev: Evaluation, sessions: _Sessions, driver: int, scale: 
 
 
 def _validation_text(scores: dict) -> str:
-    """``"60: 0.812, 150: 0.701"``: each candidate fit length's held-out balanced accuracy ('' for none)."""
-    return ", ".join(f"{n}: {score:.3f}" for n, score in sorted(scores.items()))
+    """``"60 steps 0 s: 0.812, 60 steps 0.3 s: 0.845"``: each candidate's (Adam steps, label delay) held-out
+    balanced accuracy ('' for none)."""
+    return ", ".join(f"{n} steps {delay:g} s: {score:.3f}" for (n, delay), score in sorted(scores.items()))
 
 
 def _fit_pooled_classifiers(ev: Evaluation, sessions: _Sessions, scale: StudyScale, seed: int, step) -> None:

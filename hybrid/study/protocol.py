@@ -33,6 +33,7 @@ import jax
 import numpy as np
 
 from hybrid.core.joint import EMISSIONS, ONE_STEP, SWITCHING
+from hybrid.core.label_delay import advance_labels, label_delay_frames
 from hybrid.core.modes import ModeGraph, three_mode_graph
 from hybrid.data.dataset import Dataset
 from hybrid.metrics.frames import frame_scores
@@ -77,6 +78,10 @@ class StudyScale:
             and the one whose filtered posterior scores the best balanced accuracy against the labels of those
             episodes is kept (``fit_hybrid``): a longer fit raises the likelihood but can turn CHANGE into the mode
             that explains any motion. ``polish_steps`` and ``batch_size`` as above.
+        switching_label_delays: how long [s] the button labels may lag the modes they name, candidates for the
+            switching emission's fit (``HybridModel.fit(label_delay=...)``), each tried with each of
+            ``switching_fit_steps``; with more than one candidate in all, the held-out comparison above decides,
+            each candidate's posterior scored against the held-out labels taken its own delay earlier.
         duration_phases: phases per mode of a second one-step model, reported beside the first as ``Hybrid phases``
             (``hybrid.core.durations``: durations with a mode and a soft minimum instead of geometric ones); 1 for
             none.
@@ -96,7 +101,8 @@ class StudyScale:
     svm_sizes: tuple = (500, 1000, 2000, 4000, 8000)
     global_models: bool = True
     emissions: tuple = EMISSIONS
-    switching_fit_steps: tuple = (60, 150)
+    switching_fit_steps: tuple = (60,)
+    switching_label_delays: tuple = (0.0, 0.3)
     cross_rate_hours: float = 0.25
     duration_phases: int = 3
 
@@ -120,6 +126,12 @@ class StudyScale:
                 and len(set(steps)) == len(steps)):
             raise ValueError(f"switching_fit_steps must be a non-empty tuple of distinct non-negative ints, got "
                              f"{steps!r}")
+        delays = self.switching_label_delays
+        if not (isinstance(delays, tuple) and delays and len(set(delays)) == len(delays)
+                and all(isinstance(d, int | float) and not isinstance(d, bool) and np.isfinite(d) and d >= 0
+                        for d in delays)):
+            raise ValueError(f"switching_label_delays must be a non-empty tuple of distinct delays >= 0 s, got "
+                             f"{delays!r}")
         if not (isinstance(self.duration_phases, int) and not isinstance(self.duration_phases, bool)
                 and self.duration_phases >= 1):
             raise ValueError(f"duration_phases must be an int >= 1 (1: no phase-type model), got "
@@ -140,7 +152,7 @@ PAPER_SCALE = StudyScale()
 QUICK_SCALE = StudyScale(
     name="quick", session_hours=0.05, episode_seconds=60.0, fit_steps=20, polish_steps=0, batch_size=3,
     baselines=BaselineConfig(svm_max_frames=1500, rf_trees=40), svm_sizes=(500, 1000), global_models=False,
-    switching_fit_steps=(60,),
+    switching_fit_steps=(60,), switching_label_delays=(0.0,),
 )
 
 SWITCHING_VALIDATION_SHARE = 0.2
@@ -218,14 +230,16 @@ def label_graph(labels) -> ModeGraph:
 
 class HybridFit(NamedTuple):
     """A fitted hybrid model of the study: ``model``, the ``seconds`` its fit took (every candidate's), the Adam
-    steps of the fit kept (``n_steps``) and, where several were tried (``StudyScale.switching_fit_steps``),
-    ``validation_scores``: ``{Adam steps: balanced accuracy}`` of each candidate's filtered posterior against the
-    labels of the held-out training episodes (empty otherwise)."""
+    steps (``n_steps``) and label delay [s] (``label_delay``) of the fit kept and, where several were tried
+    (``StudyScale.switching_fit_steps`` and ``switching_label_delays``), ``validation_scores``:
+    ``{(Adam steps, label delay): balanced accuracy}`` of each candidate's filtered posterior against the labels
+    of the held-out training episodes, taken the candidate's delay earlier (empty otherwise)."""
 
     model: HybridModel
     seconds: float
     n_steps: int
     validation_scores: dict
+    label_delay: float = 0.0
 
 
 def fit_hybrid(train: Dataset, scale: StudyScale, seed: int = 0, emission: str = ONE_STEP,
@@ -234,39 +248,47 @@ def fit_hybrid(train: Dataset, scale: StudyScale, seed: int = 0, emission: str =
     labels (the one-step emission's ``likelihood_temperature`` estimated from the training residuals by
     ``HybridModel.fit``).
 
-    The switching emission with several candidate lengths (``scale.switching_fit_steps``) fits each on all but the
-    last ``SWITCHING_VALIDATION_SHARE`` of ``train``'s episodes (at least one held out) and keeps the candidate
-    whose filtered posterior has the best balanced accuracy against the held-out episodes' labels (the shorter on
-    a tie); that model, fitted on the rest, is returned."""
+    The switching emission with several candidates (each of ``scale.switching_fit_steps`` with each of
+    ``scale.switching_label_delays``) fits each on all but the last ``SWITCHING_VALIDATION_SHARE`` of ``train``'s
+    episodes (at least one held out) and keeps the candidate whose filtered posterior has the best balanced
+    accuracy against the held-out episodes' labels taken the candidate's delay earlier (the shorter fit, then the
+    shorter delay, on a tie); that model, fitted on the rest, is returned."""
     states, positions, velocities, present, labels = episode_arrays(train)
     graph = label_graph(labels)
     start = time.perf_counter()
 
-    def fitted(n_steps, episodes):
+    def fitted(candidate, episodes):
+        n_steps, delay = candidate
         model = HybridModel(graph=graph, dt=train.dt, emission=emission, duration_phases=duration_phases)
         model.fit(episodes, objective="supervised", n_steps=n_steps, polish_steps=scale.polish_steps,
-                  batch_size=scale.batch_size, seed=seed)
+                  batch_size=scale.batch_size, seed=seed, label_delay=delay)
         return model
 
     episodes = HybridModel(graph=graph, dt=train.dt, emission=emission).episodes(
         states, positions, velocities, present, labels=labels)
-    candidates = scale.switching_fit_steps if emission == SWITCHING else (scale.fit_steps,)
+    if emission == SWITCHING:
+        candidates = [(n, float(d)) for n in sorted(scale.switching_fit_steps)
+                      for d in sorted(scale.switching_label_delays)]
+    else:
+        candidates = [(scale.fit_steps, 0.0)]
     if len(candidates) == 1:
-        return HybridFit(fitted(candidates[0], episodes), time.perf_counter() - start, candidates[0], {})
+        [(n_steps, delay)] = candidates
+        return HybridFit(fitted((n_steps, delay), episodes), time.perf_counter() - start, n_steps, {}, delay)
     if labels.shape[0] < 2:
-        raise ValueError(f"train holds {labels.shape[0]} episode(s); comparing the switching fit's candidate lengths "
-                         f"{candidates} needs at least two (one held out)")
+        raise ValueError(f"train holds {labels.shape[0]} episode(s); comparing the switching fit's candidates "
+                         f"(Adam steps, label delay) {candidates} needs at least two (one held out)")
     n_held = max(1, round(SWITCHING_VALIDATION_SHARE * labels.shape[0]))
     fit_part = jax.tree_util.tree_map(lambda a: a[:-n_held], episodes)
     held = jax.tree_util.tree_map(lambda a: a[-n_held:], episodes)
-    held_labels = labels[-n_held:, :-1].ravel()
     models, scores = {}, {}
-    for n_steps in sorted(candidates):
-        models[n_steps] = fitted(n_steps, fit_part)
-        predicted = np.asarray(models[n_steps].posterior(held).filtered).argmax(-1).ravel()
-        scores[n_steps] = frame_scores(held_labels, predicted)["balanced_accuracy"]
-    best = max(scores, key=lambda n: (scores[n], -n))
-    return HybridFit(models[best], time.perf_counter() - start, best, scores)
+    for candidate in candidates:
+        models[candidate] = fitted(candidate, fit_part)
+        lead = label_delay_frames(candidate[1], train.dt)
+        held_labels = np.asarray(advance_labels(held.labels, held.weights, lead))[:, :-1].ravel()
+        predicted = np.asarray(models[candidate].posterior(held).filtered).argmax(-1).ravel()
+        scores[candidate] = frame_scores(held_labels, predicted)["balanced_accuracy"]
+    best = max(scores, key=lambda c: (scores[c], -c[0], -c[1]))
+    return HybridFit(models[best], time.perf_counter() - start, best[0], scores, best[1])
 
 
 def hybrid_probabilities(model: HybridModel, test: Dataset, likelihood_temperatures=(None,)) -> list:

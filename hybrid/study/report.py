@@ -530,9 +530,11 @@ def report_markdown(result: StudyResult, tables: dict, figure_paths: dict, out: 
         ("Individual vs global (pooled) models: per-driver accuracy vs labels", "individual_vs_global", ""),
         ("What subsampling costs the RBF SVM (driver 0)", "svm_subsampling", ""),
         ("Fits: training frames, stride and time", "fits",
-         "Hybrid rows: `adam_steps`, the Adam steps of the fit kept; for the switching emission with several "
-         "candidate lengths, `adam_steps_validation` gives each candidate's filtered balanced accuracy against the "
-         "labels of the training session's last episodes, held out of its fit (the best is kept). `Hybrid phases` "
+         "Hybrid rows: `adam_steps`, the Adam steps of the fit kept; `label_delay_s` (switching emission), how "
+         "long the fit took the button labels to lag the modes (they were taken that much earlier); with several "
+         "candidates (Adam steps x label delay), `adam_steps_validation` gives each candidate's filtered balanced "
+         "accuracy against the labels of the training session's last episodes, held out of its fit and taken the "
+         "candidate's delay earlier (the best is kept). `Hybrid phases` "
          "rows (the one-step emission with phase-type mode durations): each mode's fitted phase advance rate "
          "`phase_rates_per_s` [1/s] and early-exit factor `early_exit` (the share of the guard's exit probability "
          "a mode's inner phases keep)."),

@@ -1,0 +1,58 @@
+"""Labels taken earlier to undo a labeller's lag: by hand on a short sequence (padding kept), bad delays named,
+and ``HybridModel.fit(label_delay=...)`` the same fit as one on labels advanced by hand."""
+
+import jax
+import numpy as np
+import pytest
+
+from hybrid.core.label_delay import advance_labels, label_delay_frames
+from hybrid.models.hybrid_model import HybridModel
+from hybrid.sim.config import SimulatorConfig
+from hybrid.sim.generate import session_plan, simulate_dataset
+from hybrid.sim.scenarios import ScenarioConfig
+from hybrid.study.protocol import episode_arrays, label_graph
+
+
+def test_labels_move_earlier_and_the_last_observed_label_is_held():
+    labels = np.array([[0, 0, 0, 1, 1, 2, 2, 0],
+                       [0, 1, 1, 2, 0, 5, 5, 5]])  # the second episode observed to frame 4, padded after
+    weights = np.array([[1, 1, 1, 1, 1, 1, 1],
+                        [1, 1, 1, 1, 0, 0, 0]])
+    np.testing.assert_array_equal(advance_labels(labels, weights, 2),
+                                  [[0, 1, 1, 2, 2, 0, 0, 0],
+                                   [1, 2, 0, 0, 0, 5, 5, 5]])
+    np.testing.assert_array_equal(advance_labels(labels, weights, 0), labels)
+    np.testing.assert_array_equal(advance_labels(labels[0], weights[0], 20), np.zeros(8))
+
+
+@pytest.mark.parametrize("delay", [-0.1, float("nan"), float("inf"), "0.3", True, None])
+def test_a_bad_label_delay_is_named(delay):
+    with pytest.raises(ValueError, match="label_delay must be a finite number of seconds >= 0"):
+        label_delay_frames(delay, 0.04)
+
+
+def test_label_delay_frames_rounds_to_the_nearest_frame():
+    assert label_delay_frames(0.3, 1 / 60) == 18 and label_delay_frames(0.3, 0.04) == 8
+    assert label_delay_frames(0, 0.04) == 0
+
+
+def test_fit_with_a_label_delay_is_the_fit_on_labels_advanced_by_hand():
+    config = SimulatorConfig(scenario=ScenarioConfig(duration=20.0))
+    data = simulate_dataset(3, session_plan(1, 1, 3 * 20.0 / 3600.0, 20.0), config=config)
+    states, positions, velocities, present, labels = episode_arrays(data)
+    by_hand = labels.copy()
+    for e in range(labels.shape[0]):
+        by_hand[e] = np.concatenate([labels[e, 9:], np.repeat(labels[e, -1:], 9)])  # 0.15 s at 60 Hz
+    assert (by_hand != labels).any()
+    fits = []
+    for delay, used in ((0.15, labels), (0.0, by_hand)):
+        model = HybridModel(graph=label_graph(labels), dt=data.dt, emission="switching")
+        episodes = model.episodes(states, positions, velocities, present, labels=used)
+        fits.append(model.fit(episodes, objective="supervised", n_steps=3, polish_steps=0, batch_size=3,
+                              label_delay=delay))
+    for a, b in zip(jax.tree_util.tree_leaves(fits[0].params), jax.tree_util.tree_leaves(fits[1].params),
+                    strict=True):
+        np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
+    assert fits[0].innovation_temperature == fits[1].innovation_temperature
+    with pytest.raises(ValueError, match="label_delay"):
+        fits[0].fit(episodes, n_steps=1, label_delay=-1.0)
