@@ -342,7 +342,8 @@ def _fit_recorded(args) -> int:
     try:
         model, report = fit_recorded(dataset, args.objective, args.window, args.max_windows, args.steps,
                                      args.batch_size, args.polish_steps, args.seed, args.emission, devices=devices,
-                                     min_change_speed=args.min_change_speed, duration_phases=args.duration_phases)
+                                     min_change_speed=args.min_change_speed, duration_phases=args.duration_phases,
+                                     label_delay=args.label_delay)
     except ValueError as err:
         return _fail(err)
     if not group.is_first:
@@ -685,6 +686,9 @@ def _add_fit_recorded(sub) -> None:
     recorded.add_argument("--duration-phases", type=_positive(int), default=1,
                           help="phases per mode (one_step emission): 1 (default), geometric mode durations; 3, each "
                                "mode a chain of phases, so that stays have a typical length and rarely end at once")
+    recorded.add_argument("--label-delay", type=_non_negative, default=0.0,
+                          help="seconds the labels lag the manoeuvres they name (an annotator's or a button's "
+                               "delay): the fit takes them that much earlier (default 0: as they are)")
     recorded.add_argument("--window", type=_positive(float), default=8.0, help="fitting window [s]")
     recorded.add_argument("--max-windows", type=_positive(int), default=None,
                           help="fit on a balanced sample of this many windows (default: windows tiling every frame)")

@@ -40,6 +40,7 @@ from typing import NamedTuple
 import numpy as np
 
 from hybrid.core.fitting import LATENT, SUPERVISED
+from hybrid.core.label_delay import advance_labels, label_delay_frames
 from hybrid.core.modes import three_mode_graph
 from hybrid.data.inputs import dataset_lane_changes, feature_inputs
 from hybrid.models.hybrid_model import DEFAULT_MIN_CHANGE_SPEED, HybridModel
@@ -61,7 +62,8 @@ class FitReport(NamedTuple):
     ``final_loss`` (mean negative log-likelihood per step), ``seconds``, then what the fit saw: ``sampler``
     (``"every frame"`` or ``"balanced sample"``), ``n_frames`` (distinct frames of the recording in a window),
     ``share_of_frames`` (of all the recording's frames), ``n_lane_changes`` (distinct lane changes with a frame in
-    a window) and ``n_lane_changes_total`` (in the recording)."""
+    a window) and ``n_lane_changes_total`` (in the recording), and ``label_delay_s``, how long the labels were
+    taken to lag the modes [s] (``fit_recorded``)."""
 
     objective: str
     window_frames: int
@@ -76,6 +78,7 @@ class FitReport(NamedTuple):
     share_of_frames: float = float("nan")
     n_lane_changes: int = 0
     n_lane_changes_total: int = 0
+    label_delay_s: float = 0.0
 
 
 def recorded_model(dataset, objective: str = SUPERVISED, emission: str = "one_step",
@@ -202,6 +205,7 @@ def fit_recorded(
     devices=None,
     min_change_speed: float | None = DEFAULT_MIN_CHANGE_SPEED,
     duration_phases: int = 1,
+    label_delay: float = 0.0,
 ) -> tuple[HybridModel, FitReport]:
     """Fit a ``HybridModel`` to windows of ``window`` seconds of ``dataset`` (module docstring).
 
@@ -223,6 +227,9 @@ def fit_recorded(
             process gets the same model back.
         min_change_speed: the model's low-speed gate [m/s] (``HybridModel``; None or 0: none).
         duration_phases: phases per mode (``HybridModel``; 1: geometric mode durations; the one-step emission).
+        label_delay: how long [s] the labels lag the modes they name (an annotator's or a button's delay): each
+            episode's labels are taken that much earlier before the windows are cut (``HybridModel.fit``; 0: as
+            they are).
 
     Raises:
         ValueError: bad options, or no episode as long as a window.
@@ -230,6 +237,7 @@ def fit_recorded(
     if not (isinstance(window, int | float) and math.isfinite(window) and window > 0):
         raise ValueError(f"window must be a positive number of seconds, got {window!r}")
     model = recorded_model(dataset, objective, emission, min_change_speed, duration_phases)
+    lead = label_delay_frames(label_delay, dataset.dt)
     window_frames = max(3, round(window / dataset.dt))
     lengths = dataset.episodes["n_frames"]
     if max_windows is None:
@@ -253,6 +261,10 @@ def fit_recorded(
             )
     ego, positions, velocities, present = feature_inputs(dataset)
     labels = np.asarray(dataset.frames["label"], np.int32)
+    if lead:
+        labels = labels.copy()
+        for lo, hi in itertools.pairwise(dataset.episode_bounds):
+            labels[lo:hi] = np.asarray(advance_labels(labels[lo:hi], np.ones(max(0, hi - lo - 1)), lead))
     ego, positions, velocities, present, labels = _gather((ego, positions, velocities, present, labels), starts,
                                                           n_real, window_frames)
     train = model.episodes(ego, positions, velocities, present, labels)
@@ -277,7 +289,7 @@ def fit_recorded(
     report = FitReport(objective, int(window_frames), len(starts), int(n_around), too_short, int(n_steps),
                        float(history.train_loss[-1]) if history.train_loss else float("nan"), float(history.seconds),
                        sampler, n_frames, n_frames / dataset.n_frames if dataset.n_frames else float("nan"),
-                       n_changes, n_changes_total)
+                       n_changes, n_changes_total, float(label_delay))
     return model, report
 
 

@@ -339,6 +339,8 @@ def _fit_line(fit: dict | None, summary: dict) -> list[str]:
         share = None if fit["share_of_frames"] is None else 100 * fit["share_of_frames"]
         seen = (f" The fit saw {fit['n_frames']} of the training recordings' frames ({_number(share, ' %', 1)}, "
                 f"{fit['sampler']}) and {fit['n_lane_changes']} of their {fit['n_lane_changes_total']} lane changes.")
+    if fit.get("label_delay_s"):
+        seen += f" The labels were taken {fit['label_delay_s']:g} s earlier (`--label-delay`)."
     return [f"Fit: {fit['objective']}, {fit['n_windows']} windows of {fit['window_frames']} frames "
             f"({fit['n_lane_change_windows']} with a lane change), {fit['n_steps']} steps, final loss "
             f"{_number(fit['final_loss'], digits=3)}, {fit['seconds']:.1f} s.{seen}"]

@@ -1,6 +1,8 @@
 """Labels taken earlier to undo a labeller's lag: by hand on a short sequence (padding kept), bad delays named,
 and ``HybridModel.fit(label_delay=...)`` the same fit as one on labels advanced by hand."""
 
+import itertools
+
 import jax
 import numpy as np
 import pytest
@@ -56,3 +58,45 @@ def test_fit_with_a_label_delay_is_the_fit_on_labels_advanced_by_hand():
     assert fits[0].innovation_temperature == fits[1].innovation_temperature
     with pytest.raises(ValueError, match="label_delay"):
         fits[0].fit(episodes, n_steps=1, label_delay=-1.0)
+
+
+def test_fit_recorded_with_a_label_delay_is_the_fit_on_a_recording_whose_labels_were_advanced_by_hand(tmp_path):
+    """``fit_recorded(label_delay=0.2)`` on the small highD recording of ``test_import_highd`` (25 Hz: 5 frames)
+    gives the parameters of the same fit on a copy whose labels were moved 5 frames earlier, episode by episode,
+    by hand; the report says the delay."""
+    from hybrid.data.dataset import Dataset
+    from hybrid.data.recorded.highd import read_highd
+    from hybrid.study.recorded_fit import fit_recorded
+    from tests.hybrid.test_import_highd import write_recording
+
+    dataset = read_highd(write_recording(tmp_path))
+    labels = np.asarray(dataset.frames["label"]).copy()
+    bounds = dataset.episode_bounds
+    for lo, hi in itertools.pairwise(bounds):
+        labels[lo:hi] = np.concatenate([labels[lo + 5:hi], np.repeat(labels[hi - 1:hi], min(5, hi - lo))])[:hi - lo]
+    assert (labels != dataset.frames["label"]).any()
+    advanced = Dataset({**dataset.frames, "label": labels.astype(dataset.frames["label"].dtype)}, dataset.episodes,
+                       dataset.meta)
+    options = {"window": 2.0, "n_steps": 2, "polish_steps": 0, "batch_size": 4}
+    delayed, report = fit_recorded(dataset, label_delay=0.2, **options)
+    by_hand, plain = fit_recorded(advanced, **options)
+    for a, b in zip(jax.tree_util.tree_leaves(delayed.params), jax.tree_util.tree_leaves(by_hand.params),
+                    strict=True):
+        np.testing.assert_allclose(np.asarray(a), np.asarray(b), rtol=1e-6, atol=1e-7)
+    assert report.label_delay_s == 0.2 and plain.label_delay_s == 0.0
+    as_recorded, _ = fit_recorded(dataset, **options)
+    assert not all(np.allclose(np.asarray(a), np.asarray(b)) for a, b in zip(
+        jax.tree_util.tree_leaves(as_recorded.params), jax.tree_util.tree_leaves(delayed.params), strict=True))
+
+
+def test_the_command_line_takes_a_label_delay_and_the_summary_says_it(tmp_path, capsys):
+    from hybrid.cli import main
+    from hybrid.study.recorded_report import _fit_line
+
+    with pytest.raises(SystemExit) as stop:
+        main(["fit-recorded", "--highd", str(tmp_path), "--label-delay", "-1", "--out", str(tmp_path / "out")])
+    assert stop.value.code == 2 and "--label-delay" in capsys.readouterr().err
+    fit = {"objective": "supervised", "n_windows": 3, "window_frames": 50, "n_lane_change_windows": 1, "n_steps": 2,
+           "final_loss": 1.0, "seconds": 1.0, "label_delay_s": 0.3}
+    assert "The labels were taken 0.3 s earlier (`--label-delay`)." in _fit_line(fit, {})[0]
+    assert "earlier" not in _fit_line({**fit, "label_delay_s": 0.0}, {})[0]
