@@ -156,13 +156,13 @@ QUICK_SCALE = StudyScale(
 )
 
 SWITCHING_VALIDATION_SHARE = 0.2
-"""The share of a training session's episodes (its last) on which the switching emission's candidate fit lengths
+"""The share of a training session's episodes (its last) on which the switching emission's candidate fits
 are compared (``fit_hybrid``)."""
 
 EXPECTED_MINUTES = {"paper": (19.0, 40.0), "quick": (6.0, 11.0)}
 """Minutes a whole run of each scale takes on a 2-core machine, ``(quiet, busy)``: with nothing else running and
 with other work sharing the cores. Measured with the three hybrid models of each driver (one-step, switching with
-two candidate fit lengths, phase-type): paper scale 19 min quiet (1134 s, compiled programs partly cached) and 21
+two candidate fits, phase-type): paper scale 19 min quiet (1134 s, compiled programs partly cached) and 21
 to 35 min with tests or a second run beside it; quick scale 6 min quiet and 11 min busy. An estimate, not a
 bound."""
 STAGE_SHARES = {"simulate": 0.12, "behaviour": 0.005, "default drivers": 0.69, "out-of-family drivers": 0.14,
