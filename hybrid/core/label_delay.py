@@ -38,4 +38,21 @@ def advance_labels(labels, weights, n_frames: int):
     return jnp.take_along_axis(labels, jnp.broadcast_to(source, labels.shape), axis=-1)
 
 
-__all__ = ["advance_labels", "label_delay_frames"]
+def advance_frame_labels(labels, episode, n_frames: int) -> np.ndarray:
+    """Labels ``[N]`` of frames stored episode after episode (``episode [N]``: the episode of each frame, each
+    episode one run of consecutive frames) taken ``n_frames`` earlier: frame ``i`` gets the label ``n_frames``
+    later in its episode, each episode's last label held over its last ``n_frames`` frames (numpy; the flat
+    form of ``advance_labels``)."""
+    labels, episode = np.asarray(labels), np.asarray(episode)
+    if labels.shape != episode.shape or labels.ndim != 1:
+        raise ValueError(f"labels and episode must both have shape [N], got {list(labels.shape)} and "
+                         f"{list(episode.shape)}")
+    if n_frames == 0 or labels.size == 0:
+        return labels
+    first = np.concatenate([[True], episode[1:] != episode[:-1]])
+    run = np.cumsum(first) - 1
+    last_of_run = np.concatenate([np.flatnonzero(first)[1:] - 1, [labels.size - 1]])
+    return labels[np.minimum(np.arange(labels.size) + n_frames, last_of_run[run])]
+
+
+__all__ = ["advance_frame_labels", "advance_labels", "label_delay_frames"]

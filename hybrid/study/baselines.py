@@ -29,6 +29,8 @@ from sklearn.pipeline import make_pipeline
 from sklearn.preprocessing import StandardScaler
 from sklearn.svm import SVC
 
+from hybrid.core.label_delay import advance_frame_labels, label_delay_frames
+
 SVM, RANDOM_FOREST, LOGISTIC_REGRESSION = "SVM", "RF", "LR"
 BASELINES = (SVM, RANDOM_FOREST, LOGISTIC_REGRESSION)
 
@@ -87,6 +89,8 @@ class FittedBaseline(NamedTuple):
         folds_missing_classes: cross-validation folds whose test episodes lack frames of some class of the
             training labels (their balanced accuracy averages over the classes they hold; 0 when the training
             set has enough episodes of every mode).
+        label_delay: how long [s] the training labels were taken earlier (``fit_baseline_over_label_delays``).
+        label_delay_scores: ``{label delay [s]: cv_score}`` of each delay tried (None when one was given).
     """
 
     name: str
@@ -97,6 +101,8 @@ class FittedBaseline(NamedTuple):
     stride: int
     fit_seconds: float
     folds_missing_classes: int = 0
+    label_delay: float = 0.0
+    label_delay_scores: dict | None = None
 
 
 def baseline_search(name: str, config: BaselineConfig = BaselineConfig(), seed: int = 0):
@@ -211,6 +217,37 @@ def fit_baseline(
         name, best, dict(search.best_params_), float(search.best_score_), int(z.shape[0]), stride,
         time.perf_counter() - start, int(missing),
     )
+
+
+def fit_baseline_over_label_delays(
+    name: str, features, labels, groups, dt: float, label_delays=(0.0,), config: BaselineConfig = BaselineConfig(),
+    seed: int = 0,
+) -> FittedBaseline:
+    """``fit_baseline`` on the labels taken each of ``label_delays`` [s] earlier, the fit with the best
+    cross-validated score kept (the shorter delay on a tie).
+
+    The same choice the study makes for the switching emission (``hybrid.study.protocol.fit_hybrid``): button
+    labels lag the modes they name (``hybrid.core.label_delay``), and a classifier trained on them learns the lag
+    too. Each candidate's score is its cross-validated score against the labels taken its own delay earlier.
+
+    Args:
+        name, features, groups, config, seed: as ``fit_baseline``; ``groups`` also says where each episode starts
+            and ends (each episode one run of consecutive frames).
+        labels: ``[N]`` training labels as recorded.
+        dt: time step of the frames [s].
+        label_delays: candidate delays [s], each a number >= 0.
+    """
+    delays = tuple(label_delays)
+    if not delays:
+        raise ValueError("label_delays must list at least one delay [s]")
+    fits = {}
+    for delay in delays:
+        advanced = advance_frame_labels(labels, groups, label_delay_frames(delay, dt))
+        fits[float(delay)] = fit_baseline(name, features, advanced, groups, config, seed)
+    best = max(fits, key=lambda d: (fits[d].cv_score, -d))
+    scores = {d: f.cv_score for d, f in fits.items()} if len(fits) > 1 else None
+    return fits[best]._replace(label_delay=best, label_delay_scores=scores,
+                               fit_seconds=sum(f.fit_seconds for f in fits.values()))
 
 
 def svm_subsample_cost(

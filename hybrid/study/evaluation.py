@@ -23,7 +23,7 @@ from hybrid.data.dataset import Dataset
 from hybrid.data.inputs import dataset_features
 from hybrid.metrics import lane_changes
 from hybrid.models.estimators import StaticIntentClassifier
-from hybrid.study.baselines import BASELINES, fit_baseline
+from hybrid.study.baselines import BASELINES, fit_baseline_over_label_delays
 from hybrid.study.protocol import (
     FITTED,
     GLOBAL_BASELINES,
@@ -177,7 +177,9 @@ def _add_probabilities(ev: Evaluation, name: str, rows, estimator, features: np.
 def _baseline_fit_row(name: str, driver: int, fitted) -> dict:
     return {"model": name, "driver": driver, "n_train_frames": fitted.n_train_frames, "stride": fitted.stride,
             "fit_seconds": fitted.fit_seconds, "cv_score": fitted.cv_score, "best_params": str(fitted.best_params),
-            "cv_folds_missing_modes": fitted.folds_missing_classes}
+            "cv_folds_missing_modes": fitted.folds_missing_classes, "label_delay_s": fitted.label_delay,
+            "label_delay_cv": ", ".join(f"{d:g} s: {score:.3f}"
+                                        for d, score in sorted((fitted.label_delay_scores or {}).items()))}
 
 
 def _fit_driver_classifiers(ev: Evaluation, sessions: _Sessions, driver: int, scale: StudyScale, seed: int,
@@ -188,7 +190,8 @@ def _fit_driver_classifiers(ev: Evaluation, sessions: _Sessions, driver: int, sc
     z_train, z_test, labels = sessions.train_features[tr], sessions.test_features[te], train["label"][tr]
     for name in BASELINES:
         step(f"driver {driver}: {name}")
-        fitted = _fit_baseline(name, z_train, labels, train["episode"][tr], scale.baselines, seed)
+        fitted = _fit_baseline(name, z_train, labels, train["episode"][tr], sessions.train.dt,
+                               scale.baseline_label_delays, scale.baselines, seed)
         _add_probabilities(ev, name, te, fitted.estimator, z_test)
         ev.fits.append(_baseline_fit_row(name, driver, fitted))
     stride = scale.baselines.stride
@@ -273,7 +276,8 @@ def _fit_pooled_classifiers(ev: Evaluation, sessions: _Sessions, scale: StudySca
     z_train, z_test, labels = sessions.train_features, sessions.test_features, train["label"]
     for name in GLOBAL_BASELINES:
         step(f"pooled: {name}")
-        fitted = _fit_baseline(name, z_train, labels, train["episode"], scale.baselines, seed)
+        fitted = _fit_baseline(name, z_train, labels, train["episode"], sessions.train.dt,
+                               scale.baseline_label_delays, scale.baselines, seed)
         _add_probabilities(ev, f"{name} (global)", slice(None), fitted.estimator, z_test)
         ev.fits.append(_baseline_fit_row(f"{name} (global)", -1, fitted))
     stride = scale.baselines.stride
@@ -283,11 +287,11 @@ def _fit_pooled_classifiers(ev: Evaluation, sessions: _Sessions, scale: StudySca
 
 
 def _fit_baseline(name, *args):
-    """``fit_baseline`` without its warning about folds that lack a mode: ``evaluate_population`` says it once
-    for all fits."""
+    """``fit_baseline_over_label_delays`` without its warning about folds that lack a mode:
+    ``evaluate_population`` says it once for all fits."""
     with warnings.catch_warnings():
         warnings.filterwarnings("ignore", message=r".*cross-validation folds lack frames", category=UserWarning)
-        return fit_baseline(name, *args)
+        return fit_baseline_over_label_delays(name, *args)
 
 
 def _warn_of_folds_missing_modes(fits: list) -> None:

@@ -82,6 +82,10 @@ class StudyScale:
             switching emission's fit (``HybridModel.fit(label_delay=...)``), each tried with each of
             ``switching_fit_steps``; with more than one candidate in all, the held-out comparison above decides,
             each candidate's posterior scored against the held-out labels taken its own delay earlier.
+        baseline_label_delays: the same candidates for the baselines (SVM, RF, LR, per driver and pooled), each
+            baseline trained on the labels taken each delay earlier and the one with the best cross-validated score
+            (against its own labels) kept (``hybrid.study.baselines.fit_baseline_over_label_delays``): the
+            baselines get the correction the switching emission gets, so neither wins by it alone.
         duration_phases: phases per mode of a second one-step model, reported beside the first as ``Hybrid phases``
             (``hybrid.core.durations``: durations with a mode and a soft minimum instead of geometric ones); 1 for
             none.
@@ -103,6 +107,7 @@ class StudyScale:
     emissions: tuple = EMISSIONS
     switching_fit_steps: tuple = (60,)
     switching_label_delays: tuple = (0.0, 0.3)
+    baseline_label_delays: tuple = (0.0, 0.3)
     cross_rate_hours: float = 0.25
     duration_phases: int = 3
 
@@ -126,12 +131,12 @@ class StudyScale:
                 and len(set(steps)) == len(steps)):
             raise ValueError(f"switching_fit_steps must be a non-empty tuple of distinct non-negative ints, got "
                              f"{steps!r}")
-        delays = self.switching_label_delays
-        if not (isinstance(delays, tuple) and delays and len(set(delays)) == len(delays)
-                and all(isinstance(d, int | float) and not isinstance(d, bool) and np.isfinite(d) and d >= 0
-                        for d in delays)):
-            raise ValueError(f"switching_label_delays must be a non-empty tuple of distinct delays >= 0 s, got "
-                             f"{delays!r}")
+        for name in ("switching_label_delays", "baseline_label_delays"):
+            delays = getattr(self, name)
+            if not (isinstance(delays, tuple) and delays and len(set(delays)) == len(delays)
+                    and all(isinstance(d, int | float) and not isinstance(d, bool) and np.isfinite(d) and d >= 0
+                            for d in delays)):
+                raise ValueError(f"{name} must be a non-empty tuple of distinct delays >= 0 s, got {delays!r}")
         if not (isinstance(self.duration_phases, int) and not isinstance(self.duration_phases, bool)
                 and self.duration_phases >= 1):
             raise ValueError(f"duration_phases must be an int >= 1 (1: no phase-type model), got "
@@ -152,7 +157,7 @@ PAPER_SCALE = StudyScale()
 QUICK_SCALE = StudyScale(
     name="quick", session_hours=0.05, episode_seconds=60.0, fit_steps=20, polish_steps=0, batch_size=3,
     baselines=BaselineConfig(svm_max_frames=1500, rf_trees=40), svm_sizes=(500, 1000), global_models=False,
-    switching_fit_steps=(60,), switching_label_delays=(0.0,),
+    switching_fit_steps=(60,), switching_label_delays=(0.0,), baseline_label_delays=(0.0,),
 )
 
 SWITCHING_VALIDATION_SHARE = 0.2

@@ -40,7 +40,7 @@ from typing import NamedTuple
 import numpy as np
 
 from hybrid.core.fitting import LATENT, SUPERVISED
-from hybrid.core.label_delay import label_delay_frames
+from hybrid.core.label_delay import advance_frame_labels, label_delay_frames
 from hybrid.core.modes import three_mode_graph
 from hybrid.data.inputs import dataset_lane_changes, feature_inputs
 from hybrid.models.hybrid_model import DEFAULT_MIN_CHANGE_SPEED, HybridModel
@@ -261,10 +261,8 @@ def fit_recorded(
             )
     ego, positions, velocities, present = feature_inputs(dataset)
     labels = np.asarray(dataset.frames["label"], np.int32)
-    if lead:  # each frame takes the label `lead` frames later in its episode, the episode's last label held
-        bounds = np.asarray(dataset.episode_bounds)
-        last_frame = np.repeat(bounds[1:] - 1, np.diff(bounds))
-        labels = labels[np.minimum(np.arange(labels.size) + lead, last_frame)]
+    bounds = np.asarray(dataset.episode_bounds)
+    labels = advance_frame_labels(labels, np.repeat(np.arange(bounds.size - 1), np.diff(bounds)), lead)
     ego, positions, velocities, present, labels = _gather((ego, positions, velocities, present, labels), starts,
                                                           n_real, window_frames)
     train = model.episodes(ego, positions, velocities, present, labels)

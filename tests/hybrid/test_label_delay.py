@@ -7,7 +7,7 @@ import jax
 import numpy as np
 import pytest
 
-from hybrid.core.label_delay import advance_labels, label_delay_frames
+from hybrid.core.label_delay import advance_frame_labels, advance_labels, label_delay_frames
 from hybrid.models.hybrid_model import HybridModel
 from hybrid.sim.config import SimulatorConfig
 from hybrid.sim.generate import session_plan, simulate_dataset
@@ -25,6 +25,19 @@ def test_labels_move_earlier_and_the_last_observed_label_is_held():
                                    [1, 2, 0, 0, 0, 5, 5, 5]])
     np.testing.assert_array_equal(advance_labels(labels, weights, 0), labels)
     np.testing.assert_array_equal(advance_labels(labels[0], weights[0], 20), np.zeros(8))
+
+
+def test_frame_labels_move_earlier_within_each_episode():
+    labels = np.array([0, 0, 1, 1, 2,  0, 1, 2,  2])
+    episode = np.array([7, 7, 7, 7, 7,  3, 3, 3,  9])  # ids in any order, each episode one run of frames
+    np.testing.assert_array_equal(advance_frame_labels(labels, episode, 2), [1, 1, 2, 2, 2,  2, 2, 2,  2])
+    np.testing.assert_array_equal(advance_frame_labels(labels, episode, 0), labels)
+    rng = np.random.default_rng(0)
+    batched = rng.integers(0, 3, size=(4, 25))  # the flat form of advance_labels on fully observed episodes
+    np.testing.assert_array_equal(advance_frame_labels(batched.ravel(), np.repeat(np.arange(4), 25), 6),
+                                  np.asarray(advance_labels(batched, np.ones((4, 24)), 6)).ravel())
+    with pytest.raises(ValueError, match=r"labels and episode must both have shape \[N\]"):
+        advance_frame_labels(labels, episode[:-1], 1)
 
 
 @pytest.mark.parametrize("delay", [-0.1, float("nan"), float("inf"), "0.3", True, None])

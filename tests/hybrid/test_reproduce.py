@@ -17,6 +17,7 @@ from hybrid.study.baselines import (
     SVM,
     BaselineConfig,
     fit_baseline,
+    fit_baseline_over_label_delays,
     svm_subsample_cost,
     training_stride,
 )
@@ -69,6 +70,33 @@ def test_logistic_baseline_equals_scikit_learn_at_the_chosen_c():
     reference = LogisticRegression(C=0.5, max_iter=1000).fit(scaler.transform(z), y)
     np.testing.assert_allclose(fitted.estimator.predict_proba(z), reference.predict_proba(scaler.transform(z)),
                                atol=1e-6)
+
+
+def test_the_baseline_keeps_the_label_delay_with_the_best_cross_validated_score():
+    """Each delay's fit equals ``fit_baseline`` on labels shifted by hand within each episode; the best
+    cross-validated score is kept, and a lag put into the labels is found."""
+    z, modes, g = _blobs(seed=2)
+    labels = modes.copy()
+    for e in np.unique(g):  # labels that lag the classes by 4 frames (0.4 s at 10 Hz)
+        rows = np.flatnonzero(g == e)
+        labels[rows] = np.concatenate([modes[rows[:1]].repeat(4), modes[rows[:-4]]])
+    config = BaselineConfig(stride=1, lr_c=(1.0,), n_jobs=1)
+    fitted = fit_baseline_over_label_delays(LOGISTIC_REGRESSION, z, labels, g, 0.1, (0.0, 0.2, 0.4), config)
+    scores = {}
+    for delay in (0.0, 0.2, 0.4):
+        shift = round(delay / 0.1)
+        by_hand = labels.copy()
+        for e in np.unique(g):
+            rows = np.flatnonzero(g == e)
+            by_hand[rows] = np.concatenate([labels[rows[shift:]], labels[rows[-1:]].repeat(shift)])
+        scores[delay] = fit_baseline(LOGISTIC_REGRESSION, z, by_hand, g, config).cv_score
+    assert fitted.label_delay_scores == pytest.approx(scores, abs=1e-12)
+    assert fitted.label_delay == 0.4 == max(scores, key=scores.get)
+    assert fitted.cv_score == scores[0.4]
+    single = fit_baseline_over_label_delays(LOGISTIC_REGRESSION, z, labels, g, 0.1, (0.0,), config)
+    assert single.label_delay == 0.0 and single.label_delay_scores is None
+    with pytest.raises(ValueError, match="label_delays must list at least one delay"):
+        fit_baseline_over_label_delays(LOGISTIC_REGRESSION, z, labels, g, 0.1, ())
 
 
 def test_strides_cap_the_training_frames():

@@ -75,3 +75,9 @@ def test_switching_fit_steps_must_be_distinct_non_negative_ints(steps):
 def test_switching_label_delays_must_be_distinct_delays(delays):
     with pytest.raises(ValueError, match=r"switching_label_delays must be a non-empty tuple of distinct delays"):
         scale((60,), delays)
+
+
+@pytest.mark.parametrize("delays", [0.3, (), (0.3, 0.3), (-0.1,)])
+def test_baseline_label_delays_must_be_distinct_delays(delays):
+    with pytest.raises(ValueError, match=r"baseline_label_delays must be a non-empty tuple of distinct delays"):
+        StudyScale(baseline_label_delays=delays).check()
