@@ -495,7 +495,7 @@ class HybridModel:
         fit_temperature: bool = True,
         seed: int = 0,
         devices=None,
-        label_delay: float = 0.0,
+        label_delay: float | tuple | dict = 0.0,
         **options,
     ):
         """Fit on batched episodes (leading axis); ``seed`` (default 0) draws the minibatches, options as
@@ -504,6 +504,8 @@ class HybridModel:
         ``label_delay`` [s] (default 0) says the labels lag the modes they name by that long (a button pressed
         after the manoeuvre begins): the fit, and the temperature estimated after it, take every episode's labels
         that much earlier (``hybrid.core.label_delay.advance_labels``; a ``ValueError`` unless a number >= 0).
+        A delay per kind of switch, ``{("KEEP", "PREPARE"): 0.45, ("PREPARE", "CHANGE"): 0.3}`` or the same as
+        ``((from, to, seconds), ...)``, moves each switch the labels make by its own delay (others not at all).
 
         ``devices`` (default None: one device) fits data-parallel over a mesh or a sequence of devices, e.g.
         ``jax.devices()``, every device of every process of a ``jax.distributed`` run; each process then calls
@@ -518,10 +520,11 @@ class HybridModel:
         self.check_episode(train, "train", batched=True)
         if validation is not None:
             self.check_episode(validation, "validation", batched=True)
-        lead = label_delay_frames(label_delay, self.config.dt)
-        train = train._replace(labels=advance_labels(train.labels, train.weights, lead))
+        lead = label_delay_frames(label_delay, self.config.dt, self.graph.names)
+        train = train._replace(labels=jnp.asarray(advance_labels(train.labels, train.weights, lead)))
         if validation is not None:
-            validation = validation._replace(labels=advance_labels(validation.labels, validation.weights, lead))
+            validation = validation._replace(
+                labels=jnp.asarray(advance_labels(validation.labels, validation.weights, lead)))
         if refit_normaliser:
             self.normaliser = fit_normaliser(np.asarray(train.features))
         if objective == SUPERVISED:

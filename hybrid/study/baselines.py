@@ -89,8 +89,9 @@ class FittedBaseline(NamedTuple):
         folds_missing_classes: cross-validation folds whose test episodes lack frames of some class of the
             training labels (their balanced accuracy averages over the classes they hold; 0 when the training
             set has enough episodes of every mode).
-        label_delay: how long [s] the training labels were taken earlier (``fit_baseline_over_label_delays``).
-        label_delay_scores: ``{label delay [s]: cv_score}`` of each delay tried (None when one was given).
+        label_delay: how much earlier the training labels were taken (``fit_baseline_over_label_delays``): seconds,
+            or per switch ``((from, to, seconds), ...)``.
+        label_delay_scores: ``{label delay: cv_score}`` of each delay tried (None when one was given).
     """
 
     name: str
@@ -101,7 +102,7 @@ class FittedBaseline(NamedTuple):
     stride: int
     fit_seconds: float
     folds_missing_classes: int = 0
-    label_delay: float = 0.0
+    label_delay: float | tuple = 0.0
     label_delay_scores: dict | None = None
 
 
@@ -221,10 +222,10 @@ def fit_baseline(
 
 def fit_baseline_over_label_delays(
     name: str, features, labels, groups, dt: float, label_delays=(0.0,), config: BaselineConfig = BaselineConfig(),
-    seed: int = 0,
+    seed: int = 0, mode_names=("KEEP", "PREPARE", "CHANGE"),
 ) -> FittedBaseline:
-    """``fit_baseline`` on the labels taken each of ``label_delays`` [s] earlier, the fit with the best
-    cross-validated score kept (the shorter delay on a tie).
+    """``fit_baseline`` on the labels taken each of ``label_delays`` earlier, the fit with the best
+    cross-validated score kept (the delay listed first on a tie).
 
     The same choice the study makes for the switching emission (``hybrid.study.protocol.fit_hybrid``): button
     labels lag the modes they name (``hybrid.core.label_delay``), and a classifier trained on them learns the lag
@@ -235,16 +236,20 @@ def fit_baseline_over_label_delays(
             and ends (each episode one run of consecutive frames).
         labels: ``[N]`` training labels as recorded.
         dt: time step of the frames [s].
-        label_delays: candidate delays [s], each a number >= 0.
+        label_delays: candidate delays, each a number of seconds >= 0 or one per kind of switch
+            (``hybrid.core.label_delay.label_delay_frames``).
+        mode_names: the names of labels 0, 1, ... (per-switch delays name them).
     """
     delays = tuple(label_delays)
     if not delays:
         raise ValueError("label_delays must list at least one delay [s]")
     fits = {}
     for delay in delays:
-        advanced = advance_frame_labels(labels, groups, label_delay_frames(delay, dt))
-        fits[float(delay)] = fit_baseline(name, features, advanced, groups, config, seed)
-    best = max(fits, key=lambda d: (fits[d].cv_score, -d))
+        advanced = advance_frame_labels(labels, groups, label_delay_frames(delay, dt, mode_names))
+        fits[delay if isinstance(delay, tuple) else float(delay)] = fit_baseline(name, features, advanced, groups,
+                                                                                 config, seed)
+    order = list(fits)
+    best = max(fits, key=lambda d: (fits[d].cv_score, -order.index(d)))
     scores = {d: f.cv_score for d, f in fits.items()} if len(fits) > 1 else None
     return fits[best]._replace(label_delay=best, label_delay_scores=scores,
                                fit_seconds=sum(f.fit_seconds for f in fits.values()))

@@ -19,6 +19,7 @@ import pandas as pd
 from dynamics.params import VehicleParams
 from hybrid.core.features import FeatureSpec
 from hybrid.core.joint import ONE_STEP, SWITCHING
+from hybrid.core.label_delay import describe_label_delay
 from hybrid.data.dataset import Dataset
 from hybrid.data.inputs import dataset_features
 from hybrid.metrics import lane_changes
@@ -177,9 +178,10 @@ def _add_probabilities(ev: Evaluation, name: str, rows, estimator, features: np.
 def _baseline_fit_row(name: str, driver: int, fitted) -> dict:
     return {"model": name, "driver": driver, "n_train_frames": fitted.n_train_frames, "stride": fitted.stride,
             "fit_seconds": fitted.fit_seconds, "cv_score": fitted.cv_score, "best_params": str(fitted.best_params),
-            "cv_folds_missing_modes": fitted.folds_missing_classes, "label_delay_s": fitted.label_delay,
-            "label_delay_cv": ", ".join(f"{d:g} s: {score:.3f}"
-                                        for d, score in sorted((fitted.label_delay_scores or {}).items()))}
+            "cv_folds_missing_modes": fitted.folds_missing_classes,
+            "label_delay": describe_label_delay(fitted.label_delay),
+            "label_delay_cv": "; ".join(f"{describe_label_delay(d)}: {score:.3f}"
+                                        for d, score in (fitted.label_delay_scores or {}).items())}
 
 
 def _fit_driver_classifiers(ev: Evaluation, sessions: _Sessions, driver: int, scale: StudyScale, seed: int,
@@ -224,7 +226,7 @@ def _fit_driver_hybrid(ev: Evaluation, sessions: _Sessions, driver: int, scale: 
         ev.fits.append({"model": "Hybrid SSM", "driver": driver, "n_train_frames": int(tr.sum()), "stride": 1,
                         "fit_seconds": fitted.seconds, "likelihood_temperature": 1.0,
                         "innovation_temperature": model.innovation_temperature, "adam_steps": fitted.n_steps,
-                        "label_delay_s": fitted.label_delay,
+                        "label_delay": describe_label_delay(fitted.label_delay),
                         "adam_steps_validation": _validation_text(fitted.validation_scores)})
 
 
@@ -264,9 +266,9 @@ def _fit_driver_phases(ev: Evaluation, sessions: _Sessions, driver: int, scale: 
 
 
 def _validation_text(scores: dict) -> str:
-    """``"60 steps 0 s: 0.812, 60 steps 0.3 s: 0.845"``: each candidate's (Adam steps, label delay) held-out
-    balanced accuracy ('' for none)."""
-    return ", ".join(f"{n} steps {delay:g} s: {score:.3f}" for (n, delay), score in sorted(scores.items()))
+    """``"60 steps 0 s: 0.812; 60 steps 0.3 s: 0.845"``: each candidate's (Adam steps, label delay) held-out
+    balanced accuracy, in the order tried ('' for none)."""
+    return "; ".join(f"{n} steps {describe_label_delay(delay)}: {score:.3f}" for (n, delay), score in scores.items())
 
 
 def _fit_pooled_classifiers(ev: Evaluation, sessions: _Sessions, scale: StudyScale, seed: int, step) -> None:

@@ -33,7 +33,7 @@ import jax
 import numpy as np
 
 from hybrid.core.joint import EMISSIONS, ONE_STEP, SWITCHING
-from hybrid.core.label_delay import advance_labels, label_delay_frames
+from hybrid.core.label_delay import advance_labels, label_delay_frames, per_switch_delay
 from hybrid.core.modes import ModeGraph, three_mode_graph
 from hybrid.data.dataset import Dataset
 from hybrid.metrics.frames import frame_scores
@@ -60,6 +60,15 @@ FITTED = "fitted"
 of the fits table): the one every other table shows, and a row of the ``tempering`` table."""
 
 
+BUTTON_LAGS = per_switch_delay({
+    ("KEEP", "PREPARE"): 0.45, ("PREPARE", "CHANGE"): 0.3, ("CHANGE", "KEEP"): 0.25,
+    ("KEEP", "CHANGE"): 0.3, ("PREPARE", "KEEP"): 0.35, ("CHANGE", "PREPARE"): 0.25,
+})
+"""A label delay per kind of switch, near the lags of the synthetic drivers' buttons behind their true modes
+(driver 0, seed 0, medians: 0.47 s into a preparation, 0.27 s into a change, 0.25 s out of it, 0.38 s out of an
+abandoned preparation): a candidate of the study's fits, chosen or not on held-out training data like the rest."""
+
+
 @dataclass(frozen=True)
 class StudyScale:
     """How big a run of the study is.
@@ -78,10 +87,11 @@ class StudyScale:
             and the one whose filtered posterior scores the best balanced accuracy against the labels of those
             episodes is kept (``fit_hybrid``): a longer fit raises the likelihood but can turn CHANGE into the mode
             that explains any motion. ``polish_steps`` and ``batch_size`` as above.
-        switching_label_delays: how long [s] the button labels may lag the modes they name, candidates for the
-            switching emission's fit (``HybridModel.fit(label_delay=...)``), each tried with each of
-            ``switching_fit_steps``; with more than one candidate in all, the held-out comparison above decides,
-            each candidate's posterior scored against the held-out labels taken its own delay earlier.
+        switching_label_delays: how long the button labels may lag the modes they name, candidates for the
+            switching emission's fit (``HybridModel.fit(label_delay=...)``): each a number of seconds or a delay
+            per kind of switch, ``((from mode, to mode, seconds), ...)`` (``BUTTON_LAGS``), each tried with each
+            of ``switching_fit_steps``; with more than one candidate in all, the held-out comparison above
+            decides, each candidate's posterior scored against the held-out labels taken its own delay earlier.
         baseline_label_delays: the same candidates for the baselines (SVM, RF, LR, per driver and pooled), each
             baseline trained on the labels taken each delay earlier and the one with the best cross-validated score
             (against its own labels) kept (``hybrid.study.baselines.fit_baseline_over_label_delays``): the
@@ -106,8 +116,8 @@ class StudyScale:
     global_models: bool = True
     emissions: tuple = EMISSIONS
     switching_fit_steps: tuple = (60,)
-    switching_label_delays: tuple = (0.0, 0.3)
-    baseline_label_delays: tuple = (0.0, 0.3)
+    switching_label_delays: tuple = (0.0, 0.3, BUTTON_LAGS)
+    baseline_label_delays: tuple = (0.0, 0.3, BUTTON_LAGS)
     cross_rate_hours: float = 0.25
     duration_phases: int = 3
 
@@ -134,9 +144,16 @@ class StudyScale:
         for name in ("switching_label_delays", "baseline_label_delays"):
             delays = getattr(self, name)
             if not (isinstance(delays, tuple) and delays and len(set(delays)) == len(delays)
-                    and all(isinstance(d, int | float) and not isinstance(d, bool) and np.isfinite(d) and d >= 0
-                            for d in delays)):
-                raise ValueError(f"{name} must be a non-empty tuple of distinct delays >= 0 s, got {delays!r}")
+                    and all(isinstance(d, tuple) or (isinstance(d, int | float) and not isinstance(d, bool)
+                                                     and np.isfinite(d) and d >= 0) for d in delays)):
+                raise ValueError(f"{name} must be a non-empty tuple of distinct delays (seconds >= 0, or per "
+                                 f"switch ((from, to, seconds), ...)), got {delays!r}")
+            for d in delays:
+                if isinstance(d, tuple):
+                    try:
+                        label_delay_frames(d, 1.0, three_mode_graph().names)
+                    except ValueError as error:
+                        raise ValueError(f"{name}: {error}") from None
         if not (isinstance(self.duration_phases, int) and not isinstance(self.duration_phases, bool)
                 and self.duration_phases >= 1):
             raise ValueError(f"duration_phases must be an int >= 1 (1: no phase-type model), got "
@@ -244,7 +261,7 @@ class HybridFit(NamedTuple):
     seconds: float
     n_steps: int
     validation_scores: dict
-    label_delay: float = 0.0
+    label_delay: float | tuple = 0.0
 
 
 def fit_hybrid(train: Dataset, scale: StudyScale, seed: int = 0, emission: str = ONE_STEP,
@@ -257,7 +274,7 @@ def fit_hybrid(train: Dataset, scale: StudyScale, seed: int = 0, emission: str =
     ``scale.switching_label_delays``) fits each on all but the last ``SWITCHING_VALIDATION_SHARE`` of ``train``'s
     episodes (at least one held out) and keeps the candidate whose filtered posterior has the best balanced
     accuracy against the held-out episodes' labels taken the candidate's delay earlier (the shorter fit, then the
-    shorter delay, on a tie); that model, fitted on the rest, is returned."""
+    delay listed first, on a tie); that model, fitted on the rest, is returned."""
     states, positions, velocities, present, labels = episode_arrays(train)
     graph = label_graph(labels)
     start = time.perf_counter()
@@ -272,8 +289,8 @@ def fit_hybrid(train: Dataset, scale: StudyScale, seed: int = 0, emission: str =
     episodes = HybridModel(graph=graph, dt=train.dt, emission=emission).episodes(
         states, positions, velocities, present, labels=labels)
     if emission == SWITCHING:
-        candidates = [(n, float(d)) for n in sorted(scale.switching_fit_steps)
-                      for d in sorted(scale.switching_label_delays)]
+        candidates = [(n, d if isinstance(d, tuple) else float(d)) for n in sorted(scale.switching_fit_steps)
+                      for d in scale.switching_label_delays]
     else:
         candidates = [(scale.fit_steps, 0.0)]
     if len(candidates) == 1:
@@ -288,11 +305,11 @@ def fit_hybrid(train: Dataset, scale: StudyScale, seed: int = 0, emission: str =
     models, scores = {}, {}
     for candidate in candidates:
         models[candidate] = fitted(candidate, fit_part)
-        lead = label_delay_frames(candidate[1], train.dt)
+        lead = label_delay_frames(candidate[1], train.dt, graph.names)
         held_labels = np.asarray(advance_labels(held.labels, held.weights, lead))[:, :-1].ravel()
         predicted = np.asarray(models[candidate].posterior(held).filtered).argmax(-1).ravel()
         scores[candidate] = frame_scores(held_labels, predicted)["balanced_accuracy"]
-    best = max(scores, key=lambda c: (scores[c], -c[0], -c[1]))
+    best = max(scores, key=lambda c: (scores[c], -candidates.index(c)))
     return HybridFit(models[best], time.perf_counter() - start, best[0], scores, best[1])
 
 

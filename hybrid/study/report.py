@@ -530,10 +530,10 @@ def report_markdown(result: StudyResult, tables: dict, figure_paths: dict, out: 
         ("Individual vs global (pooled) models: per-driver accuracy vs labels", "individual_vs_global", ""),
         ("What subsampling costs the RBF SVM (driver 0)", "svm_subsampling", ""),
         ("Fits: training frames, stride and time", "fits",
-         "Baseline rows: `cv_score`, the cross-validated score of the grid point kept; `label_delay_s`, how long "
+         "Baseline rows: `cv_score`, the cross-validated score of the grid point kept; `label_delay`, how long "
          "the fit took the button labels to lag the modes (the delay of `label_delay_cv` with the best "
          "cross-validated score, each scored against the labels taken its own delay earlier). Hybrid rows: "
-         "`adam_steps`, the Adam steps of the fit kept; `label_delay_s` (switching emission), how "
+         "`adam_steps`, the Adam steps of the fit kept; `label_delay` (switching emission), how "
          "long the fit took the button labels to lag the modes (they were taken that much earlier); with several "
          "candidates (Adam steps x label delay), `adam_steps_validation` gives each candidate's filtered balanced "
          "accuracy against the labels of the training session's last episodes, held out of its fit and taken the "

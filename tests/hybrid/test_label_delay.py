@@ -7,7 +7,13 @@ import jax
 import numpy as np
 import pytest
 
-from hybrid.core.label_delay import advance_frame_labels, advance_labels, label_delay_frames
+from hybrid.core.label_delay import (
+    advance_frame_labels,
+    advance_labels,
+    describe_label_delay,
+    label_delay_frames,
+    per_switch_delay,
+)
 from hybrid.models.hybrid_model import HybridModel
 from hybrid.sim.config import SimulatorConfig
 from hybrid.sim.generate import session_plan, simulate_dataset
@@ -60,15 +66,18 @@ def test_fit_with_a_label_delay_is_the_fit_on_labels_advanced_by_hand():
         by_hand[e] = np.concatenate([labels[e, 9:], np.repeat(labels[e, -1:], 9)])  # 0.15 s at 60 Hz
     assert (by_hand != labels).any()
     fits = []
-    for delay, used in ((0.15, labels), (0.0, by_hand)):
+    every_switch = {(a, b): 0.15 for a in ("KEEP", "PREPARE", "CHANGE") for b in ("KEEP", "PREPARE", "CHANGE")
+                    if a != b}  # per switch, all equal: the same labels
+    for delay, used in ((0.15, labels), (0.0, by_hand), (every_switch, labels)):
         model = HybridModel(graph=label_graph(labels), dt=data.dt, emission="switching")
         episodes = model.episodes(states, positions, velocities, present, labels=used)
         fits.append(model.fit(episodes, objective="supervised", n_steps=3, polish_steps=0, batch_size=3,
                               label_delay=delay))
-    for a, b in zip(jax.tree_util.tree_leaves(fits[0].params), jax.tree_util.tree_leaves(fits[1].params),
-                    strict=True):
-        np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
-    assert fits[0].innovation_temperature == fits[1].innovation_temperature
+    for other in fits[1:]:
+        for a, b in zip(jax.tree_util.tree_leaves(fits[0].params), jax.tree_util.tree_leaves(other.params),
+                        strict=True):
+            np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
+        assert fits[0].innovation_temperature == other.innovation_temperature
     with pytest.raises(ValueError, match="label_delay"):
         fits[0].fit(episodes, n_steps=1, label_delay=-1.0)
 
@@ -113,3 +122,56 @@ def test_the_command_line_takes_a_label_delay_and_the_summary_says_it(tmp_path, 
            "final_loss": 1.0, "seconds": 1.0, "label_delay_s": 0.3}
     assert "The labels were taken 0.3 s earlier (`--label-delay`)." in _fit_line(fit, {})[0]
     assert "earlier" not in _fit_line({**fit, "label_delay_s": 0.0}, {})[0]
+
+
+def test_each_kind_of_switch_moves_by_its_own_delay():
+    """By hand: KEEP->PREPARE 3 frames earlier, PREPARE->CHANGE 1, CHANGE->KEEP 2; a segment overtaken by a
+    later switch vanishes; no switch moves before its episode's first frame."""
+    frames = np.zeros((3, 3), int)
+    frames[0, 1], frames[1, 2], frames[2, 0] = 3, 1, 2
+    labels = np.array([0, 0, 0, 0, 0, 1, 1, 1, 2, 2, 2, 2, 0, 0, 0, 1, 1])
+    np.testing.assert_array_equal(advance_frame_labels(labels, np.zeros_like(labels), frames),
+                                  [0, 0, 1, 1, 1, 1, 1, 2, 2, 2, 0, 0, 1, 1, 1, 1, 1])
+    overtaken = np.array([2, 2, 2, 2, 0, 1, 1, 1])  # CHANGE->KEEP moves to 2, KEEP->PREPARE to 2 as well
+    np.testing.assert_array_equal(advance_frame_labels(overtaken, np.zeros_like(overtaken), frames),
+                                  [2, 2, 1, 1, 1, 1, 1, 1])
+    two = np.array([0, 1, 1, 1, 2, 2])
+    np.testing.assert_array_equal(advance_frame_labels(two, np.array([0, 0, 0, 1, 1, 1]), frames),
+                                  [1, 1, 1, 2, 2, 2])
+    batched = np.stack([labels[:12], labels[:12]])
+    batched[1, 8:] = 9  # the second episode observed to frame 7, padded after: padding keeps its labels
+    weights = np.ones((2, 11))
+    weights[1, 7:] = 0
+    np.testing.assert_array_equal(advance_labels(batched, weights, frames),
+                                  [[0, 0, 1, 1, 1, 1, 1, 2, 2, 2, 2, 2],
+                                   [0, 0, 1, 1, 1, 1, 1, 1, 9, 9, 9, 9]])
+
+
+def test_equal_delays_per_switch_are_one_delay():
+    rng = np.random.default_rng(3)
+    for _ in range(50):
+        labels = np.repeat(rng.integers(0, 3, size=15), rng.integers(1, 8, size=15))
+        episode = np.repeat(np.arange(4), -(-labels.size // 4))[: labels.size]
+        n = int(rng.integers(0, 7))
+        np.testing.assert_array_equal(advance_frame_labels(labels, episode, np.full((3, 3), n)),
+                                      advance_frame_labels(labels, episode, n))
+
+
+def test_a_delay_per_switch_in_frames_by_mode_name():
+    names = ("KEEP", "PREPARE", "CHANGE")
+    frames = label_delay_frames({("KEEP", "PREPARE"): 0.45, ("CHANGE", "KEEP"): 0.25}, 1 / 60, names)
+    expected = np.zeros((3, 3), int)
+    expected[0, 1], expected[2, 0] = 27, 15
+    np.testing.assert_array_equal(frames, expected)
+    assert per_switch_delay({("CHANGE", "KEEP"): 0.25, ("KEEP", "PREPARE"): 0.45}) == (
+        ("CHANGE", "KEEP", 0.25), ("KEEP", "PREPARE", 0.45))
+    assert describe_label_delay((("KEEP", "PREPARE", 0.45),)) == "KEEP->PREPARE 0.45 s"
+    assert describe_label_delay(0.3) == "0.3 s"
+    for bad, match in ((((("KEEP", "TURN", 0.2),)), "names mode 'TURN'"),
+                       ((("KEEP", "KEEP", 0.2),), "is not a switch"),
+                       ((("KEEP", "PREPARE", -1.0),), r"label_delay\[KEEP->PREPARE\] must be a finite number"),
+                       ((("KEEP", 0.2),), r"entries must be \(from mode, to mode, seconds\)")):
+        with pytest.raises(ValueError, match=match):
+            label_delay_frames(bad, 1 / 60, names)
+    with pytest.raises(ValueError, match="needs the mode names"):
+        label_delay_frames((("KEEP", "PREPARE", 0.45),), 1 / 60)

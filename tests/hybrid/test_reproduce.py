@@ -93,6 +93,11 @@ def test_the_baseline_keeps_the_label_delay_with_the_best_cross_validated_score(
     assert fitted.label_delay_scores == pytest.approx(scores, abs=1e-12)
     assert fitted.label_delay == 0.4 == max(scores, key=scores.get)
     assert fitted.cv_score == scores[0.4]
+    per_switch = tuple((a, b, 0.4) for a in ("KEEP", "PREPARE", "CHANGE") for b in ("KEEP", "PREPARE", "CHANGE")
+                       if a != b)  # every switch 0.4 s: the same labels as 0.4, listed after it, so not kept
+    both = fit_baseline_over_label_delays(LOGISTIC_REGRESSION, z, labels, g, 0.1, (0.4, per_switch), config)
+    assert both.label_delay_scores == pytest.approx({0.4: scores[0.4], per_switch: scores[0.4]}, abs=1e-12)
+    assert both.label_delay == 0.4
     single = fit_baseline_over_label_delays(LOGISTIC_REGRESSION, z, labels, g, 0.1, (0.0,), config)
     assert single.label_delay == 0.0 and single.label_delay_scores is None
     with pytest.raises(ValueError, match="label_delays must list at least one delay"):

@@ -12,7 +12,7 @@ from hybrid.models.hybrid_model import HybridModel
 from hybrid.sim.config import SimulatorConfig
 from hybrid.sim.generate import session_plan, simulate_dataset
 from hybrid.sim.scenarios import ScenarioConfig
-from hybrid.study.protocol import StudyScale, episode_arrays, fit_hybrid, label_graph
+from hybrid.study.protocol import BUTTON_LAGS, StudyScale, episode_arrays, fit_hybrid, label_graph
 
 N_EPISODES = 5  # 20 % held out: the last one
 
@@ -81,3 +81,9 @@ def test_switching_label_delays_must_be_distinct_delays(delays):
 def test_baseline_label_delays_must_be_distinct_delays(delays):
     with pytest.raises(ValueError, match=r"baseline_label_delays must be a non-empty tuple of distinct delays"):
         StudyScale(baseline_label_delays=delays).check()
+
+
+def test_a_per_switch_candidate_is_checked_against_the_study_modes():
+    assert StudyScale().check().switching_label_delays[-1] == BUTTON_LAGS
+    with pytest.raises(ValueError, match=r"switching_label_delays: label_delay names mode 'TURN'"):
+        StudyScale(switching_label_delays=(0.0, (("KEEP", "TURN", 0.3),))).check()
