@@ -102,10 +102,12 @@ def advance_frame_labels(labels, episode, n_frames) -> np.ndarray:
 
     ``n_frames`` an int: frame ``i`` gets the label ``n_frames`` later in its episode, each episode's last label
     held over its last ``n_frames`` frames (the flat form of ``advance_labels``). ``n_frames`` a ``[K, K]`` int
-    array: each switch from label ``a`` to ``b`` moves ``n_frames[a, b]`` frames earlier (not before its episode's
-    first frame), and each frame takes the label of the last switch (in the order the labels make them) that
-    has moved to it or before; a segment that a later switch overtakes vanishes, as a segment shorter than the
-    delay does with an int. With every entry equal to ``n`` this is the int form."""
+    array: each switch from label ``a`` to ``b`` moves ``n_frames[a, b]`` frames earlier, but not before its
+    episode's first frame and not onto or before the switch ahead of it (moved already): the switches keep their
+    order and every segment between two keeps at least one frame, so the labels make no switch they did not make
+    before (a fit's mode graph still holds them). With every entry equal to ``n`` this is the int form wherever
+    no two switches lie within the first ``n`` frames of an episode (there the int form drops the segments
+    between, this keeps one frame of each)."""
     labels, episode = np.asarray(labels), np.asarray(episode)
     if labels.shape != episode.shape or labels.ndim != 1:
         raise ValueError(f"labels and episode must both have shape [N], got {list(labels.shape)} and "
@@ -125,11 +127,16 @@ def advance_frame_labels(labels, episode, n_frames) -> np.ndarray:
     if n_frames.shape != (k, k) or (ends.size and not (ends.min() >= 0 and ends.max() < k)):
         raise ValueError(f"per-switch n_frames must be [K, K] for labels in [0, K), got shape "
                          f"{list(n_frames.shape)} for switches between labels {sorted(set(ends.tolist()))}")
-    moved_to = np.maximum(switch - n_frames[labels[switch - 1], labels[switch]], starts[run[switch]])
-    # events: each episode's start and each switch, keyed by the frame whose label they carry; each frame takes
-    # the latest key among the events that have moved to it or before (a later episode's never reach back)
+    wanted = np.maximum(switch - n_frames[labels[switch - 1], labels[switch]], starts[run[switch]])
+    # p_j = max(wanted_j, p_{j-1} + 1) within an episode: p_j - j is the running maximum of wanted_i - i, the
+    # episode added in multiples of N + 1 so that the maximum starts afresh with each episode
+    order = np.arange(switch.size)
+    offset = run[switch].astype(np.int64) * (2 * labels.size + 1)
+    moved_to = np.maximum.accumulate(wanted - order + offset) - offset + order if switch.size else switch
+    # each frame takes the label after the last switch moved to it or before, else its episode's first label
     latest = np.full(labels.size, -1, np.int64)
-    np.maximum.at(latest, np.concatenate([starts, moved_to]), np.concatenate([starts, switch]))
+    latest[starts] = starts
+    latest[moved_to] = switch
     return labels[np.maximum.accumulate(latest)]
 
 

@@ -125,16 +125,17 @@ def test_the_command_line_takes_a_label_delay_and_the_summary_says_it(tmp_path, 
 
 
 def test_each_kind_of_switch_moves_by_its_own_delay():
-    """By hand: KEEP->PREPARE 3 frames earlier, PREPARE->CHANGE 1, CHANGE->KEEP 2; a segment overtaken by a
-    later switch vanishes; no switch moves before its episode's first frame."""
+    """By hand: KEEP->PREPARE 3 frames earlier, PREPARE->CHANGE 1, CHANGE->KEEP 2; a switch stops one frame after
+    the one ahead of it (no segment vanishes, so no new kind of switch appears); none moves before its episode's
+    first frame."""
     frames = np.zeros((3, 3), int)
     frames[0, 1], frames[1, 2], frames[2, 0] = 3, 1, 2
     labels = np.array([0, 0, 0, 0, 0, 1, 1, 1, 2, 2, 2, 2, 0, 0, 0, 1, 1])
     np.testing.assert_array_equal(advance_frame_labels(labels, np.zeros_like(labels), frames),
                                   [0, 0, 1, 1, 1, 1, 1, 2, 2, 2, 0, 0, 1, 1, 1, 1, 1])
-    overtaken = np.array([2, 2, 2, 2, 0, 1, 1, 1])  # CHANGE->KEEP moves to 2, KEEP->PREPARE to 2 as well
-    np.testing.assert_array_equal(advance_frame_labels(overtaken, np.zeros_like(overtaken), frames),
-                                  [2, 2, 1, 1, 1, 1, 1, 1])
+    crowded = np.array([2, 2, 2, 2, 0, 1, 1, 1])  # CHANGE->KEEP moves to 2, KEEP->PREPARE would too: 3
+    np.testing.assert_array_equal(advance_frame_labels(crowded, np.zeros_like(crowded), frames),
+                                  [2, 2, 0, 1, 1, 1, 1, 1])
     two = np.array([0, 1, 1, 1, 2, 2])
     np.testing.assert_array_equal(advance_frame_labels(two, np.array([0, 0, 0, 1, 1, 1]), frames),
                                   [1, 1, 1, 2, 2, 2])
@@ -148,11 +149,17 @@ def test_each_kind_of_switch_moves_by_its_own_delay():
 
 
 def test_equal_delays_per_switch_are_one_delay():
+    """Wherever no two switches lie within an episode's first ``n`` frames (there the int form drops the segment
+    between them)."""
     rng = np.random.default_rng(3)
     for _ in range(50):
-        labels = np.repeat(rng.integers(0, 3, size=15), rng.integers(1, 8, size=15))
-        episode = np.repeat(np.arange(4), -(-labels.size // 4))[: labels.size]
         n = int(rng.integers(0, 7))
+        episodes = []
+        for _ in range(4):
+            seq = np.repeat(rng.integers(0, 3, size=5), rng.integers(1, 8, size=5))
+            episodes.append(np.concatenate([np.repeat(seq[:1], n + 1), seq]))
+        labels = np.concatenate(episodes)
+        episode = np.repeat(np.arange(4), [len(e) for e in episodes])
         np.testing.assert_array_equal(advance_frame_labels(labels, episode, np.full((3, 3), n)),
                                       advance_frame_labels(labels, episode, n))
 
@@ -175,3 +182,21 @@ def test_a_delay_per_switch_in_frames_by_mode_name():
             label_delay_frames(bad, 1 / 60, names)
     with pytest.raises(ValueError, match="needs the mode names"):
         label_delay_frames((("KEEP", "PREPARE", 0.45),), 1 / 60)
+
+
+def _switch_kinds(labels, episode):
+    """The set of (from, to) switches ``labels [N]`` make within the episodes ``episode [N]``."""
+    switch = (episode[1:] == episode[:-1]) & (labels[1:] != labels[:-1])
+    return set(zip(labels[:-1][switch].tolist(), labels[1:][switch].tolist(), strict=True))
+
+
+def test_a_delay_per_switch_makes_no_new_kind_of_switch():
+    rng = np.random.default_rng(4)
+    for _ in range(100):
+        labels = np.repeat(rng.integers(0, 3, size=20), rng.integers(1, 6, size=20))
+        episode = np.repeat(np.arange(3), -(-labels.size // 3))[: labels.size]
+        frames = rng.integers(0, 9, size=(3, 3))
+        moved = advance_frame_labels(labels, episode, frames)
+
+        assert _switch_kinds(moved, episode) <= _switch_kinds(labels, episode)
+        assert all(set(moved[episode == e]) <= set(labels[episode == e]) for e in range(3))
