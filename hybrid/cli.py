@@ -741,7 +741,7 @@ def _add_reproduce(sub) -> None:
     reproduce.add_argument("--out", type=Path, default=Path("results"), help="folder to write")
     reproduce.add_argument("--quick", action="store_true",
                            help="a small scale (3 min per session) that takes 6 to 11 min on 2 cores, quiet to busy "
-                           "(the paper's scale: 19 to 40)")
+                           "(the paper's scale: 23 to 40)")
     reproduce.add_argument("--restart", action="store_true",
                            help="discard the checkpoints of a stopped run in --out and start over (without it, a "
                            "run resumes from them, and refuses those of a run with other options)")

@@ -15,6 +15,7 @@ The names users reach for are importable from here (``from hybrid.study import r
 from hybrid.study.baselines import BASELINES, BaselineConfig
 from hybrid.study.evaluation import Evaluation, evaluate_population
 from hybrid.study.protocol import (
+    BUTTON_LAGS,
     FITTED,
     GUARD,
     HYBRID_FILTERED,
@@ -38,6 +39,7 @@ from hybrid.study.table_one import study_table
 
 __all__ = [
     "BASELINES",
+    "BUTTON_LAGS",
     "FITTED",
     "GUARD",
     "HYBRID_FILTERED",

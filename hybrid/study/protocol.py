@@ -181,11 +181,12 @@ SWITCHING_VALIDATION_SHARE = 0.2
 """The share of a training session's episodes (its last) on which the switching emission's candidate fits
 are compared (``fit_hybrid``)."""
 
-EXPECTED_MINUTES = {"paper": (19.0, 40.0), "quick": (6.0, 11.0)}
+EXPECTED_MINUTES = {"paper": (23.0, 40.0), "quick": (6.0, 11.0)}
 """Minutes a whole run of each scale takes on a 2-core machine, ``(quiet, busy)``: with nothing else running and
 with other work sharing the cores. Measured with the three hybrid models of each driver (one-step, switching with
-two candidate fits, phase-type): paper scale 19 min quiet (1134 s, compiled programs partly cached) and 21
-to 35 min with tests or a second run beside it; quick scale 6 min quiet and 11 min busy. An estimate, not a
+three candidate label delays, phase-type) and three candidate label delays per baseline: paper scale 23 min
+nearly quiet (1387 s, a second run beside it for its first minutes) and 34 to 35 min with a second run beside it
+throughout (2079 and 2032 s); quick scale (one candidate each) 6 min quiet and 11 min busy. An estimate, not a
 bound."""
 STAGE_SHARES = {"simulate": 0.12, "behaviour": 0.005, "default drivers": 0.69, "out-of-family drivers": 0.14,
                 "scores": 0.04, "operating curves": 0.003, "cross-rate": 0.07, "SVM subsampling": 0.002}
