@@ -1,7 +1,8 @@
 """The study's protocol on synthetic drivers: its scale, its models, its sessions and the fit of the hybrid model.
 
 Protocol (the study's): per driver, train on the first session and test on the second; the baselines' hyper-
-parameters come from cross-validation over the training session's episodes (``hybrid.study.baselines``). Models:
+parameters, and how much earlier than pressed their training labels are taken (``StudyScale.baseline_label_delays``),
+come from cross-validation over the training session's episodes (``hybrid.study.baselines``). Models:
 
 * ``SVM``, ``RF``, ``LR``: the study's classifiers (scikit-learn) on the 29 per-frame features of the tracks;
 * ``Guard``: the toolkit's static guard classifier (``StaticIntentClassifier``, the study's LR in JAX);
