@@ -236,6 +236,9 @@ def fit_recorded(
     """
     if not (isinstance(window, int | float) and math.isfinite(window) and window > 0):
         raise ValueError(f"window must be a positive number of seconds, got {window!r}")
+    if isinstance(label_delay, tuple | dict):
+        raise ValueError("label_delay must be one number of seconds here (a recording's labels switch only into and "
+                         f"out of CHANGE), got a delay per switch {label_delay!r}")
     model = recorded_model(dataset, objective, emission, min_change_speed, duration_phases)
     lead = label_delay_frames(label_delay, dataset.dt)
     window_frames = max(3, round(window / dataset.dt))

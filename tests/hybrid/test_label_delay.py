@@ -200,3 +200,15 @@ def test_a_delay_per_switch_makes_no_new_kind_of_switch():
 
         assert _switch_kinds(moved, episode) <= _switch_kinds(labels, episode)
         assert all(set(moved[episode == e]) <= set(labels[episode == e]) for e in range(3))
+
+
+def test_fit_recorded_names_a_delay_per_switch_as_not_taken(tmp_path):
+    from hybrid.data.recorded.highd import read_highd
+    from hybrid.study.recorded_fit import fit_recorded
+    from tests.hybrid.test_import_highd import write_recording
+
+    dataset = read_highd(write_recording(tmp_path))
+    with pytest.raises(ValueError, match="label_delay must be one number of seconds here"):
+        fit_recorded(dataset, label_delay={("KEEP", "CHANGE"): 0.2})
+    with pytest.raises(ValueError, match="label_delay must be a finite number of seconds >= 0"):
+        fit_recorded(dataset, label_delay=-0.2)
