@@ -22,6 +22,7 @@ from estimation.hmm import (
     hmm_viterbi,
 )
 from estimation.imm import IMMParams, IMMResult, IMMState, imm_filter, imm_start, imm_update
+from estimation.imm_batch import imm_filter_batch
 from estimation.kalman import (
     KalmanFilterResult,
     KalmanSmootherResult,
@@ -29,7 +30,7 @@ from estimation.kalman import (
     kalman_filter,
     rts_smoother,
 )
-from estimation.kim_smoother import SwitchingSmootherResult, kim_smoother
+from estimation.kim_smoother import SwitchingSmootherResult, kim_mode_probabilities, kim_smoother
 from estimation.motion_models import MotionModel, constant_acceleration, constant_velocity
 from estimation.sensors import (
     Measurements,
@@ -87,11 +88,13 @@ __all__ = [
     "hmm_smoother",
     "hmm_viterbi",
     "imm_filter",
+    "imm_filter_batch",
     "imm_start",
     "imm_update",
     "initial_axis_track_carry",
     "initial_track_carry",
     "kalman_filter",
+    "kim_mode_probabilities",
     "kim_smoother",
     "measure",
     "position_sensor",

@@ -9,7 +9,8 @@ model. (filterpy's ``IMMEstimator`` mixes and predicts before the first measurem
 it, start from the per-filter ``x``, ``P`` and ``cbar`` after its first ``predict()``.)
 
 Missing measurements (NaN or a mask) are skipped as in `kalman_filter`; a step with nothing observed
-leaves the mode probabilities at their prediction. Written for one sequence; batch with ``jax.vmap``.
+leaves the mode probabilities at their prediction. Written for one sequence; batch with ``jax.vmap``, or,
+several times faster on a CPU for a few dozen sequences of equal length, with `estimation.imm_batch`.
 """
 
 from __future__ import annotations

@@ -59,6 +59,47 @@ def _rts_pair(params: IMMParams, mean, cov, offset, next_mean, next_cov):
     return jax.vmap(through)(params.transition_matrices, params.transition_covs, offset, next_mean, next_cov)
 
 
+def _mode_step(log_now, log_next, log_transition):
+    """``(log p(q_t = i, q_{t+1} = j | y) [K, K], log p(q_t | y) [K])`` from the filtered ``log p(q_t | y_{0:t})``
+    and the smoothed ``log p(q_{t+1} | y)`` (module docstring)."""
+    log_joint = log_now[:, None] + log_transition
+    log_predicted = logsumexp(log_joint, axis=0)
+    # A mode the filter gave no probability at t + 1 has none smoothed either: its term is 0.
+    log_ratio = jnp.where(jnp.isfinite(log_predicted), log_next - log_predicted, -jnp.inf)
+    log_pair = log_joint + log_ratio[None, :]
+    return log_pair, logsumexp(log_pair, axis=1)
+
+
+@jax.jit
+def _kim_mode_probabilities(log_transition_matrices, mode_probs):
+    log_filtered = jnp.log(mode_probs)
+
+    def step(log_next, inputs):
+        log_now, log_transition = inputs
+        _, log_smoothed = _mode_step(log_now, log_next, log_transition)
+        return log_smoothed, log_smoothed
+
+    _, log_probs = jax.lax.scan(step, log_filtered[-1], (log_filtered[:-1], log_transition_matrices), reverse=True)
+    return jnp.exp(jnp.concatenate([log_probs, log_filtered[-1:]], axis=0))
+
+
+def kim_mode_probabilities(log_transition_matrices, mode_probs) -> jax.Array:
+    """``[T, K]`` Kim's smoothed mode probabilities ``p(q_t | y_{0:T-1})`` alone: `kim_smoother`'s ``mode_probs``
+    without its Rauch-Tung-Striebel steps, which the mode probabilities do not depend on (the recursion needs only
+    the filtered probabilities and the transitions). For the mode posterior of long batches, at the cost of a
+    discrete backward pass.
+
+    Args:
+        log_transition_matrices: ``[T-1, K, K]`` (or one ``[K, K]``), as given to the filter.
+        mode_probs: ``[T, K]`` the filter's ``p(q_t | y_{0:t})`` (`estimation.imm.IMMResult.mode_probs`).
+    """
+    probs = v.as_float_array("mode_probs", mode_probs, ndim=2)
+    steps, k = probs.shape
+    log_trans = per_step("log_transition_matrices", log_transition_matrices, steps - 1, (k, k))
+    v.check_log_probabilities("log_transition_matrices", log_trans)
+    return _kim_mode_probabilities(log_trans.astype(probs.dtype), probs)
+
+
 @jax.jit
 def _kim_smoother(params: IMMParams, log_transition_matrices, filtered: IMMResult, offsets) -> SwitchingSmootherResult:
     log_filtered = jnp.log(filtered.mode_probs)
@@ -66,12 +107,7 @@ def _kim_smoother(params: IMMParams, log_transition_matrices, filtered: IMMResul
     def step(carry, inputs):
         log_next, next_means, next_covs = carry
         log_now, means, covs, log_transition, offset = inputs
-        log_joint = log_now[:, None] + log_transition
-        log_predicted = logsumexp(log_joint, axis=0)
-        # A mode the filter gave no probability at t + 1 has none smoothed either: its term is 0.
-        log_ratio = jnp.where(jnp.isfinite(log_predicted), log_next - log_predicted, -jnp.inf)
-        log_pair = log_joint + log_ratio[None, :]
-        log_smoothed = logsumexp(log_pair, axis=1)
+        log_pair, log_smoothed = _mode_step(log_now, log_next, log_transition)
         pair_means, pair_covs = jax.vmap(_rts_pair, in_axes=(None, 0, 0, None, None, None))(
             params, means, covs, offset, next_means, next_covs)
         reachable = jnp.isfinite(log_smoothed)

@@ -11,6 +11,7 @@ import jax.numpy as jnp
 import numpy as np
 import optax
 
+from hybrid.core.batching import EPISODES_PER_DEVICE, map_chunks
 from hybrid.core.data_parallel import (
     episode_mesh,
     episode_sharding,
@@ -24,7 +25,13 @@ from hybrid.core.data_parallel import (
 )
 from hybrid.core.features import Normaliser
 from hybrid.core.guards import weight_penalty
-from hybrid.core.joint import Episode, HybridConfig, HybridParams, marginal_log_likelihood, supervised_log_likelihood
+from hybrid.core.joint import (
+    Episode,
+    HybridConfig,
+    HybridParams,
+    marginal_log_likelihood_batch,
+    supervised_log_likelihood_batch,
+)
 
 SUPERVISED = "supervised"
 LATENT = "latent"
@@ -100,18 +107,20 @@ def objective_loss(
     label_noise: bool = False,
     l2: float = 0.0,
     l1: float = 0.0,
+    chunk: int = EPISODES_PER_DEVICE,
 ):
     """Mean negative log-likelihood per step of a batch of episodes, plus the guard penalty per training step.
+    The episodes are taken ``chunk`` at a time (`hybrid.core.batching.map_episodes`).
 
     An episode whose step weights are all 0 adds exactly nothing, not even its initial mode's term: that is how
     ``hybrid.core.data_parallel.pad_episodes`` pads a batch to a multiple of the device count."""
 
-    def per_episode(episode):
+    def per_chunk(episodes):
         if objective == SUPERVISED:
-            return supervised_log_likelihood(params, config, vehicle, normaliser, episode)
-        return marginal_log_likelihood(params, config, vehicle, normaliser, episode, label_noise)
+            return supervised_log_likelihood_batch(params, config, vehicle, normaliser, episodes)
+        return marginal_log_likelihood_batch(params, config, vehicle, normaliser, episodes, label_noise)
 
-    logliks, steps = jax.vmap(per_episode)(batch)
+    logliks, steps = map_chunks(per_chunk, batch, chunk)
     logliks = jnp.where(steps > 0, logliks, 0.0)  # an episode without a weighted step (padding) counts nothing
     penalty = weight_penalty(params.guard.weights, config.graph.allowed, l2, l1) / n_total_steps
     return -jnp.sum(logliks) / jnp.sum(steps) + penalty
@@ -122,7 +131,7 @@ def _check_objective(objective):
         raise ValueError(f"objective must be one of {OBJECTIVES}, got {objective!r}")
 
 
-_STATIC = ("config", "objective", "label_noise", "l2", "l1")
+_STATIC = ("config", "objective", "label_noise", "l2", "l1", "chunk")
 
 
 def _masked(tree, mask):
@@ -131,10 +140,11 @@ def _masked(tree, mask):
 
 @jax.jit(static_argnames=(*_STATIC, "optimizer"))
 def _update(
-    params, opt_state, batch, n_total, vehicle, normaliser, mask, *, config, objective, label_noise, l2, l1, optimizer
+    params, opt_state, batch, n_total, vehicle, normaliser, mask, *, config, objective, label_noise, l2, l1, chunk,
+    optimizer
 ):
     def loss(p):
-        return objective_loss(p, batch, n_total, vehicle, normaliser, config, objective, label_noise, l2, l1)
+        return objective_loss(p, batch, n_total, vehicle, normaliser, config, objective, label_noise, l2, l1, chunk)
 
     value, grads = jax.value_and_grad(loss)(params)
     updates, opt_state = optimizer.update(_masked(grads, mask), opt_state, params)
@@ -142,16 +152,17 @@ def _update(
 
 
 @jax.jit(static_argnames=_STATIC)
-def _evaluate(params, batch, n_total, vehicle, normaliser, *, config, objective, label_noise, l2, l1):
-    return objective_loss(params, batch, n_total, vehicle, normaliser, config, objective, label_noise, l2, l1)
+def _evaluate(params, batch, n_total, vehicle, normaliser, *, config, objective, label_noise, l2, l1, chunk):
+    return objective_loss(params, batch, n_total, vehicle, normaliser, config, objective, label_noise, l2, l1, chunk)
 
 
 @jax.jit(static_argnames=(*_STATIC, "n_iter"))
-def _polish(params, train, n_total, vehicle, normaliser, mask, *, config, objective, label_noise, l2, l1, n_iter):
+def _polish(params, train, n_total, vehicle, normaliser, mask, *, config, objective, label_noise, l2, l1, chunk,
+            n_iter):
     """Full-batch L-BFGS on the trainable leaves; returns the parameters and the loss of each iteration."""
 
     def loss(p):
-        return objective_loss(p, train, n_total, vehicle, normaliser, config, objective, label_noise, l2, l1)
+        return objective_loss(p, train, n_total, vehicle, normaliser, config, objective, label_noise, l2, l1, chunk)
 
     solver = optax.lbfgs()
 
@@ -329,7 +340,9 @@ def fit(
     batch_size = min(batch_size, n_episodes)
     optimizer = optimizer if optimizer is not None else default_optimizer(n_steps)
     mask = mask if mask is not None else trainable_mask(params, learn_label_noise=label_noise)
-    static = dict(config=config, objective=objective, label_noise=label_noise, l2=float(l2), l1=float(l1))
+    chunk = EPISODES_PER_DEVICE * (1 if mesh is None else mesh_size(mesh))
+    static = dict(config=config, objective=objective, label_noise=label_noise, l2=float(l2), l1=float(l1),
+                  chunk=chunk)
     n_total = jnp.float32(np.asarray(train.weights).sum())
     slack = 0.0 if validation is None else polish_validation_slack(params, mask, np.asarray(validation.weights).sum())
     optimizer_state = optimizer.init(params)

@@ -53,7 +53,9 @@ from hybrid.core.switching_emission import (
     SwitchingInputs,
     default_log_motion,
     path_kalman,
+    path_kalman_batch,
     switching_filter,
+    switching_filter_batch,
     switching_inputs,
 )
 
@@ -278,10 +280,34 @@ def supervised_log_likelihood(params: HybridParams, config: HybridConfig, vehicl
         if config.duration_phases > 1:
             return _labelled_phase_log_likelihood(params, config, episode, log_init, log_trans, log_lik)
         emission = jnp.sum(log_lik[steps, labels])
-    w = episode.weights
-    trans = log_trans[steps[:-1], labels[:-1], labels[1:]]
-    trans = jnp.sum(jnp.where(w[1:] > 0, trans, 0.0))
-    return log_init[labels[0]] + trans + emission, jnp.sum(w)
+    return _labelled_path_log_prob(log_init, log_trans, labels, episode.weights) + emission, jnp.sum(episode.weights)
+
+
+def _labelled_path_log_prob(log_init, log_trans, step_labels, weights):
+    """``log p(labels)`` of one episode's ``[T - 1]`` step labels under the initial distribution and the guard's
+    transitions (a step of weight 0 adds no transition)."""
+    steps = jnp.arange(step_labels.shape[0])
+    trans = log_trans[steps[:-1], step_labels[:-1], step_labels[1:]]
+    return log_init[step_labels[0]] + jnp.sum(jnp.where(weights[1:] > 0, trans, 0.0))
+
+
+def _batch_switching_inputs(params, config, normaliser, episodes):
+    return jax.vmap(lambda e: episode_switching_inputs(params, config, normaliser, e))(episodes)
+
+
+def supervised_log_likelihood_batch(params: HybridParams, config: HybridConfig, vehicle, normaliser,
+                                    episodes: Episode):
+    """`supervised_log_likelihood` of a batch of episodes: ``(totals [E], n_steps [E])``. The switching emission's
+    Kalman filters along the labels run as one batch-minor scan (`estimation.imm_batch.mode_path_kalman_batch`);
+    take a few dozen episodes at a time (`hybrid.core.batching.map_chunks`)."""
+    if config.emission != SWITCHING:
+        return jax.vmap(lambda e: supervised_log_likelihood(params, config, vehicle, normaliser, e))(episodes)
+    inputs = _batch_switching_inputs(params, config, normaliser, episodes)
+    step_labels = episodes.labels[:, :-1]
+    emission = path_kalman_batch(inputs, jax.vmap(step_modes_as_frames)(step_labels)).log_likelihood
+    path = jax.vmap(lambda m, labels, w: _labelled_path_log_prob(m[0, 0], m[1:], labels, w))(
+        inputs.log_transition_matrices, step_labels, episodes.weights)
+    return path + emission, jnp.sum(episodes.weights, axis=1)
 
 
 def _labelled_phase_log_likelihood(params, config, episode, log_init, log_trans, log_lik):
@@ -312,13 +338,28 @@ def marginal_log_likelihood(
     """``(log p(x | z), n_steps)`` with the modes summed out (and, with ``label_noise``, the labels observed)."""
     if config.emission == SWITCHING:
         inputs = episode_switching_inputs(params, config, normaliser, episode)
-        evidence = None
-        if label_noise:
-            steps = label_log_likelihoods(params, episode.labels[:-1]) * episode.weights[:, None]
-            evidence = jnp.concatenate([jnp.zeros_like(steps[:1]), steps], axis=0)
+        evidence = _label_evidence(params, episode) if label_noise else None
         return switching_filter(inputs, evidence).log_likelihood, jnp.sum(episode.weights)
     log_init, log_trans, log_lik = episode_terms(params, config, vehicle, normaliser, episode)
     if label_noise:
         log_lik = log_lik + label_log_likelihoods(params, episode.labels[:-1]) * episode.weights[:, None]
     log_init, log_lik = phase_terms(config, log_init, log_lik)
     return hmm_filter(log_init, log_trans, log_lik).marginal_log_likelihood, jnp.sum(episode.weights)
+
+
+def _label_evidence(params: HybridParams, episode: Episode):
+    """``[T, K]`` the switching filters' mode evidence of the labels under the confusion model (frame 0 none)."""
+    steps = label_log_likelihoods(params, episode.labels[:-1]) * episode.weights[:, None]
+    return jnp.concatenate([jnp.zeros_like(steps[:1]), steps], axis=0)
+
+
+def marginal_log_likelihood_batch(params: HybridParams, config: HybridConfig, vehicle, normaliser,
+                                  episodes: Episode, label_noise: bool = False):
+    """`marginal_log_likelihood` of a batch of episodes: ``(totals [E], n_steps [E])``; the switching emission
+    filters the batch in one `estimation.imm_batch` filter (take a few dozen episodes at a time)."""
+    if config.emission != SWITCHING:
+        return jax.vmap(lambda e: marginal_log_likelihood(params, config, vehicle, normaliser, e, label_noise))(
+            episodes)
+    inputs = _batch_switching_inputs(params, config, normaliser, episodes)
+    evidence = jax.vmap(lambda e: _label_evidence(params, e))(episodes) if label_noise else None
+    return switching_filter_batch(inputs, evidence).log_likelihood, jnp.sum(episodes.weights, axis=1)

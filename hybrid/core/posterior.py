@@ -36,7 +36,7 @@ from hybrid.core.joint import (
     phase_terms,
 )
 from hybrid.core.mode_dynamics import transition_log_likelihoods
-from hybrid.core.switching_emission import switching_posterior
+from hybrid.core.switching_emission import switching_posterior, switching_posterior_batch
 
 
 class Posterior(NamedTuple):
@@ -64,6 +64,18 @@ def check_likelihood_temperature(value) -> float:
     if not np.isfinite(tau) or tau <= 0.0:
         raise ValueError(f"likelihood_temperature must be a finite number > 0, got {value!r}")
     return tau
+
+
+def batch_posterior(params: HybridParams, config: HybridConfig, vehicle, normaliser, episodes: Episode,
+                    likelihood_temperature=1.0) -> Posterior:
+    """`episode_posterior` of a batch of episodes (leading axis ``[E]``; fields of the result too). The switching
+    emission filters the whole batch in one `estimation.imm_batch` filter; take a few dozen episodes at a time
+    (`hybrid.core.batching.map_chunks`)."""
+    if config.emission == SWITCHING:
+        inputs = jax.vmap(lambda e: episode_switching_inputs(params, config, normaliser, e))(episodes)
+        return Posterior(*switching_posterior_batch(inputs))
+    return jax.vmap(lambda e: episode_posterior(params, config, vehicle, normaliser, e, likelihood_temperature))(
+        episodes)
 
 
 def episode_posterior(params: HybridParams, config: HybridConfig, vehicle, normaliser, episode: Episode,

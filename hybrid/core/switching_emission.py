@@ -14,7 +14,8 @@ Indexing. The filters' frame ``t`` carries the mode that drove the step ``x_{t-1
 `hybrid.core.joint`); frame 0 carries a placeholder whose row of the first transition matrix is the initial
 mode distribution. Results are returned on the ``T - 1`` steps, as the one-step emission's.
 
-Inference: the IMM filter with the guard's per-step transition matrices (causal), Kim's smoother (offline) and
+Inference: the IMM filter with the guard's per-step transition matrices (causal), Kim's smoother of the mode
+probabilities (offline; `estimation.kim_mode_probabilities`, without the smoothed states) and
 Viterbi over the IMM's per-mode predictive log likelihoods (an approximate most probable mode path). With
 labels the mode path is known and the likelihood is the exact Kalman filter's along it (`path_kalman`).
 """
@@ -29,7 +30,8 @@ import jax.numpy as jnp
 from dynamics.controllers import DrivingContext
 from dynamics.road import Road
 from dynamics.state import PY, world_observation
-from estimation import IMMParams, hmm_viterbi, imm_filter, kim_smoother
+from estimation import IMMParams, hmm_viterbi, imm_filter, kim_mode_probabilities
+from estimation.imm_batch import imm_filter_batch_unchecked, mode_path_kalman_batch
 from estimation.kalman import masked_update, predict
 from hybrid.core.lateral_motion import (
     STATE_SIZE,
@@ -143,10 +145,29 @@ class SwitchingPosterior(NamedTuple):
     marginal_log_likelihood: jax.Array
 
 
+def switching_filter_batch(inputs: SwitchingInputs, mode_log_evidence=None):
+    """`switching_filter` of a batch of episodes (``inputs`` with a leading ``[E]`` on every leaf, as
+    ``jax.vmap(switching_inputs)`` returns them) in one `estimation.imm_batch` filter; ``mode_log_evidence``
+    optional ``[E, T, K]``. Batch a few dozen episodes at a time (`hybrid.core.batching.map_chunks`)."""
+    evidence = (jnp.zeros(inputs.measurements.shape[:2] + inputs.offsets.shape[-2:-1], inputs.measurements.dtype)
+                if mode_log_evidence is None else mode_log_evidence)
+    return imm_filter_batch_unchecked(inputs.params, inputs.log_transition_matrices, inputs.measurements,
+                                      jax.vmap(_frame_mask)(inputs), inputs.offsets, evidence)
+
+
 def switching_posterior(inputs: SwitchingInputs) -> SwitchingPosterior:
     """IMM filter, Kim's smoother and the approximate Viterbi path of one episode, on its ``T - 1`` steps."""
-    filtered = switching_filter(inputs)
-    smoothed = kim_smoother(inputs.params, inputs.log_transition_matrices, filtered, inputs.offsets)
+    return _posterior_from_filter(inputs, switching_filter(inputs))
+
+
+def switching_posterior_batch(inputs: SwitchingInputs) -> SwitchingPosterior:
+    """`switching_posterior` of a batch of episodes (``inputs`` as for `switching_filter_batch`), fields with a
+    leading ``[E]``."""
+    return jax.vmap(_posterior_from_filter)(inputs, switching_filter_batch(inputs))
+
+
+def _posterior_from_filter(inputs: SwitchingInputs, filtered) -> SwitchingPosterior:
+    smoothed = kim_mode_probabilities(inputs.log_transition_matrices, filtered.mode_probs)
     k = inputs.log_transition_matrices.shape[-1]
     uniform = jnp.full((k,), -jnp.log(k), filtered.mode_probs.dtype)
     path = hmm_viterbi(uniform, inputs.log_transition_matrices, filtered.mode_log_likelihoods).path
@@ -154,7 +175,7 @@ def switching_posterior(inputs: SwitchingInputs) -> SwitchingPosterior:
     def probabilities(p):  # exp of a log probability may round past 1 by an ulp
         return jnp.clip(p[1:], 0.0, 1.0)
 
-    return SwitchingPosterior(probabilities(filtered.mode_probs), probabilities(smoothed.mode_probs), path[1:],
+    return SwitchingPosterior(probabilities(filtered.mode_probs), probabilities(smoothed), path[1:],
                               filtered.log_likelihood)
 
 
@@ -201,6 +222,14 @@ def path_kalman(inputs: SwitchingInputs, frame_modes) -> PathKalman:
     return PathKalman(total, jnp.concatenate([white_0[None], white], axis=0))
 
 
+def path_kalman_batch(inputs: SwitchingInputs, frame_modes) -> PathKalman:
+    """`path_kalman` of a batch of episodes in one batch-minor scan (`estimation.imm_batch.mode_path_kalman_batch`):
+    ``inputs`` with a leading ``[E]`` on every leaf, ``frame_modes [E, T]``; fields with a leading ``[E]``."""
+    result = mode_path_kalman_batch(inputs.params, frame_modes, inputs.measurements, jax.vmap(_frame_mask)(inputs),
+                                    inputs.offsets)
+    return PathKalman(result.log_likelihood, result.innovations)
+
+
 __all__ = [
     "INITIAL_POSITION_STD",
     "INITIAL_VELOCITY_STD",
@@ -212,7 +241,10 @@ __all__ = [
     "mode_targets",
     "motion_params",
     "path_kalman",
+    "path_kalman_batch",
     "switching_filter",
+    "switching_filter_batch",
     "switching_inputs",
     "switching_posterior",
+    "switching_posterior_batch",
 ]

@@ -20,6 +20,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from hybrid.core.batching import episode_chunk, map_episodes
 from hybrid.core.joint import episode_switching_inputs, road_apart, step_modes_as_frames
 from hybrid.core.mode_dynamics import mode_step
 from hybrid.core.switching_emission import path_kalman
@@ -52,8 +53,8 @@ def ar1_temperature(residuals, weights=None) -> float:
     return (1.0 + rho) / (1.0 - rho)
 
 
-@jax.jit(static_argnames=("dt",))
-def _standardised_residuals(params, vehicle, episode, step_modes, base_modes, observed, road, dt):
+@jax.jit(static_argnames=("dt", "chunk"))
+def _standardised_residuals(params, vehicle, episode, step_modes, base_modes, observed, road, dt, chunk):
     dynamics = params.dynamics
 
     def one(e, q):
@@ -66,7 +67,7 @@ def _standardised_residuals(params, vehicle, episode, step_modes, base_modes, ob
         std = jnp.exp(dynamics.log_noise_std[q])
         return (e.states[1:][:, observed] - mean[:, observed]) / std
 
-    return jax.vmap(one)(episode, step_modes)
+    return map_episodes(lambda pair: one(*pair), (episode, step_modes), chunk)
 
 
 def _step_modes(model, episodes, modes):
@@ -89,15 +90,15 @@ def _step_modes(model, episodes, modes):
     return jnp.asarray(modes, jnp.int32)
 
 
-@jax.jit(static_argnames=("config",))
-def _whitened_innovations(params, normaliser, episodes, step_modes, road, *, config):
+@jax.jit(static_argnames=("config", "chunk"))
+def _whitened_innovations(params, normaliser, episodes, step_modes, road, *, config, chunk):
     config = config._replace(road=road)
 
     def one(e, q):
         inputs = episode_switching_inputs(params, config, normaliser, e)
         return path_kalman(inputs, step_modes_as_frames(q)).innovations[1:]
 
-    return jax.vmap(one)(episodes, step_modes)
+    return map_episodes(lambda pair: one(*pair), (episodes, step_modes), chunk)
 
 
 def innovation_temperature(model, episodes, modes=None) -> float:
@@ -106,7 +107,8 @@ def innovation_temperature(model, episodes, modes=None) -> float:
     for `residual_temperature`): 1 when successive innovations are uncorrelated, as the model says they are."""
     step_modes = _step_modes(model, episodes, modes)
     config, road = road_apart(model.config)
-    white = _whitened_innovations(model.params, model.normaliser, episodes, step_modes, road, config=config)
+    white = _whitened_innovations(model.params, model.normaliser, episodes, step_modes, road, config=config,
+                                  chunk=episode_chunk(episodes))
     return ar1_temperature(white, episodes.weights)
 
 
@@ -124,5 +126,5 @@ def residual_temperature(model, episodes, modes=None) -> float:
     cfg = model.config
     residuals = _standardised_residuals(model.params, model.vehicle, episodes, modes,
                                         jnp.asarray(cfg.graph.base_modes), jnp.asarray(cfg.observed), road=cfg.road,
-                                        dt=cfg.dt)
+                                        dt=cfg.dt, chunk=episode_chunk(episodes))
     return ar1_temperature(residuals, episodes.weights)

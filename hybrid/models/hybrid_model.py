@@ -11,6 +11,7 @@ from dynamics.discretisation import DT
 from dynamics.params import VehicleParams
 from dynamics.road import Road
 from hybrid.core._checks import check_finite_at, is_traced, mask_array, numeric_array, shape_text
+from hybrid.core.batching import episode_chunk, map_chunks
 from hybrid.core.durations import check_duration_phases
 from hybrid.core.environment import episode_environment
 from hybrid.core.features import (
@@ -33,7 +34,12 @@ from hybrid.core.joint import (
 from hybrid.core.label_delay import advance_labels, label_delay_frames
 from hybrid.core.mode_dynamics import OBSERVED
 from hybrid.core.modes import ModeGraph, three_mode_graph
-from hybrid.core.posterior import StreamingPosterior, check_likelihood_temperature, episode_posterior
+from hybrid.core.posterior import (
+    StreamingPosterior,
+    batch_posterior,
+    check_likelihood_temperature,
+    episode_posterior,
+)
 from hybrid.core.sampling import sample_rollout
 from hybrid.core.switching_stream import StreamingSwitchingPosterior
 from hybrid.core.tempering import innovation_temperature, residual_temperature
@@ -48,14 +54,17 @@ def _batch_features(ego_states, positions, velocities, present, road, spec):
     return jax.vmap(one)(ego_states, positions, velocities, present)
 
 
-@jax.jit(static_argnames=("config", "batched"))
-def _posterior(params, vehicle, normaliser, episode, likelihood_temperature, road, *, config, batched):
+@jax.jit(static_argnames=("config", "batched", "chunk"))
+def _posterior(params, vehicle, normaliser, episode, likelihood_temperature, road, *, config, batched, chunk):
     config = config._replace(road=road)
 
-    def one(e):
-        return episode_posterior(params, config, vehicle, normaliser, e, likelihood_temperature)
+    if not batched:
+        return episode_posterior(params, config, vehicle, normaliser, episode, likelihood_temperature)
 
-    return jax.vmap(one)(episode) if batched else one(episode)
+    def chunk_posterior(episodes):
+        return batch_posterior(params, config, vehicle, normaliser, episodes, likelihood_temperature)
+
+    return map_chunks(chunk_posterior, episode, chunk)
 
 
 @jax.jit(static_argnames=("config", "n_batch"))
@@ -560,7 +569,7 @@ class HybridModel:
         batched = self.check_episode(episode, "episode")
         config, road = road_apart(self.config)
         return _posterior(self.params, self.vehicle, self.normaliser, episode, jnp.float32(tau), road, config=config,
-                          batched=batched)
+                          batched=batched, chunk=episode_chunk(episode))
 
     def stream(self, likelihood_temperature=None) -> StreamingPosterior:
         """A streaming posterior that takes one frame at a time (``likelihood_temperature`` as in ``posterior``)."""

@@ -1,0 +1,81 @@
+"""Map a per-episode function over a batch of episodes in chunks: a `lax.map` over groups of a few dozen episodes,
+each group under `jax.vmap`.
+
+On XLA:CPU a `lax.scan` over an episode's frames runs several times faster while its per-step state is small:
+past a few hundred kilobytes of carried state per step (about 50 episodes of the switching filter), each step's
+operations run one after another as separate kernels and the posterior's rate falls from about 1 M to 0.3 M
+steps/s on one core (`benchmarks/RESULTS.md`, 2026-12-18). Vectorising a few dozen episodes at a time and looping
+over the groups keeps every scan in the fast regime at any batch size.
+
+Chunks are strided: chunk ``i`` holds episodes ``i, i + n, i + 2n, ...`` (``n`` chunks), so a batch sharded in
+contiguous blocks over ``D`` devices along its episode axis splits every chunk evenly over the devices, and each
+device vectorises ``chunk / D`` episodes. The results are those of ``jax.vmap(fn)(batch)`` in the same order.
+"""
+
+from __future__ import annotations
+
+import jax
+import jax.numpy as jnp
+
+from hybrid.core._checks import is_traced
+
+EPISODES_PER_DEVICE = 32
+"""Episodes one device vectorises at a time (`map_episodes`'s chunk is this many per device of the batch)."""
+
+
+def batch_devices(tree) -> int:
+    """The number of devices the leaves of ``tree`` are spread over (1 for numpy or tracers)."""
+    counts = [len(leaf.sharding.device_set) for leaf in jax.tree_util.tree_leaves(tree)
+              if isinstance(leaf, jax.Array) and not is_traced(leaf)]
+    return max(counts, default=1)
+
+
+def episode_chunk(tree) -> int:
+    """The chunk `map_episodes` should use for the batch ``tree``: `EPISODES_PER_DEVICE` per device it spans."""
+    return EPISODES_PER_DEVICE * batch_devices(tree)
+
+
+def map_episodes(fn, batch, chunk: int):
+    """``jax.vmap(fn)(batch)``, computed ``chunk`` episodes at a time (module docstring).
+
+    Args:
+        fn: a function of one episode (a pytree whose leaves lose the leading axis) returning a pytree.
+        batch: a pytree whose leaves share the leading episode axis ``[E, ...]``.
+        chunk: episodes per `jax.vmap` (a Python int >= 1); ``E <= chunk`` is one plain `jax.vmap`.
+    """
+    return map_chunks(jax.vmap(fn), batch, chunk)
+
+
+def map_chunks(fn, batch, chunk: int):
+    """``fn(batch)`` for a function ``fn`` of a batch of episodes that returns per-episode results (leading axis
+    ``[E]`` on every leaf), computed on ``chunk`` episodes at a time (module docstring); ``E <= chunk`` is one call.
+
+    The last chunk is filled with copies of the last episode, whose results are dropped.
+    """
+    if not isinstance(chunk, int) or chunk < 1:
+        raise ValueError(f"chunk must be an int >= 1, got {chunk!r}")
+    leaves = jax.tree_util.tree_leaves(batch)
+    if not leaves:
+        raise ValueError("batch holds no arrays")
+    n_episodes = leaves[0].shape[0]
+    if any(leaf.shape[:1] != (n_episodes,) for leaf in leaves):
+        raise ValueError(f"every leaf of batch must have the leading episode axis of {n_episodes}, got "
+                         f"{sorted({tuple(leaf.shape[:1]) for leaf in leaves})}")
+    if n_episodes <= chunk:
+        return fn(batch)
+    n_chunks = -(-n_episodes // chunk)
+    fill = n_chunks * chunk - n_episodes
+
+    def split(a):
+        if fill:
+            a = jnp.concatenate([a, jnp.repeat(a[-1:], fill, axis=0)])
+        return a.reshape(chunk, n_chunks, *a.shape[1:]).swapaxes(0, 1)
+
+    def join(a):
+        return a.swapaxes(0, 1).reshape(n_chunks * chunk, *a.shape[2:])[:n_episodes]
+
+    out = jax.lax.map(fn, jax.tree_util.tree_map(split, batch))
+    return jax.tree_util.tree_map(join, out)
+
+
+__all__ = ["EPISODES_PER_DEVICE", "batch_devices", "episode_chunk", "map_chunks", "map_episodes"]
