@@ -20,7 +20,12 @@ import jax.numpy as jnp
 from hybrid.core._checks import is_traced
 
 EPISODES_PER_DEVICE = 32
-"""Episodes one device vectorises at a time (`map_episodes`'s chunk is this many per device of the batch)."""
+"""Episodes one device vectorises at a time in a posterior or an IMM filter (`episode_chunk`)."""
+
+PATH_EPISODES_PER_DEVICE = 128
+"""Episodes one device takes at a time in the switching emission's supervised objective (Kalman filters along the
+labels, value and gradient), whose per-step state is a quarter of the IMM filter's: 0.4 to 0.5 M steps/s at
+128 or 148 a chunk on one core, 0.16 at 222 and 0.13 at 444 in one (2026-12-18)."""
 
 
 def batch_devices(tree) -> int:

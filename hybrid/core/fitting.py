@@ -11,7 +11,7 @@ import jax.numpy as jnp
 import numpy as np
 import optax
 
-from hybrid.core.batching import EPISODES_PER_DEVICE, map_chunks
+from hybrid.core.batching import EPISODES_PER_DEVICE, PATH_EPISODES_PER_DEVICE, map_chunks
 from hybrid.core.data_parallel import (
     episode_mesh,
     episode_sharding,
@@ -26,6 +26,7 @@ from hybrid.core.data_parallel import (
 from hybrid.core.features import Normaliser
 from hybrid.core.guards import weight_penalty
 from hybrid.core.joint import (
+    SWITCHING,
     Episode,
     HybridConfig,
     HybridParams,
@@ -107,10 +108,10 @@ def objective_loss(
     label_noise: bool = False,
     l2: float = 0.0,
     l1: float = 0.0,
-    chunk: int = EPISODES_PER_DEVICE,
+    chunk: int | None = None,
 ):
     """Mean negative log-likelihood per step of a batch of episodes, plus the guard penalty per training step.
-    The episodes are taken ``chunk`` at a time (`hybrid.core.batching.map_episodes`).
+    The episodes are taken ``chunk`` at a time (`hybrid.core.batching.map_chunks`; None: all at once).
 
     An episode whose step weights are all 0 adds exactly nothing, not even its initial mode's term: that is how
     ``hybrid.core.data_parallel.pad_episodes`` pads a batch to a multiple of the device count."""
@@ -120,10 +121,20 @@ def objective_loss(
             return supervised_log_likelihood_batch(params, config, vehicle, normaliser, episodes)
         return marginal_log_likelihood_batch(params, config, vehicle, normaliser, episodes, label_noise)
 
-    logliks, steps = map_chunks(per_chunk, batch, chunk)
+    logliks, steps = per_chunk(batch) if chunk is None else map_chunks(per_chunk, batch, chunk)
     logliks = jnp.where(steps > 0, logliks, 0.0)  # an episode without a weighted step (padding) counts nothing
     penalty = weight_penalty(params.guard.weights, config.graph.allowed, l2, l1) / n_total_steps
     return -jnp.sum(logliks) / jnp.sum(steps) + penalty
+
+
+def objective_chunk(config: HybridConfig, objective: str, n_devices: int = 1) -> int | None:
+    """Episodes `objective_loss` takes at a time over ``n_devices``, as measured fastest for the value and gradient
+    on XLA:CPU: the switching emission's in chunks (`hybrid.core.batching`), the one-step emission's all at once
+    (its value and gradient ran at 0.44 M steps/s on 444 episodes in one batch, 0.25 to 0.31 in chunks)."""
+    if config.emission != SWITCHING:
+        return None
+    per_device = PATH_EPISODES_PER_DEVICE if objective == SUPERVISED else EPISODES_PER_DEVICE
+    return per_device * n_devices
 
 
 def _check_objective(objective):
@@ -340,7 +351,7 @@ def fit(
     batch_size = min(batch_size, n_episodes)
     optimizer = optimizer if optimizer is not None else default_optimizer(n_steps)
     mask = mask if mask is not None else trainable_mask(params, learn_label_noise=label_noise)
-    chunk = EPISODES_PER_DEVICE * (1 if mesh is None else mesh_size(mesh))
+    chunk = objective_chunk(config, objective, 1 if mesh is None else mesh_size(mesh))
     static = dict(config=config, objective=objective, label_noise=label_noise, l2=float(l2), l1=float(l1),
                   chunk=chunk)
     n_total = jnp.float32(np.asarray(train.weights).sum())
