@@ -35,30 +35,37 @@ def batch_devices(tree) -> int:
     return max(counts, default=1)
 
 
-def episode_chunk(tree) -> int:
-    """The chunk `map_episodes` should use for the batch ``tree``: `EPISODES_PER_DEVICE` per device it spans."""
-    return EPISODES_PER_DEVICE * batch_devices(tree)
+def episode_chunk(tree, per_device: int = EPISODES_PER_DEVICE) -> tuple[int, int]:
+    """``(chunk, blocks)`` for `map_chunks` of the batch ``tree``: ``per_device`` episodes from each of the
+    ``blocks`` devices it spans."""
+    blocks = batch_devices(tree)
+    return per_device * blocks, blocks
 
 
-def map_episodes(fn, batch, chunk: int):
+def map_episodes(fn, batch, chunk: int, blocks: int = 1):
     """``jax.vmap(fn)(batch)``, computed ``chunk`` episodes at a time (module docstring).
 
     Args:
         fn: a function of one episode (a pytree whose leaves lose the leading axis) returning a pytree.
         batch: a pytree whose leaves share the leading episode axis ``[E, ...]``.
         chunk: episodes per `jax.vmap` (a Python int >= 1); ``E <= chunk`` is one plain `jax.vmap`.
+        blocks: the number of devices the batch is sharded over, as for `map_chunks`.
     """
-    return map_chunks(jax.vmap(fn), batch, chunk)
+    return map_chunks(jax.vmap(fn), batch, chunk, blocks)
 
 
-def map_chunks(fn, batch, chunk: int):
+def map_chunks(fn, batch, chunk: int, blocks: int = 1):
     """``fn(batch)`` for a function ``fn`` of a batch of episodes that returns per-episode results (leading axis
     ``[E]`` on every leaf), computed on ``chunk`` episodes at a time (module docstring); ``E <= chunk`` is one call.
 
-    The last chunk is filled with copies of the last episode, whose results are dropped.
+    ``blocks``: the number of devices the batch is sharded over in contiguous blocks along its episode axis. Each
+    chunk then takes ``chunk / blocks`` episodes from every block, so that no episode changes device; a block's
+    last chunk is filled with copies of its last episode, whose results are dropped. With ``E`` or ``chunk`` not a
+    multiple of ``blocks`` the batch is taken as one block (same results, the data move between devices).
     """
-    if not isinstance(chunk, int) or chunk < 1:
-        raise ValueError(f"chunk must be an int >= 1, got {chunk!r}")
+    for name, value in (("chunk", chunk), ("blocks", blocks)):
+        if not isinstance(value, int) or value < 1:
+            raise ValueError(f"{name} must be an int >= 1, got {value!r}")
     leaves = jax.tree_util.tree_leaves(batch)
     if not leaves:
         raise ValueError("batch holds no arrays")
@@ -68,16 +75,23 @@ def map_chunks(fn, batch, chunk: int):
                          f"{sorted({tuple(leaf.shape[:1]) for leaf in leaves})}")
     if n_episodes <= chunk:
         return fn(batch)
-    n_chunks = -(-n_episodes // chunk)
-    fill = n_chunks * chunk - n_episodes
+    if n_episodes % blocks or chunk % blocks:
+        blocks = 1
+    per_block, per_chunk = n_episodes // blocks, chunk // blocks
+    n_chunks = -(-per_block // per_chunk)
+    fill = n_chunks * per_chunk - per_block
 
-    def split(a):
+    def split(a):  # [E, ...] -> [n_chunks, chunk, ...]; chunk i holds episodes i, i + n_chunks, ... of each block
+        a = a.reshape(blocks, per_block, *a.shape[1:])
         if fill:
-            a = jnp.concatenate([a, jnp.repeat(a[-1:], fill, axis=0)])
-        return a.reshape(chunk, n_chunks, *a.shape[1:]).swapaxes(0, 1)
+            a = jnp.concatenate([a, jnp.repeat(a[:, -1:], fill, axis=1)], axis=1)
+        a = a.reshape(blocks, per_chunk, n_chunks, *a.shape[2:])
+        return jnp.moveaxis(a, 2, 0).reshape(n_chunks, chunk, *a.shape[3:])
 
     def join(a):
-        return a.swapaxes(0, 1).reshape(n_chunks * chunk, *a.shape[2:])[:n_episodes]
+        a = jnp.moveaxis(a.reshape(n_chunks, blocks, per_chunk, *a.shape[2:]), 0, 2)
+        return a.reshape(blocks, per_chunk * n_chunks, *a.shape[3:])[:, :per_block].reshape(n_episodes,
+                                                                                           *a.shape[3:])
 
     out = jax.lax.map(fn, jax.tree_util.tree_map(split, batch))
     return jax.tree_util.tree_map(join, out)

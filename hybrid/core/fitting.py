@@ -108,10 +108,11 @@ def objective_loss(
     label_noise: bool = False,
     l2: float = 0.0,
     l1: float = 0.0,
-    chunk: int | None = None,
+    chunking: tuple[int, int] | None = None,
 ):
     """Mean negative log-likelihood per step of a batch of episodes, plus the guard penalty per training step.
-    The episodes are taken ``chunk`` at a time (`hybrid.core.batching.map_chunks`; None: all at once).
+    The episodes are taken ``chunking = (chunk, blocks)`` at a time (`hybrid.core.batching.map_chunks`; None: all at
+    once).
 
     An episode whose step weights are all 0 adds exactly nothing, not even its initial mode's term: that is how
     ``hybrid.core.data_parallel.pad_episodes`` pads a batch to a multiple of the device count."""
@@ -121,20 +122,21 @@ def objective_loss(
             return supervised_log_likelihood_batch(params, config, vehicle, normaliser, episodes)
         return marginal_log_likelihood_batch(params, config, vehicle, normaliser, episodes, label_noise)
 
-    logliks, steps = per_chunk(batch) if chunk is None else map_chunks(per_chunk, batch, chunk)
+    logliks, steps = per_chunk(batch) if chunking is None else map_chunks(per_chunk, batch, *chunking)
     logliks = jnp.where(steps > 0, logliks, 0.0)  # an episode without a weighted step (padding) counts nothing
     penalty = weight_penalty(params.guard.weights, config.graph.allowed, l2, l1) / n_total_steps
     return -jnp.sum(logliks) / jnp.sum(steps) + penalty
 
 
-def objective_chunk(config: HybridConfig, objective: str, n_devices: int = 1) -> int | None:
-    """Episodes `objective_loss` takes at a time over ``n_devices``, as measured fastest for the value and gradient
-    on XLA:CPU: the switching emission's in chunks (`hybrid.core.batching`), the one-step emission's all at once
-    (its value and gradient ran at 0.44 M steps/s on 444 episodes in one batch, 0.25 to 0.31 in chunks)."""
+def objective_chunking(config: HybridConfig, objective: str, n_devices: int = 1) -> tuple[int, int] | None:
+    """``(chunk, blocks)``: the episodes `objective_loss` takes at a time over ``n_devices``, as measured fastest
+    for the value and gradient on XLA:CPU: the switching emission's in chunks (`hybrid.core.batching`), the
+    one-step emission's all at once (None; its value and gradient ran at 0.44 M steps/s on 444 episodes in one
+    batch, 0.25 to 0.31 in chunks)."""
     if config.emission != SWITCHING:
         return None
     per_device = PATH_EPISODES_PER_DEVICE if objective == SUPERVISED else EPISODES_PER_DEVICE
-    return per_device * n_devices
+    return per_device * n_devices, n_devices
 
 
 def _check_objective(objective):
@@ -142,7 +144,7 @@ def _check_objective(objective):
         raise ValueError(f"objective must be one of {OBJECTIVES}, got {objective!r}")
 
 
-_STATIC = ("config", "objective", "label_noise", "l2", "l1", "chunk")
+_STATIC = ("config", "objective", "label_noise", "l2", "l1", "chunking")
 
 
 def _masked(tree, mask):
@@ -151,11 +153,11 @@ def _masked(tree, mask):
 
 @jax.jit(static_argnames=(*_STATIC, "optimizer"))
 def _update(
-    params, opt_state, batch, n_total, vehicle, normaliser, mask, *, config, objective, label_noise, l2, l1, chunk,
+    params, opt_state, batch, n_total, vehicle, normaliser, mask, *, config, objective, label_noise, l2, l1, chunking,
     optimizer
 ):
     def loss(p):
-        return objective_loss(p, batch, n_total, vehicle, normaliser, config, objective, label_noise, l2, l1, chunk)
+        return objective_loss(p, batch, n_total, vehicle, normaliser, config, objective, label_noise, l2, l1, chunking)
 
     value, grads = jax.value_and_grad(loss)(params)
     updates, opt_state = optimizer.update(_masked(grads, mask), opt_state, params)
@@ -163,17 +165,17 @@ def _update(
 
 
 @jax.jit(static_argnames=_STATIC)
-def _evaluate(params, batch, n_total, vehicle, normaliser, *, config, objective, label_noise, l2, l1, chunk):
-    return objective_loss(params, batch, n_total, vehicle, normaliser, config, objective, label_noise, l2, l1, chunk)
+def _evaluate(params, batch, n_total, vehicle, normaliser, *, config, objective, label_noise, l2, l1, chunking):
+    return objective_loss(params, batch, n_total, vehicle, normaliser, config, objective, label_noise, l2, l1, chunking)
 
 
 @jax.jit(static_argnames=(*_STATIC, "n_iter"))
-def _polish(params, train, n_total, vehicle, normaliser, mask, *, config, objective, label_noise, l2, l1, chunk,
+def _polish(params, train, n_total, vehicle, normaliser, mask, *, config, objective, label_noise, l2, l1, chunking,
             n_iter):
     """Full-batch L-BFGS on the trainable leaves; returns the parameters and the loss of each iteration."""
 
     def loss(p):
-        return objective_loss(p, train, n_total, vehicle, normaliser, config, objective, label_noise, l2, l1, chunk)
+        return objective_loss(p, train, n_total, vehicle, normaliser, config, objective, label_noise, l2, l1, chunking)
 
     solver = optax.lbfgs()
 
@@ -351,9 +353,9 @@ def fit(
     batch_size = min(batch_size, n_episodes)
     optimizer = optimizer if optimizer is not None else default_optimizer(n_steps)
     mask = mask if mask is not None else trainable_mask(params, learn_label_noise=label_noise)
-    chunk = objective_chunk(config, objective, 1 if mesh is None else mesh_size(mesh))
+    chunking = objective_chunking(config, objective, 1 if mesh is None else mesh_size(mesh))
     static = dict(config=config, objective=objective, label_noise=label_noise, l2=float(l2), l1=float(l1),
-                  chunk=chunk)
+                  chunking=chunking)
     n_total = jnp.float32(np.asarray(train.weights).sum())
     slack = 0.0 if validation is None else polish_validation_slack(params, mask, np.asarray(validation.weights).sum())
     optimizer_state = optimizer.init(params)

@@ -123,14 +123,17 @@ def low_speed_gated(log_p, speed, allowed, base_modes, min_speed: float, width: 
     make), so below the speed a fit's gradients are those of the guard alone.
     """
     log_p = jnp.asarray(log_p)
-    s = jnp.asarray(slow_traffic_log_transitions(allowed, base_modes), log_p.dtype)
+    rows = np.arange(log_p.shape[-1])
+    slow_moves = np.argmax(np.isfinite(slow_traffic_log_transitions(allowed, base_modes)), axis=1)  # one per row
     allowed = jnp.asarray(allowed, dtype=bool)
     ramp = (jnp.asarray(speed, log_p.dtype) - min_speed) / width
-    log_open = jax.nn.log_sigmoid(ramp)[..., None, None]
-    log_shut = jax.nn.log_sigmoid(-ramp)[..., None, None]
-    # finite stand-ins for -inf, so that neither branch of logaddexp is -inf on both sides (a NaN gradient)
+    log_open = jax.nn.log_sigmoid(ramp)
+    log_shut = jax.nn.log_sigmoid(-ramp)
+    # a finite stand-in for -inf, so that neither branch of logaddexp is -inf on both sides (a NaN gradient)
     floor = jnp.asarray(-1e30, log_p.dtype)
-    mixed = jnp.logaddexp(log_open + jnp.maximum(log_p, floor), log_shut + jnp.maximum(s, floor))
+    opened = log_open[..., None, None] + jnp.maximum(log_p, floor)  # log g P: every move but S's
+    onto_slow = jnp.logaddexp(opened[..., rows, slow_moves], log_shut[..., None])  # log (g P + (1 - g)) on S's
+    mixed = opened.at[..., rows, slow_moves].set(onto_slow)
     return jnp.where(allowed, mixed, -jnp.inf)
 
 

@@ -53,8 +53,8 @@ def ar1_temperature(residuals, weights=None) -> float:
     return (1.0 + rho) / (1.0 - rho)
 
 
-@jax.jit(static_argnames=("dt", "chunk"))
-def _standardised_residuals(params, vehicle, episode, step_modes, base_modes, observed, road, dt, chunk):
+@jax.jit(static_argnames=("dt", "chunking"))
+def _standardised_residuals(params, vehicle, episode, step_modes, base_modes, observed, road, dt, chunking):
     dynamics = params.dynamics
 
     def one(e, q):
@@ -67,7 +67,7 @@ def _standardised_residuals(params, vehicle, episode, step_modes, base_modes, ob
         std = jnp.exp(dynamics.log_noise_std[q])
         return (e.states[1:][:, observed] - mean[:, observed]) / std
 
-    return map_episodes(lambda pair: one(*pair), (episode, step_modes), chunk)
+    return map_episodes(lambda pair: one(*pair), (episode, step_modes), *chunking)
 
 
 def _step_modes(model, episodes, modes):
@@ -90,15 +90,15 @@ def _step_modes(model, episodes, modes):
     return jnp.asarray(modes, jnp.int32)
 
 
-@jax.jit(static_argnames=("config", "chunk"))
-def _whitened_innovations(params, normaliser, episodes, step_modes, road, *, config, chunk):
+@jax.jit(static_argnames=("config", "chunking"))
+def _whitened_innovations(params, normaliser, episodes, step_modes, road, *, config, chunking):
     config = config._replace(road=road)
 
     def one(e, q):
         inputs = episode_switching_inputs(params, config, normaliser, e)
         return path_kalman(inputs, step_modes_as_frames(q)).innovations[1:]
 
-    return map_episodes(lambda pair: one(*pair), (episodes, step_modes), chunk)
+    return map_episodes(lambda pair: one(*pair), (episodes, step_modes), *chunking)
 
 
 def innovation_temperature(model, episodes, modes=None) -> float:
@@ -108,7 +108,7 @@ def innovation_temperature(model, episodes, modes=None) -> float:
     step_modes = _step_modes(model, episodes, modes)
     config, road = road_apart(model.config)
     white = _whitened_innovations(model.params, model.normaliser, episodes, step_modes, road, config=config,
-                                  chunk=episode_chunk(episodes))
+                                  chunking=episode_chunk(episodes))
     return ar1_temperature(white, episodes.weights)
 
 
@@ -126,5 +126,5 @@ def residual_temperature(model, episodes, modes=None) -> float:
     cfg = model.config
     residuals = _standardised_residuals(model.params, model.vehicle, episodes, modes,
                                         jnp.asarray(cfg.graph.base_modes), jnp.asarray(cfg.observed), road=cfg.road,
-                                        dt=cfg.dt, chunk=episode_chunk(episodes))
+                                        dt=cfg.dt, chunking=episode_chunk(episodes))
     return ar1_temperature(residuals, episodes.weights)

@@ -54,8 +54,8 @@ def _batch_features(ego_states, positions, velocities, present, road, spec):
     return jax.vmap(one)(ego_states, positions, velocities, present)
 
 
-@jax.jit(static_argnames=("config", "batched", "chunk"))
-def _posterior(params, vehicle, normaliser, episode, likelihood_temperature, road, *, config, batched, chunk):
+@jax.jit(static_argnames=("config", "batched", "chunking"))
+def _posterior(params, vehicle, normaliser, episode, likelihood_temperature, road, *, config, batched, chunking):
     config = config._replace(road=road)
 
     if not batched:
@@ -64,7 +64,7 @@ def _posterior(params, vehicle, normaliser, episode, likelihood_temperature, roa
     def chunk_posterior(episodes):
         return batch_posterior(params, config, vehicle, normaliser, episodes, likelihood_temperature)
 
-    return map_chunks(chunk_posterior, episode, chunk)
+    return map_chunks(chunk_posterior, episode, *chunking)
 
 
 @jax.jit(static_argnames=("config", "n_batch"))
@@ -569,7 +569,7 @@ class HybridModel:
         batched = self.check_episode(episode, "episode")
         config, road = road_apart(self.config)
         return _posterior(self.params, self.vehicle, self.normaliser, episode, jnp.float32(tau), road, config=config,
-                          batched=batched, chunk=episode_chunk(episode))
+                          batched=batched, chunking=episode_chunk(episode))
 
     def stream(self, likelihood_temperature=None) -> StreamingPosterior:
         """A streaming posterior that takes one frame at a time (``likelihood_temperature`` as in ``posterior``)."""

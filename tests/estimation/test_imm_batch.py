@@ -86,12 +86,16 @@ def test_matches_imm_filter_with_masks_offsets_evidence_and_forbidden_moves(lgss
                                        atol=1e-9, err_msg=f"sequence {b}, {field}")
 
 
-def test_per_sequence_parameters_and_gradients_match(lgssm):
-    rng = np.random.default_rng(9)
-    k, d, m, steps, batch = 3, 3, 2, 12, 3
+def _random_inputs(lgssm, seed, steps, batch, k=3, d=3, m=2):
+    """``(rng, params, log_transition_matrices [B, T-1, K, K], measurements [B, T, M])`` drawn from ``seed``."""
+    rng = np.random.default_rng(seed)
     params = _random_params(lgssm, rng, k, d, m)
-    log_trans = _log_transitions(rng, batch, steps, k)
-    ys = rng.normal(size=(batch, steps, m))
+    return rng, params, _log_transitions(rng, batch, steps, k), rng.normal(size=(batch, steps, m))
+
+
+def test_per_sequence_parameters_and_gradients_match(lgssm):
+    k, d, batch = 3, 3, 3
+    rng, params, log_trans, ys = _random_inputs(lgssm, 9, 12, batch)
     starts = rng.normal(size=(batch, k, d))
     per_sequence = params._replace(initial_means=starts)
     got = imm_filter_batch(per_sequence, log_trans, ys)
@@ -110,11 +114,8 @@ def test_per_sequence_parameters_and_gradients_match(lgssm):
 
 
 def test_bad_inputs_name_the_sequence_or_argument(lgssm):
-    rng = np.random.default_rng(10)
-    k, d, m, steps, batch = 3, 3, 2, 6, 3
-    params = _random_params(lgssm, rng, k, d, m)
-    log_trans = _log_transitions(rng, batch, steps, k)
-    ys = rng.normal(size=(batch, steps, m))
+    k, d, batch = 3, 3, 3
+    _, params, log_trans, ys = _random_inputs(lgssm, 10, 6, batch)
     bad = log_trans.copy()
     bad[2, 1, 0] = np.log(2.0)
     with pytest.raises(ValueError, match=r"sequence 2: log_transition_matrices"):

@@ -30,11 +30,12 @@ def _batch(n, rng):
             "w": jnp.asarray(rng.normal(size=(n, 2)), jnp.float32)}
 
 
-@pytest.mark.parametrize("n_episodes, chunk", [(1, 4), (4, 4), (10, 4), (13, 5), (9, 1)])
-def test_map_episodes_is_vmap(n_episodes, chunk):
+@pytest.mark.parametrize("n_episodes, chunk, blocks", [(1, 4, 1), (4, 4, 1), (10, 4, 1), (13, 5, 1), (9, 1, 1),
+                                                       (14, 4, 2), (18, 6, 3), (13, 4, 2)])
+def test_map_episodes_is_vmap(n_episodes, chunk, blocks):
     batch = _batch(n_episodes, np.random.default_rng(n_episodes))
     want = jax.vmap(_episode_fn)(batch)
-    got = jax.jit(lambda b: map_episodes(_episode_fn, b, chunk))(batch)
+    got = jax.jit(lambda b: map_episodes(_episode_fn, b, chunk, blocks))(batch)
     for key in want:
         np.testing.assert_allclose(got[key], want[key], rtol=1e-6, err_msg=key)
 
@@ -48,12 +49,13 @@ mesh = Mesh(np.array(jax.devices()), ("episodes",))
 batch = _batch(14, np.random.default_rng(0))
 sharded = jax.device_put(batch, NamedSharding(mesh, PartitionSpec("episodes")))
 assert batch_devices(sharded) == 2 and batch_devices(batch) == 1, (batch_devices(sharded), batch_devices(batch))
-assert episode_chunk(sharded) == 2 * EPISODES_PER_DEVICE
-got = jax.jit(lambda b: map_chunks(jax.vmap(_episode_fn), b, 4))(sharded)
-assert len(got["total"].sharding.device_set) == 2
+assert episode_chunk(sharded) == (2 * EPISODES_PER_DEVICE, 2)
 want = jax.vmap(_episode_fn)(batch)
-for key in want:
-    np.testing.assert_allclose(got[key], want[key], rtol=1e-6, err_msg=key)
+for chunk, blocks in ((4, 2), (4, 1), (3, 2)):  # (3, 2): chunk not a multiple of the blocks, taken as one block
+    got = jax.jit(lambda b: map_chunks(jax.vmap(_episode_fn), b, chunk, blocks))(sharded)
+    assert len(got["total"].sharding.device_set) == 2
+    for key in want:
+        np.testing.assert_allclose(got[key], want[key], rtol=1e-6, err_msg=f"{chunk}, {blocks}: {key}")
 print("same")
 """
 
