@@ -39,6 +39,15 @@ def _symmetrize(a):
     return 0.5 * (a + _transpose(a))
 
 
+def _sandwich(a, p):
+    """``a p a^T`` symmetrised, for ``a [N, K, ...]``, ``p [K, K, ...]``."""
+    return _symmetrize(_matmul(_matmul(a, p), _transpose(a)))
+
+
+_sandwich_modes = jax.vmap(_sandwich)
+"""`_sandwich` of each mode: ``a [K_modes, N, K, ...]``, ``p [K_modes, K, K, ...]``."""
+
+
 def _cholesky(matrix):
     """Lower Cholesky factor of ``matrix [N, N, ...]`` (small ``N``, unrolled), batch axes trailing."""
     n = matrix.shape[0]
@@ -103,8 +112,7 @@ def _update(means, covs, emission_matrices, emission_covs, measurement, observed
     h, ht = emission_matrices, jnp.swapaxes(emission_matrices, 1, 2)
     innovation = weight[None] * (safe[None] - jnp.sum(h * means[:, None], axis=2))
     cov_ht = jax.vmap(_matmul)(covs, ht) * weight[None, None]
-    s = jax.vmap(lambda a, p: _symmetrize(_matmul(_matmul(a, p), _transpose(a))))(h, covs)
-    s = s * pair[None] + emission_covs
+    s = _sandwich_modes(h, covs) * pair[None] + emission_covs
     chol = jax.vmap(_cholesky)(s)
     gain = jax.vmap(lambda c, b: _transpose(_solve_upper_transposed(c, _solve_lower(c, b))))(chol, _transpose_modes(
         cov_ht))
@@ -112,8 +120,7 @@ def _update(means, covs, emission_matrices, emission_covs, measurement, observed
     d = means.shape[1]
     eye_d = jnp.eye(d, dtype=dtype).reshape(d, d, *(1,) * (weight.ndim - 1))
     i_kh = eye_d[None] - jax.vmap(_matmul)(gain, h)
-    new_covs = (jax.vmap(lambda a, p: _symmetrize(_matmul(_matmul(a, p), _transpose(a))))(i_kh, covs)
-                + jax.vmap(lambda a, p: _symmetrize(_matmul(_matmul(a, p), _transpose(a))))(gain, emission_covs))
+    new_covs = _sandwich_modes(i_kh, covs) + _sandwich_modes(gain, emission_covs)
     whitened = jax.vmap(_solve_lower)(chol, innovation)
     half_log_det = sum(jnp.log(chol[:, i, i]) for i in range(m))
     log_liks = -0.5 * jnp.sum(whitened**2, axis=1) - half_log_det - 0.5 * jnp.sum(weight, 0) * math.log(2.0 * math.pi)
@@ -138,8 +145,7 @@ def _step(params, log_mode_probs, means, covs, log_transition, measurement, obse
     mixed_means, mixed_covs = _moment_match(mixing, means, covs)
     f, q = params.transition_matrices, params.transition_covs
     prior_means = jnp.sum(f * mixed_means[:, None], axis=2) + offset
-    prior_covs = jax.vmap(lambda a, p: _symmetrize(_matmul(_matmul(a, p), _transpose(a))))(f, mixed_covs)
-    prior_covs = prior_covs + _symmetrize_modes(q)
+    prior_covs = _sandwich_modes(f, mixed_covs) + _symmetrize_modes(q)
     new_means, new_covs, log_liks = _update(prior_means, prior_covs, params.emission_matrices, params.emission_covs,
                                             measurement, observed)
     log_liks = log_liks + evidence
@@ -198,7 +204,7 @@ def _select(one_hot, stacked):
 def _whitened(mean, cov, h, r, y, observed):
     """``L^{-1} (y - H m)`` (0 where unobserved) with ``L L^T = H P H^T + R``, for ``[D, B]``, ``[D, D, B]``."""
     innovation = jnp.where(observed, y - jnp.sum(h * mean[None], axis=1), 0.0)
-    s = _symmetrize(_matmul(_matmul(h, cov), _transpose(h))) + r
+    s = _sandwich(h, cov) + r
     return _solve_lower(_cholesky(s), innovation)
 
 
@@ -224,8 +230,7 @@ def _mode_path_kalman_batch(params: IMMParams, frame_modes, measurements, observ
         q, offset, y_t, obs_t = inputs
         f = _select(q, params.transition_matrices)
         prior_mean = jnp.sum(f * mean[None], axis=1) + _select(q, offset)
-        prior_cov = _symmetrize(_matmul(_matmul(f, cov), _transpose(f))) + _symmetrize(_select(q,
-                                                                                                 params.transition_covs))
+        prior_cov = _sandwich(f, cov) + _symmetrize(_select(q, params.transition_covs))
         mean, cov, log_lik, white = conditioned(q, prior_mean, prior_cov, y_t, obs_t)
         return (mean, cov, total + log_lik), white
 
