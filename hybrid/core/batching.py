@@ -1,15 +1,15 @@
 """Map a per-episode function over a batch of episodes in chunks: a `lax.map` over groups of a few dozen episodes,
-each group under `jax.vmap`.
+each group under `jax.vmap` (or one batch-minor filter).
 
 On XLA:CPU a `lax.scan` over an episode's frames runs several times faster while its per-step state is small:
-past a few hundred kilobytes of carried state per step (about 50 episodes of the switching filter), each step's
-operations run one after another as separate kernels and the posterior's rate falls from about 1 M to 0.3 M
-steps/s on one core (`benchmarks/RESULTS.md`, 2026-12-18). Vectorising a few dozen episodes at a time and looping
-over the groups keeps every scan in the fast regime at any batch size.
+past about 50 episodes of the switching filter's state the posterior's rate fell from about 1.3 M to 0.4 M
+steps/s on one core, whatever the number of frames (`benchmarks/RESULTS.md`, 2026-12-18). Taking a few dozen
+episodes at a time and looping over the groups keeps every scan in the fast regime at any batch size.
 
-Chunks are strided: chunk ``i`` holds episodes ``i, i + n, i + 2n, ...`` (``n`` chunks), so a batch sharded in
-contiguous blocks over ``D`` devices along its episode axis splits every chunk evenly over the devices, and each
-device vectorises ``chunk / D`` episodes. The results are those of ``jax.vmap(fn)(batch)`` in the same order.
+Chunks are strided within each device's block: with ``n`` chunks, chunk ``i`` holds episodes ``i, i + n,
+i + 2n, ...`` of every block, so a batch sharded in contiguous blocks over ``D`` devices along its episode axis
+splits every chunk evenly over the devices, no episode moves, and each device vectorises ``chunk / D``
+episodes. The results are those of ``jax.vmap(fn)(batch)`` in the same order.
 """
 
 from __future__ import annotations
@@ -97,4 +97,11 @@ def map_chunks(fn, batch, chunk: int, blocks: int = 1):
     return jax.tree_util.tree_map(join, out)
 
 
-__all__ = ["EPISODES_PER_DEVICE", "batch_devices", "episode_chunk", "map_chunks", "map_episodes"]
+__all__ = [
+    "EPISODES_PER_DEVICE",
+    "PATH_EPISODES_PER_DEVICE",
+    "batch_devices",
+    "episode_chunk",
+    "map_chunks",
+    "map_episodes",
+]

@@ -291,7 +291,8 @@ def _labelled_path_log_prob(log_init, log_trans, step_labels, weights):
     return log_init[step_labels[0]] + jnp.sum(jnp.where(weights[1:] > 0, trans, 0.0))
 
 
-def _batch_switching_inputs(params, config, normaliser, episodes):
+def batch_switching_inputs(params: HybridParams, config: HybridConfig, normaliser, episodes: Episode):
+    """`episode_switching_inputs` of a batch of episodes (every leaf with a leading ``[E]``)."""
     return jax.vmap(lambda e: episode_switching_inputs(params, config, normaliser, e))(episodes)
 
 
@@ -302,7 +303,7 @@ def supervised_log_likelihood_batch(params: HybridParams, config: HybridConfig, 
     take a few dozen episodes at a time (`hybrid.core.batching.map_chunks`)."""
     if config.emission != SWITCHING:
         return jax.vmap(lambda e: supervised_log_likelihood(params, config, vehicle, normaliser, e))(episodes)
-    inputs = _batch_switching_inputs(params, config, normaliser, episodes)
+    inputs = batch_switching_inputs(params, config, normaliser, episodes)
     step_labels = episodes.labels[:, :-1]
     emission = path_kalman_batch(inputs, jax.vmap(step_modes_as_frames)(step_labels)).log_likelihood
     path = jax.vmap(lambda m, labels, w: _labelled_path_log_prob(m[0, 0], m[1:], labels, w))(
@@ -360,6 +361,6 @@ def marginal_log_likelihood_batch(params: HybridParams, config: HybridConfig, ve
     if config.emission != SWITCHING:
         return jax.vmap(lambda e: marginal_log_likelihood(params, config, vehicle, normaliser, e, label_noise))(
             episodes)
-    inputs = _batch_switching_inputs(params, config, normaliser, episodes)
+    inputs = batch_switching_inputs(params, config, normaliser, episodes)
     evidence = jax.vmap(lambda e: _label_evidence(params, e))(episodes) if label_noise else None
     return switching_filter_batch(inputs, evidence).log_likelihood, jnp.sum(episodes.weights, axis=1)

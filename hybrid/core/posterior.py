@@ -30,6 +30,7 @@ from hybrid.core.joint import (
     Episode,
     HybridConfig,
     HybridParams,
+    batch_switching_inputs,
     episode_switching_inputs,
     episode_terms,
     model_transitions,
@@ -72,8 +73,7 @@ def batch_posterior(params: HybridParams, config: HybridConfig, vehicle, normali
     emission filters the whole batch in one `estimation.imm_batch` filter; take a few dozen episodes at a time
     (`hybrid.core.batching.map_chunks`)."""
     if config.emission == SWITCHING:
-        inputs = jax.vmap(lambda e: episode_switching_inputs(params, config, normaliser, e))(episodes)
-        return Posterior(*switching_posterior_batch(inputs))
+        return Posterior(*switching_posterior_batch(batch_switching_inputs(params, config, normaliser, episodes)))
     return jax.vmap(lambda e: episode_posterior(params, config, vehicle, normaliser, e, likelihood_temperature))(
         episodes)
 

@@ -165,14 +165,14 @@ def test_batched_objectives_are_each_episodes(many_short_episodes, objective):
 
 
 def test_batched_innovations_are_each_episodes(many_short_episodes):
-    from hybrid.core.joint import _batch_switching_inputs, road_apart, step_modes_as_frames
+    from hybrid.core.joint import batch_switching_inputs, road_apart, step_modes_as_frames
     from hybrid.core.switching_emission import path_kalman, path_kalman_batch
 
     states, modes, positions, velocities, present = many_short_episodes
     model = HybridModel(emission="switching")
     batch = model.episodes(states[:5], positions[:5], velocities[:5], present[:5], labels=modes[:5])
     config, road = road_apart(model.config)
-    inputs = _batch_switching_inputs(model.params, config._replace(road=road), model.normaliser, batch)
+    inputs = batch_switching_inputs(model.params, config._replace(road=road), model.normaliser, batch)
     frames = jax.vmap(step_modes_as_frames)(batch.labels[:, :-1])
     got = path_kalman_batch(inputs, frames)
     for e in range(5):
