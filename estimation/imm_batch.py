@@ -127,6 +127,13 @@ def _update(means, covs, emission_matrices, emission_covs, measurement, observed
     return new_means, new_covs, log_liks
 
 
+def _recomputed(step):
+    """``step`` of a scan, whose gradient recomputes the step's intermediates from its inputs instead of storing
+    them for every step: the same values and gradients, and on a CPU the reverse pass of these small-matrix steps
+    runs about twice as fast as over the stored intermediates (`benchmarks/RESULTS.md`)."""
+    return jax.checkpoint(step, prevent_cse=False)
+
+
 def _symmetrize_modes(a):
     return 0.5 * (a + jnp.swapaxes(a, 1, 2))
 
@@ -165,6 +172,7 @@ def _imm_filter_batch(params: IMMParams, log_transition_matrices, measurements, 
     log_liks_0 = log_liks_0 + evidence[0]
     log_probs_0, log_norm_0 = _normalise(params.log_initial_mode_probs + log_liks_0)
 
+    @_recomputed
     def body(carry, inputs):
         log_mode_probs, means, covs, total = carry
         new_probs, new_means, new_covs, log_norm, log_liks = _step(params, log_mode_probs, means, covs, *inputs)
@@ -225,6 +233,7 @@ def _mode_path_kalman_batch(params: IMMParams, frame_modes, measurements, observ
     mean, cov, total, white_0 = conditioned(one_hot[0], _select(one_hot[0], params.initial_means),
                                             _select(one_hot[0], params.initial_covs), y[0], obs[0])
 
+    @_recomputed
     def step(carry, inputs):
         mean, cov, total = carry
         q, offset, y_t, obs_t = inputs

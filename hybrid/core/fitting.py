@@ -172,22 +172,29 @@ def _evaluate(params, batch, n_total, vehicle, normaliser, *, config, objective,
 @jax.jit(static_argnames=(*_STATIC, "n_iter"))
 def _polish(params, train, n_total, vehicle, normaliser, mask, *, config, objective, label_noise, l2, l1, chunking,
             n_iter):
-    """Full-batch L-BFGS on the trainable leaves; returns the parameters and the loss of each iteration."""
+    """Full-batch L-BFGS on the trainable leaves; returns the parameters and the loss of each iteration.
+
+    It minimises the loss of the parameters projected onto their ranges (`_project`), so that a parameter held at
+    a bound (the measurement noise of exact states, say) is a flat direction to it rather than a step undone
+    after every iteration; and each iteration starts from the value and gradient at which its zoom line search
+    ended, so it costs that search's evaluations and no more."""
 
     def loss(p):
-        return objective_loss(p, train, n_total, vehicle, normaliser, config, objective, label_noise, l2, l1, chunking)
+        return objective_loss(_project(p), train, n_total, vehicle, normaliser, config, objective, label_noise, l2,
+                              l1, chunking)
 
     solver = optax.lbfgs()
+    value_and_grad = optax.value_and_grad_from_state(loss)
 
     def body(carry, _):
         p, state = carry
-        value, grad = jax.value_and_grad(loss)(p)
+        value, grad = value_and_grad(p, state=state)
         grad = _masked(grad, mask)
         updates, state = solver.update(grad, state, p, value=value, grad=grad, value_fn=loss)
-        return (_project(optax.apply_updates(p, _masked(updates, mask))), state), value
+        return (optax.apply_updates(p, _masked(updates, mask)), state), value
 
     (p, _), values = jax.lax.scan(body, (params, solver.init(params)), None, length=n_iter)
-    return p, values
+    return _project(p), values
 
 
 @functools.lru_cache(maxsize=16)

@@ -224,3 +224,69 @@ def test_the_polish_is_kept_unless_validation_gets_worse_than_noise_allows_or_it
     out = _polish_phase(phase, polish, evaluate, "train", "validation", 8, history, slack=1e-4)
     assert (out.params is after) == kept and (out.params is before) == (not kept)
     assert history["step"] == ([48] if kept else [])
+
+
+def test_the_polish_descends_within_the_ranges_and_reuses_its_line_searchs_last_evaluation(monkeypatch):
+    """On exact simulator states the switching emission's position noise runs to its lower bound; started there, the
+    polish keeps it there (the result is its own projection) and its loss never rises. Against plain L-BFGS on the
+    same projected loss that evaluates the value and gradient afresh at the start of every iteration: the same
+    iterates, with one evaluation fewer per iteration but the first."""
+    import optax
+
+    from hybrid.core import fitting
+
+    states, modes, pos, vel, present = simulate_episodes(true_model(), 6, 300, seed=3)
+    model = HybridModel(emission="switching")
+    train = model.episodes(states, pos, vel, present, labels=modes)
+    model.fit(train, n_steps=40, batch_size=6, polish_steps=0, fit_temperature=False)
+    at_bound = model.params.log_motion._replace(position_noise_std=jnp.float32(-12.0))
+    model.params = model.params._replace(log_motion=at_bound)
+    calls = []
+    counted = fitting.objective_loss
+
+    def objective_loss(*args, **kwargs):
+        jax.debug.callback(lambda: calls.append(1))
+        return counted(*args, **kwargs)
+
+    monkeypatch.setattr(fitting, "objective_loss", objective_loss)
+    n_iter = 12
+    mask = trainable_mask(model.params)
+    n_total = jnp.float32(np.asarray(train.weights).sum())
+    static = dict(config=model.config, objective="supervised", label_noise=False, l2=1e-4, l1=0.0, chunking=None)
+    data = (train, n_total, model.vehicle, model.normaliser)
+
+    @jax.jit
+    def plain_lbfgs(params):
+        def loss(p):
+            return objective_loss(fitting._project(p), *data, **static)
+
+        solver = optax.lbfgs()
+
+        def body(carry, _):
+            p, state = carry
+            value, grad = jax.value_and_grad(loss)(p)
+            grad = fitting._masked(grad, mask)
+            updates, state = solver.update(grad, state, p, value=value, grad=grad, value_fn=loss)
+            return (optax.apply_updates(p, fitting._masked(updates, mask)), state), value
+
+        (p, _), values = jax.lax.scan(body, (params, solver.init(params)), None, length=n_iter)
+        return fitting._project(p), values
+
+    expected, expected_values = plain_lbfgs(model.params)
+    jax.effects_barrier()
+    plain_calls, calls[:] = len(calls), []
+    polish = jax.jit(fitting._polish.__wrapped__, static_argnames=(*fitting._STATIC, "n_iter"))
+    polished, values = polish(model.params, train, n_total, model.vehicle, model.normaliser, mask, n_iter=n_iter,
+                              **static)
+    jax.effects_barrier()
+    assert len(calls) == plain_calls - n_iter + 1
+    np.testing.assert_allclose(values, expected_values, rtol=1e-5, atol=1e-4)  # float32 loss, summed otherwise
+    for leaf, reference in zip(jax.tree_util.tree_leaves(polished), jax.tree_util.tree_leaves(expected), strict=True):
+        np.testing.assert_allclose(leaf, reference, rtol=1e-4, atol=1e-5)
+    values = np.asarray(values)
+    assert np.all(np.diff(values) <= 1e-6 * np.abs(values[:-1])), values
+    assert float(counted(polished, *data, **static)) < values[0] - 1e-4
+    for leaf, projected in zip(jax.tree_util.tree_leaves(polished),
+                               jax.tree_util.tree_leaves(fitting._project(polished)), strict=True):
+        np.testing.assert_array_equal(leaf, projected)
+    assert float(polished.log_motion.position_noise_std) == pytest.approx(-12.0)
