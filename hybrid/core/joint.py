@@ -47,7 +47,12 @@ from hybrid.core.guards import (
     transition_log_matrices,
 )
 from hybrid.core.lateral_motion import LateralMotionParams
-from hybrid.core.mode_dynamics import ModeDynamicsParams, default_mode_dynamics, transition_log_likelihoods
+from hybrid.core.mode_dynamics import (
+    ModeDynamicsParams,
+    default_mode_dynamics,
+    labelled_transition_log_likelihoods,
+    transition_log_likelihoods,
+)
 from hybrid.core.modes import ModeGraph
 from hybrid.core.switching_emission import (
     SwitchingInputs,
@@ -269,17 +274,20 @@ def step_modes_as_frames(step_modes):
 def supervised_log_likelihood(params: HybridParams, config: HybridConfig, vehicle, normaliser, episode: Episode):
     """``(total, n_steps)``: labelled log-likelihood of one episode and the number of weighted steps."""
     labels = episode.labels[:-1]
-    steps = jnp.arange(labels.shape[0])
     if config.emission == SWITCHING:
         inputs = episode_switching_inputs(params, config, normaliser, episode)
         log_init = inputs.log_transition_matrices[0, 0]
         log_trans = inputs.log_transition_matrices[1:]
         emission = path_kalman(inputs, step_modes_as_frames(labels)).log_likelihood
-    else:
+    elif config.duration_phases > 1:
         log_init, log_trans, log_lik = episode_terms(params, config, vehicle, normaliser, episode)
-        if config.duration_phases > 1:
-            return _labelled_phase_log_likelihood(params, config, episode, log_init, log_trans, log_lik)
-        emission = jnp.sum(log_lik[steps, labels])
+        return _labelled_phase_log_likelihood(params, config, episode, log_init, log_trans, log_lik)
+    else:
+        log_init = jax.nn.log_softmax(params.initial_logits)
+        log_trans = model_transitions(params, config, normaliser(episode.features[:-2]), episode.states[:-2])
+        emission = jnp.sum(episode.weights * labelled_transition_log_likelihoods(
+            episode.states, episode.contexts, params.dynamics, vehicle, config.road, config.graph.base_modes,
+            config.observed, config.dt, labels))
     return _labelled_path_log_prob(log_init, log_trans, labels, episode.weights) + emission, jnp.sum(episode.weights)
 
 

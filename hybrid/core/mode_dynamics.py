@@ -149,6 +149,30 @@ def transition_log_likelihoods(
     return jnp.sum(-0.5 * z**2 - log_std - 0.5 * np.log(2 * np.pi), axis=-1)
 
 
+def labelled_transition_log_likelihoods(
+    ego_states,
+    contexts: DrivingContext,
+    params: ModeDynamicsParams,
+    vehicle,
+    road: Road,
+    base_modes: tuple,
+    observed: tuple,
+    dt: float,
+    step_modes,
+):
+    """``[T - 1]`` log p(x_{k+1} | x_k, q_k) along known modes ``step_modes [T - 1]`` (ints, indices into
+    ``base_modes``): ``transition_log_likelihoods(...)[k, step_modes[k]]`` with one vehicle step per frame instead of
+    one per mode, what a fit on labels needs. Arguments otherwise as `transition_log_likelihoods`."""
+    base = jnp.asarray([int(b) for b in base_modes])[step_modes]
+    ctx = jax.tree_util.tree_map(lambda a: a[:-1], contexts)
+    predicted = jax.vmap(lambda q, x, c: mode_step(q, x, c, params, vehicle, road, dt))(base, ego_states[:-1], ctx)
+    obs = jnp.asarray(observed)
+    residual = ego_states[1:][..., obs] - predicted[..., obs]  # [T-1, O]
+    log_std = params.log_noise_std[step_modes]
+    z = residual * jnp.exp(-log_std)
+    return jnp.sum(-0.5 * z**2 - log_std - 0.5 * np.log(2 * np.pi), axis=-1)
+
+
 __all__ = [
     "CHANGE",
     "KEEP",
@@ -156,6 +180,7 @@ __all__ = [
     "PREPARE",
     "ModeDynamicsParams",
     "default_mode_dynamics",
+    "labelled_transition_log_likelihoods",
     "lateral_target",
     "mode_control",
     "mode_step",

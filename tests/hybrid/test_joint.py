@@ -12,7 +12,7 @@ from scipy.stats import norm
 
 from hybrid.core.guards import guard_log_probs
 from hybrid.core.joint import episode_terms, marginal_log_likelihood, supervised_log_likelihood
-from hybrid.core.mode_dynamics import mode_step
+from hybrid.core.mode_dynamics import labelled_transition_log_likelihoods, mode_step
 from tests.hybrid.scenarios import simulate_episodes, true_model
 
 
@@ -48,6 +48,38 @@ def test_terms_match_direct_computation(data):
         direct = guard_log_probs(model.params.guard, model.normaliser(ep.features[k]), cfg.graph.allowed)
         np.testing.assert_allclose(log_trans[k], direct, rtol=1e-6)
     np.testing.assert_allclose(np.exp(log_init).sum(), 1.0, rtol=1e-6)
+
+
+def test_the_labelled_path_steps_only_its_own_mode_and_scores_as_every_mode_does(data):
+    """One vehicle step per frame along any mode sequence (not only the labels) gives the every-mode terms at those
+    modes; the supervised likelihood and its gradient are those of the every-mode terms read along the labels."""
+    model, states, modes, pos, vel, present = data
+    ep = model.episode(states[0, :200], pos[0, :200], vel[0, :200], present[0, :200], labels=modes[0, :200])
+    cfg, d = model.config, model.params.dynamics
+    step_modes = jnp.asarray(np.random.default_rng(0).integers(0, 3, ep.states.shape[0] - 1))
+    along = labelled_transition_log_likelihoods(ep.states, ep.contexts, d, model.vehicle, cfg.road,
+                                                cfg.graph.base_modes, cfg.observed, cfg.dt, step_modes)
+    _, _, every = episode_terms(model.params, cfg, model.vehicle, model.normaliser, ep)
+    np.testing.assert_allclose(along, np.asarray(every)[np.arange(len(step_modes)), step_modes], rtol=1e-6,
+                               atol=1e-4)
+    assert len(set(np.asarray(ep.labels).tolist())) == 3  # the labels pass through every mode
+
+    def from_every_mode(params):
+        log_init, log_trans, log_lik = episode_terms(params, cfg, model.vehicle, model.normaliser, ep)
+        labels = ep.labels[:-1]
+        steps = jnp.arange(labels.shape[0])
+        path = log_init[labels[0]] + jnp.sum(log_trans[steps[:-1], labels[:-1], labels[1:]])
+        return path + jnp.sum(log_lik[steps, labels])
+
+    def supervised(params):
+        return supervised_log_likelihood(params, cfg, model.vehicle, model.normaliser, ep)[0]
+
+    value, grad = jax.value_and_grad(supervised)(model.params)
+    expected, expected_grad = jax.value_and_grad(from_every_mode)(model.params)
+    assert float(value) == pytest.approx(float(expected), rel=1e-6)
+    for leaf, reference in zip(jax.tree_util.tree_leaves(grad), jax.tree_util.tree_leaves(expected_grad),
+                               strict=True):
+        np.testing.assert_allclose(leaf, reference, rtol=2e-4, atol=1e-3 * float(np.max(np.abs(reference)) + 1e-12))
 
 
 def brute_force(log_init, log_trans, log_lik):
