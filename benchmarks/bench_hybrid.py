@@ -41,6 +41,10 @@ def block(tree):
     return jax.tree_util.tree_map(lambda a: a.block_until_ready(), tree)
 
 
+SKLEARN_TOL = 1e-4
+"""scikit-learn's default ``LogisticRegression(tol=...)``."""
+
+
 def bench_static(features, labels, c=1.0):
     from sklearn.linear_model import LogisticRegression
     from sklearn.preprocessing import StandardScaler
@@ -65,7 +69,14 @@ def bench_static(features, labels, c=1.0):
     from hybrid.core.static_classifier import static_log_probs
 
     ours_loss = log_loss(labels, static_log_probs(params, z))
+    # scikit-learn stops its lbfgs at a largest gradient component of tol = 1e-4 (its default); stopping at a
+    # gradient norm of 1e-4 (never before that) compares the two at the peer's own stopping rule
+    block(fit_static(z, labels, 3, c=c, tol=SKLEARN_TOL))
+    peer_tol_s = time_call(lambda: block(fit_static(z, labels, 3, c=c, tol=SKLEARN_TOL)), repeats=3)
+    peer_tol_params, _, peer_tol_iters = fit_static(z, labels, 3, c=c, tol=SKLEARN_TOL)
     return {
+        "at_sklearn_tol": {"tol": SKLEARN_TOL, "ours_s": peer_tol_s, "iterations": int(peer_tol_iters),
+                           "ours_log_loss": log_loss(labels, static_log_probs(peer_tol_params, z))},
         "n": len(labels),
         "sklearn_s": sk_s,
         "sklearn_log_loss": sk_loss,
@@ -150,6 +161,13 @@ def main():
             f"log-loss {static['ours_log_loss']:.5f}",
             f"{static['sklearn_s']:.2f} s, log-loss {static['sklearn_log_loss']:.5f}",
             f"{static['ours_s'] / static['sklearn_s']:.2f}x (target <= 1.0)",
+        ],
+        [
+            f"the same, ours stopped at scikit-learn's tolerance (gradient norm {static['at_sklearn_tol']['tol']:g}, "
+            f"{static['at_sklearn_tol']['iterations']} iterations; default 1e-7, {static['iterations']})",
+            f"{static['at_sklearn_tol']['ours_s']:.2f} s, log-loss {static['at_sklearn_tol']['ours_log_loss']:.5f}",
+            f"{static['sklearn_s']:.2f} s, log-loss {static['sklearn_log_loss']:.5f}",
+            f"{static['at_sklearn_tol']['ours_s'] / static['sklearn_s']:.2f}x (target <= 1.0)",
         ],
     ]
     for emission in emissions:

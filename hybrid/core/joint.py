@@ -279,15 +279,17 @@ def supervised_log_likelihood(params: HybridParams, config: HybridConfig, vehicl
         log_init = inputs.log_transition_matrices[0, 0]
         log_trans = inputs.log_transition_matrices[1:]
         emission = path_kalman(inputs, step_modes_as_frames(labels)).log_likelihood
-    elif config.duration_phases > 1:
-        log_init, log_trans, log_lik = episode_terms(params, config, vehicle, normaliser, episode)
-        return _labelled_phase_log_likelihood(params, config, episode, log_init, log_trans, log_lik)
     else:
         log_init = jax.nn.log_softmax(params.initial_logits)
         log_trans = model_transitions(params, config, normaliser(episode.features[:-2]), episode.states[:-2])
-        emission = jnp.sum(episode.weights * labelled_transition_log_likelihoods(
+        along = episode.weights * labelled_transition_log_likelihoods(
             episode.states, episode.contexts, params.dynamics, vehicle, config.road, config.graph.base_modes,
-            config.observed, config.dt, labels))
+            config.observed, config.dt, labels)
+        if config.duration_phases > 1:
+            # at a weighted step the labels shut every other mode's phases, so each mode may carry the labelled one's
+            log_lik = jnp.broadcast_to(along[:, None], (along.shape[0], config.graph.n_modes))
+            return _labelled_phase_log_likelihood(params, config, episode, log_init, log_trans, log_lik)
+        emission = jnp.sum(along)
     return _labelled_path_log_prob(log_init, log_trans, labels, episode.weights) + emission, jnp.sum(episode.weights)
 
 

@@ -10,9 +10,12 @@ import pytest
 from scipy.special import logsumexp
 from scipy.stats import norm
 
+from estimation import hmm_filter
+from hybrid.core.durations import expanded_log_initial, expanded_log_likelihoods, label_log_mask
 from hybrid.core.guards import guard_log_probs
 from hybrid.core.joint import episode_terms, marginal_log_likelihood, supervised_log_likelihood
 from hybrid.core.mode_dynamics import labelled_transition_log_likelihoods, mode_step
+from hybrid.models.hybrid_model import HybridModel
 from tests.hybrid.scenarios import simulate_episodes, true_model
 
 
@@ -71,15 +74,24 @@ def test_the_labelled_path_steps_only_its_own_mode_and_scores_as_every_mode_does
         path = log_init[labels[0]] + jnp.sum(log_trans[steps[:-1], labels[:-1], labels[1:]])
         return path + jnp.sum(log_lik[steps, labels])
 
-    def supervised(params):
-        return supervised_log_likelihood(params, cfg, model.vehicle, model.normaliser, ep)[0]
+    def phases_from_every_mode(params):  # the phase paths that agree with the labels, summed by the HMM filter
+        log_init, log_trans, log_lik = episode_terms(params, phased.config, model.vehicle, model.normaliser, ep)
+        mask = label_log_mask(ep.labels[:-1], 3, 2, log_lik.dtype)
+        return hmm_filter(expanded_log_initial(log_init, 2), log_trans,
+                          expanded_log_likelihoods(log_lik, 2) + mask).marginal_log_likelihood
 
-    value, grad = jax.value_and_grad(supervised)(model.params)
-    expected, expected_grad = jax.value_and_grad(from_every_mode)(model.params)
-    assert float(value) == pytest.approx(float(expected), rel=1e-6)
-    for leaf, reference in zip(jax.tree_util.tree_leaves(grad), jax.tree_util.tree_leaves(expected_grad),
-                               strict=True):
-        np.testing.assert_allclose(leaf, reference, rtol=2e-4, atol=1e-3 * float(np.max(np.abs(reference)) + 1e-12))
+    phased = HybridModel(duration_phases=2)
+    phased_params = phased.params._replace(guard=model.params.guard, dynamics=d)
+    for config, params, reference_fn in ((cfg, model.params, from_every_mode),
+                                         (phased.config, phased_params, phases_from_every_mode)):
+        value, grad = jax.value_and_grad(
+            lambda p, c=config: supervised_log_likelihood(p, c, model.vehicle, model.normaliser, ep)[0])(params)
+        expected, expected_grad = jax.value_and_grad(reference_fn)(params)
+        assert float(value) == pytest.approx(float(expected), rel=1e-6)
+        for leaf, reference in zip(jax.tree_util.tree_leaves(grad), jax.tree_util.tree_leaves(expected_grad),
+                                   strict=True):
+            np.testing.assert_allclose(leaf, reference, rtol=2e-4,
+                                       atol=1e-3 * float(np.max(np.abs(reference)) + 1e-12))
 
 
 def brute_force(log_init, log_trans, log_lik):
