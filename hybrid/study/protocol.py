@@ -182,19 +182,18 @@ SWITCHING_VALIDATION_SHARE = 0.2
 """The share of a training session's episodes (its last) on which the switching emission's candidate fits
 are compared (``fit_hybrid``)."""
 
-EXPECTED_MINUTES = {"paper": (23.0, 40.0), "quick": (6.0, 11.0)}
+EXPECTED_MINUTES = {"paper": (21.0, 31.0), "quick": (6.0, 11.0)}
 """Minutes a whole run of each scale takes on a 2-core machine, ``(quiet, busy)``: with nothing else running and
 with other work sharing the cores. Measured with the three hybrid models of each driver (one-step, switching with
-three candidate label delays, phase-type) and three candidate label delays per baseline: paper scale 23 min
-nearly quiet (1387 s, a second run beside it for its first minutes) and 34 to 35 min with a second run beside it
-throughout (2079 and 2032 s); quick scale (one candidate each) 6 min quiet and 11 min busy. An estimate, not a
-bound."""
-STAGE_SHARES = {"simulate": 0.12, "behaviour": 0.005, "default drivers": 0.69, "out-of-family drivers": 0.14,
-                "scores": 0.04, "operating curves": 0.003, "cross-rate": 0.07, "SVM subsampling": 0.002}
-"""The share of a run's time each stage takes (measured at quick scale: 59, 2, 334, 67, 20, 1 and 0.3 s of 483 s,
-before the cross-rate stage, whose share is estimated from a run with the compiled programs cached: 32 s beside
-85 s for the default drivers); the progress bar and the expected duration of a resumed run weigh the stages by
-their share of the sum."""
+three candidate label delays, phase-type) and three candidate label delays per baseline: paper scale 21 min quiet
+(1235 s at 606964e, whose fits are two to three times as fast as those of the 1387 s run); busy 31 min, not measured since:
+the two busy runs before (a second run beside each throughout, 2079 and 2032 s) scaled by the quiet runs' ratio.
+Quick scale (one candidate each) 6 min quiet and 11 min busy. An estimate, not a bound."""
+STAGE_SHARES = {"simulate": 0.03, "behaviour": 0.002, "default drivers": 0.66, "out-of-family drivers": 0.16,
+                "scores": 0.08, "operating curves": 0.007, "cross-rate": 0.043, "SVM subsampling": 0.016}
+"""The share of a run's time each stage takes (measured at paper scale: 38, 3, 816, 199, 99, 8, 53 and 20 s of
+1235 s, a quiet run); the progress bar and the expected duration of a resumed run weigh the stages by their share
+of the sum."""
 
 
 def expected_minutes(scale: StudyScale, stages=None) -> tuple[float, float] | None:
