@@ -144,7 +144,11 @@ def transition_log_likelihoods(
     index = jnp.asarray([unique.index(int(b)) for b in base_modes])
     obs = jnp.asarray(observed)
     residual = ego_states[1:, None, :][..., obs] - predicted[:, index][..., obs]  # [T-1, K, O]
-    log_std = params.log_noise_std
+    return _diagonal_gaussian_log_density(residual, params.log_noise_std)
+
+
+def _diagonal_gaussian_log_density(residual, log_std):
+    """``log N(residual; 0, diag exp(log_std)^2)`` summed over the last axis (broadcast)."""
     z = residual * jnp.exp(-log_std)
     return jnp.sum(-0.5 * z**2 - log_std - 0.5 * np.log(2 * np.pi), axis=-1)
 
@@ -168,9 +172,7 @@ def labelled_transition_log_likelihoods(
     predicted = jax.vmap(lambda q, x, c: mode_step(q, x, c, params, vehicle, road, dt))(base, ego_states[:-1], ctx)
     obs = jnp.asarray(observed)
     residual = ego_states[1:][..., obs] - predicted[..., obs]  # [T-1, O]
-    log_std = params.log_noise_std[step_modes]
-    z = residual * jnp.exp(-log_std)
-    return jnp.sum(-0.5 * z**2 - log_std - 0.5 * np.log(2 * np.pi), axis=-1)
+    return _diagonal_gaussian_log_density(residual, params.log_noise_std[step_modes])
 
 
 __all__ = [

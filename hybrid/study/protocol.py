@@ -186,8 +186,9 @@ EXPECTED_MINUTES = {"paper": (21.0, 31.0), "quick": (6.0, 11.0)}
 """Minutes a whole run of each scale takes on a 2-core machine, ``(quiet, busy)``: with nothing else running and
 with other work sharing the cores. Measured with the three hybrid models of each driver (one-step, switching with
 three candidate label delays, phase-type) and three candidate label delays per baseline: paper scale 21 min quiet
-(1235 s at 606964e, whose fits are two to three times as fast as those of the 1387 s run); busy 31 min, not measured since:
-the two busy runs before (a second run beside each throughout, 2079 and 2032 s) scaled by the quiet runs' ratio.
+(1235 s at 606964e, whose fits are two to three times as fast as those of the 1387 s run before); busy 31 min, not
+measured since: the two busy runs before (a second run beside each throughout, 2079 and 2032 s) scaled by the quiet
+runs' ratio.
 Quick scale (one candidate each) 6 min quiet and 11 min busy. An estimate, not a bound."""
 STAGE_SHARES = {"simulate": 0.03, "behaviour": 0.002, "default drivers": 0.66, "out-of-family drivers": 0.16,
                 "scores": 0.08, "operating curves": 0.007, "cross-rate": 0.043, "SVM subsampling": 0.016}
