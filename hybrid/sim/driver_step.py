@@ -22,7 +22,7 @@ from hybrid.core.features import features, lane_geometry
 from hybrid.core.guards import guard_row_log_probs
 from hybrid.core.modes import three_mode_graph
 from hybrid.sim.config import SimulatorConfig
-from hybrid.sim.drivers import GAP_ACCEPTANCE, DriverParams
+from hybrid.sim.drivers import GAP_ACCEPTANCE, LOGISTIC, DriverParams
 from hybrid.sim.frame_draws import EgoDraws
 from hybrid.sim.scenarios import Scenario
 from hybrid.sim.time_loop import Scene
@@ -92,6 +92,21 @@ def rule_next_mode(driver: DriverParams, carry: DriverCarry, x, z, config: Simul
     return next_mode.astype(jnp.int32), jnp.where(next_mode != q, 0.0, hold)
 
 
+def change_settles_in_new_lane(driver: DriverParams, carry: DriverCarry, x, z, next_mode, config: SimulatorConfig):
+    """``next_mode`` with a logistic driver's CHANGE held until the car has crossed into the new lane and is within
+    ``settle_offset`` of its centre, where the rule driver ends it too.
+
+    Below about 17 m/s the heading of a lane change passes 0.1 rad at the centre line, where the logistic guard's
+    heading term (400 per rad) outweighs its offset term: without the hold the change would end as the car
+    crosses the line, and the lane keeper would take over 1.8 m from the new centre with a steering step of about
+    0.4 rad in one frame."""
+    col = config.spec.names.index("ego_lateral_offset")
+    crossed = lane_index(config.road, x[PY]) != carry.origin_lane
+    settled = crossed & (z[col] < driver.settle_offset)
+    held = (driver.kind == LOGISTIC) & (carry.mode == CHANGE) & (next_mode != CHANGE) & ~settled
+    return jnp.where(held, CHANGE, next_mode).astype(jnp.int32)
+
+
 def slow_keeps_lane(driver: DriverParams, mode, next_mode, speed):
     """``next_mode`` with no PREPARE or CHANGE begun or PREPARE kept while ``speed`` [m/s] is below the driver's
     ``min_change_speed``: KEEP stays KEEP, PREPARE goes back to KEEP, a CHANGE under way goes on as decided.
@@ -128,6 +143,7 @@ def driver_step(driver: DriverParams, carry: DriverCarry, x, scene: Scene, draws
     logistic_mode = jnp.argmax(log_probs + draws.mode_gumbel).astype(jnp.int32)
     rule_mode, hold = rule_next_mode(driver, carry, x, z, config)
     next_mode = jnp.where(driver.kind == GAP_ACCEPTANCE, rule_mode, logistic_mode)
+    next_mode = change_settles_in_new_lane(driver, carry, x, z, next_mode, config)
     next_mode, slow = slow_keeps_lane(driver, carry.mode, next_mode, x[VX])
     # A rule driver's conditions do not build up while it is too slow to change lanes.
     hold = jnp.where(slow, 0.0, hold)

@@ -11,7 +11,9 @@ logistic transition on the 29 raw paper features, built from thresholds a person
   ``gap_scale`` metres the car ahead / behind in the other lane is closer than the detection edge, for every
   ``1 / behind_speed_weight`` m/s the car behind closes, and ``safety_weight`` e-folds per 1/s of its THW
   (v_e / d, which soars as a car comes alongside);
-* CHANGE -> KEEP once the car heads back toward the new lane's centre and is within ``settle_offset`` of it.
+* CHANGE -> KEEP once the car heads back toward the new lane's centre and is within ``settle_offset`` of it: the
+  guard's heading term alone would end a change at the centre line below about 17 m/s, so a change is held
+  until the car is in the new lane within ``settle_offset`` of its centre (``change_settles_in_new_lane``).
 
 Its controllers are those of ``dynamics.controllers`` (LQR lane keeping, IDM following, PREPARE drift, quintic
 lane change of ``change_duration``), plus Ornstein-Uhlenbeck steering noise and white acceleration noise.
@@ -171,8 +173,9 @@ def guard_from_traits(traits: DriverTraits, spec: FeatureSpec, dt: float) -> Gua
     weights[PREPARE, CHANGE, col["lead_TTC"]] = -t.urgency
 
     # Mirrored heading < 0 only once the centre line is crossed; the start of a change (offset ~ the PREPARE
-    # drift, or less if PREPARE was short; heading ~ 0) must stay unlikely: below 1e-4 per step there, even odds
-    # about 70 % through the quintic.
+    # drift, or less if PREPARE was short; heading ~ 0) must stay unlikely: below 1e-4 per step there. At the
+    # headings of a change below about 17 m/s the heading term wins already at the centre line: the simulator
+    # holds the change until the car is within settle_offset of the new centre (driver_step).
     heading_weight, offset_weight, base = 400.0, 20.0, -18.0
     bias[CHANGE, KEEP] = base + offset_weight * t.settle_offset
     weights[CHANGE, KEEP, col["ego_heading"]] = -heading_weight
