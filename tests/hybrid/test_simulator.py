@@ -184,6 +184,21 @@ def test_every_lane_change_ends_in_the_other_lane(study_data):
     assert n_given_up <= 0.02 * n_changes
 
 
+def test_a_lane_change_ends_in_the_new_lane_near_its_centre_without_a_steering_step(study_data):
+    f = study_data.frames
+    w = study_data.road.lane_width
+    mode, y, steer = np.asarray(f["mode"]), np.asarray(f["ego_py"]), np.asarray(f["ego_delta"])
+    same_episode = np.asarray(f["episode"])[1:] == np.asarray(f["episode"])[:-1]
+    end = np.flatnonzero((mode[:-1] == CHANGE) & (mode[1:] == KEEP) & same_episode) + 1
+    assert end.size >= 100
+    distance = np.abs(y[end] - (np.floor(y[end] / w) + 0.5) * w)  # to the centre of the lane the car is in
+    settle = max(t.settle_offset for t in DEFAULT_POPULATION)
+    # The switch is decided on the frame before; one frame of lateral motion (< 2 m/s at 60 Hz) is 3 cm.
+    assert distance.max() < settle + 0.04, np.sort(distance)[-5:]
+    step = np.abs(steer[end] - steer[end - 1])
+    assert np.quantile(step, 0.99) < 0.15, np.sort(step)[-5:]
+
+
 def test_default_population_drives_without_collisions(study_data):
     summary = summarise(study_data)
     assert summary["collision_free_fraction"] >= 0.99
