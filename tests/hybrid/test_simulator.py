@@ -184,7 +184,7 @@ def test_every_lane_change_ends_in_the_other_lane(study_data):
     assert n_given_up <= 0.02 * n_changes
 
 
-def test_a_lane_change_ends_in_the_new_lane_near_its_centre_without_a_steering_step(study_data):
+def test_a_lane_change_ends_in_the_new_lane_near_its_centre_without_a_large_steering_step(study_data):
     f = study_data.frames
     w = study_data.road.lane_width
     mode, y, steer = np.asarray(f["mode"]), np.asarray(f["ego_py"]), np.asarray(f["ego_delta"])
@@ -195,6 +195,7 @@ def test_a_lane_change_ends_in_the_new_lane_near_its_centre_without_a_steering_s
     settle = max(t.settle_offset for t in DEFAULT_POPULATION)
     # The switch is decided on the frame before; one frame of lateral motion (< 2 m/s at 60 Hz) is 3 cm.
     assert distance.max() < settle + 0.04, np.sort(distance)[-5:]
+    # Ending at the centre line, the lane keeper stepped the steering by 0.37 rad; near the centre by about 0.07.
     step = np.abs(steer[end] - steer[end - 1])
     assert np.quantile(step, 0.99) < 0.15, np.sort(step)[-5:]
 
