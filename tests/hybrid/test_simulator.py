@@ -173,7 +173,7 @@ def test_every_lane_change_ends_in_the_other_lane(study_data):
             if value != CHANGE or end == len(lane):
                 continue
             if (lane[start:end + 1] == lane[start]).all():
-                n_given_up += 1  # the guard left CHANGE before the car left its lane: no lane change
+                n_given_up += 1  # CHANGE ended before the car left its lane: no lane change
                 continue
             n_changes += 1
             assert lane[end] == 1 - lane[start], f"episode {e}: CHANGE from frame {start} ends in lane {lane[end]}"
@@ -181,7 +181,7 @@ def test_every_lane_change_ends_in_the_other_lane(study_data):
     events = lane_changes(f["time"], f["ego_py"], f["ego_psi"], road, 4.508, 1.61, episode=f["episode"])
     assert (events["destination_lane"] == 1 - events["origin_lane"]).all()
     assert n_changes >= 100 and len(events) >= 100
-    assert n_given_up <= 0.02 * n_changes
+    assert n_given_up == 0  # a change is held until the car is near the new lane's centre
 
 
 def test_a_lane_change_ends_in_the_new_lane_near_its_centre_without_a_large_steering_step(study_data):
